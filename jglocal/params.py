@@ -1,0 +1,313 @@
+"""Parameters, operating points, information graph and LQR weights, as pytrees (NamedTuples).
+
+Array conventions (N wheels, N = 4 in the paper; wheel i = 1..N is row i-1):
+
+* per-wheel scalars: ``[N]``; per-wheel per-axis quantities: ``[N, 2]`` with the last axis
+  ``(x, y)`` in the world frame (SPEC section 1);
+* graphs ``K`` and ``Gamma``: ``[N, N]``;
+* weights: ``Q: [N, 4, 4]``, ``R: [N, 1, 1]`` and four scalars ``r_g1, r_g2, r_pg1, r_pg2``.
+
+Units: SI throughout (kg, m, s, N, rad). The default plant is SPEC D8; it is an assumption
+(the paper gives no plant values), and every result shown with it says so.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from jglocal import friction
+
+__all__ = [
+    "Vehicle",
+    "Tire",
+    "OperatingPoint",
+    "Plant",
+    "Weights",
+    "GRAVITY",
+    "information_structure",
+    "complete_graph",
+    "ring_graph",
+    "tire_from_friction",
+    "default_plant",
+    "symmetric_plant",
+    "paper_weights",
+    "wheel_signs",
+    "is_concrete",
+    "check_plant",
+    "check_weights",
+]
+
+GRAVITY = 9.81  # m/s^2 (SPEC D8)
+
+N_STATES = 4  # x_i = [F_x, F_y, lambda_x, lambda_y]
+N_INPUTS = 1  # u_i = T_i
+
+
+class Vehicle(NamedTuple):
+    """Rigid-body constants: mass ``m`` [kg], wheel radius ``r`` [m], wheel inertia ``I_w``
+    [kg m^2], roller angle ``alpha`` [rad] (pi/4 for mecanum wheels)."""
+
+    m: Array | float
+    r: Array | float
+    I_w: Array | float
+    alpha: Array | float
+
+
+class Tire(NamedTuple):
+    """Per wheel and per axis (``[N, 2]``, last axis x, y): relaxation time ``tau`` [s],
+    driving stiffness ``S_t`` [N per unit slip] and intercept ``b`` [N] of eq. (3)."""
+
+    tau: Array
+    S_t: Array
+    b: Array
+
+
+class OperatingPoint(NamedTuple):
+    """Scheduling variables of eq. (4): wheel speeds ``omega`` [N] (rad/s), wheel accelerations
+    ``omega_dot`` [N] (rad/s^2), heading ``phi`` (rad) and yaw rate ``phi_dot`` (rad/s)."""
+
+    omega: Array
+    omega_dot: Array
+    phi: Array | float
+    phi_dot: Array | float
+
+
+class Plant(NamedTuple):
+    """Everything the wheel network (eq. 6) needs: vehicle, tires, operating point, the
+    information structure ``K`` (eq. 7) and the physical interconnection ``Gamma`` (D1)."""
+
+    vehicle: Vehicle
+    tire: Tire
+    op: OperatingPoint
+    K: Array
+    Gamma: Array
+
+    @property
+    def num_wheels(self) -> int:
+        return int(np.shape(self.op.omega)[0])
+
+
+class Weights(NamedTuple):
+    """Hierarchical LQR weights (Sec. IV): local ``Q: [N, 4, 4]``, ``R: [N, 1, 1]`` and the
+    global scalars of eqs. (13)-(14) and (17)-(19)."""
+
+    Q: Array
+    R: Array
+    r_g1: Array | float
+    r_g2: Array | float
+    r_pg1: Array | float
+    r_pg2: Array | float
+
+
+def wheel_signs(num_wheels: int) -> np.ndarray:
+    """``s_i = (-1)^i`` for wheels i = 1..N: ``[-1, 1, -1, 1]`` for N = 4 (SPEC section 1)."""
+    return np.array([(-1.0) ** i for i in range(1, num_wheels + 1)])
+
+
+def information_structure(adjacency) -> Array:
+    """Information structure ``K`` of eq. (7) from a 0/1 adjacency matrix.
+
+    ``K_ij = A_ij`` off the diagonal and ``K_ii = sum_{j != i} A_ij`` (the degree).
+    The adjacency's diagonal is ignored. Directed (non-symmetric) graphs are accepted.
+    """
+    A = np.asarray(adjacency, dtype=float)
+    if A.ndim != 2 or A.shape[0] != A.shape[1]:
+        raise ValueError(f"adjacency must be a square [N, N] matrix, got shape {A.shape}")
+    if not np.all(np.isin(A, (0.0, 1.0))):
+        raise ValueError("adjacency entries must be 0 or 1")
+    off = A * (1.0 - np.eye(A.shape[0]))
+    return jnp.asarray(off + np.diag(off.sum(axis=1)))
+
+
+def complete_graph(num_wheels: int = 4) -> Array:
+    """``K`` for the complete graph (SPEC section 3 default: every wheel talks to every wheel)."""
+    return information_structure(np.ones((num_wheels, num_wheels)))
+
+
+def ring_graph(num_wheels: int = 4) -> Array:
+    """``K`` for the ring 1-2-...-N-1."""
+    A = np.zeros((num_wheels, num_wheels))
+    for i in range(num_wheels):
+        A[i, (i + 1) % num_wheels] = A[(i + 1) % num_wheels, i] = 1.0
+    return information_structure(A)
+
+
+def tire_from_friction(
+    coeffs: friction.Burckhardt, lam0, F_N, tau
+) -> Tire:
+    """Tire parameters from friction curves: ``(S_t, b)`` = tangent of ``F_N mu`` at ``lam0``.
+
+    Every argument broadcasts to ``[N, 2]`` (per wheel, per axis): a scenario sets a surface,
+    an operating slip and a normal load per wheel (SPEC section 7).
+    """
+    S_t, b = friction.tangent(coeffs, lam0, F_N)
+    shape = jnp.broadcast_shapes(jnp.shape(S_t), jnp.shape(tau))
+    return Tire(
+        tau=jnp.broadcast_to(jnp.asarray(tau, dtype=float), shape),
+        S_t=jnp.broadcast_to(S_t, shape),
+        b=jnp.broadcast_to(b, shape),
+    )
+
+
+def default_plant(
+    surface: str = "dry_concrete",
+    *,
+    lam0: float = 0.05,
+    tau=(0.01, 0.02),
+    omega: float = 20.0,
+    num_wheels: int = 4,
+    K=None,
+    Gamma=None,
+) -> Plant:
+    """The SPEC D8 plant (an assumption: the paper gives no values).
+
+    m = 50 kg, r = 0.05 m, I_w = 0.005 kg m^2, alpha = pi/4; omega_i = 20 rad/s,
+    omega_dot_i = 0, phi = phi_dot = 0; tau_x = 0.01 s, tau_y = 0.02 s; S_t and b on both axes
+    from ``surface`` at slip ``lam0`` with F_N = m g / 4 (dry concrete: S_t = 983.9, b = 52.6).
+    ``K`` defaults to the complete graph, ``Gamma`` to all-ones (D1).
+    """
+    vehicle = Vehicle(m=50.0, r=0.05, I_w=0.005, alpha=float(np.pi / 4))
+    F_N = vehicle.m * GRAVITY / num_wheels
+    coeffs = friction.surface(surface)
+    tau_arr = np.broadcast_to(np.asarray(tau, dtype=float), (num_wheels, 2))
+    tire = tire_from_friction(coeffs, lam0, F_N, tau_arr)
+    op = OperatingPoint(
+        omega=jnp.full((num_wheels,), float(omega)),
+        omega_dot=jnp.zeros((num_wheels,)),
+        phi=jnp.asarray(0.0),
+        phi_dot=jnp.asarray(0.0),
+    )
+    K = complete_graph(num_wheels) if K is None else jnp.asarray(K, dtype=float)
+    Gamma = jnp.ones((num_wheels, num_wheels)) if Gamma is None else jnp.asarray(Gamma, float)
+    plant = Plant(vehicle=vehicle, tire=tire, op=op, K=K, Gamma=Gamma)
+    check_plant(plant)
+    return plant
+
+
+def symmetric_plant(surface: str = "dry_concrete", **kwargs) -> Plant:
+    """The degenerate variant tau_x = tau_y = 0.01 s: at phi = 0 the odd wheels' (a_i, b_i)
+    are *not* controllable (rank 2, SPEC section 2) but stabilizable."""
+    return default_plant(surface, tau=(0.01, 0.01), **kwargs)
+
+
+_PAPER_Q = {"fig4": (1e6, 1e7), "fig5": (10.0, 1e5)}  # (Q_odd, Q_even) scales, SPEC D7
+
+
+def paper_weights(name: str = "fig4", num_wheels: int = 4) -> Weights:
+    """The Sec. V weights (SPEC D7): Fig. 4 Q_odd = 1e6 I4, Q_even = 1e7 I4; Fig. 5
+    Q_odd = 10 I4, Q_even = 1e5 I4; R = 10 and r_g1 = r_g2 = r_pg1 = r_pg2 = 0.01 in both."""
+    if name not in _PAPER_Q:
+        raise ValueError(f"unknown paper weights {name!r}; expected one of {sorted(_PAPER_Q)}")
+    q_odd, q_even = _PAPER_Q[name]
+    scales = np.where(wheel_signs(num_wheels) < 0, q_odd, q_even)
+    Q = jnp.asarray(scales[:, None, None] * np.eye(N_STATES))
+    R = jnp.full((num_wheels, N_INPUTS, N_INPUTS), 10.0)
+    return Weights(Q=Q, R=R, r_g1=0.01, r_g2=0.01, r_pg1=0.01, r_pg2=0.01)
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation (Python, before tracing). Each error names the offending quantity (STYLE 7).
+
+
+def is_concrete(*trees) -> bool:
+    """True when no leaf is a JAX tracer, i.e. values can be inspected in Python."""
+    leaves = jax.tree_util.tree_leaves(trees)
+    return not any(isinstance(x, jax.core.Tracer) for x in leaves)
+
+
+def _shape(name: str, x, expected: tuple[int, ...]) -> None:
+    if tuple(np.shape(x)) != expected:
+        raise ValueError(f"{name} must have shape {expected}, got {tuple(np.shape(x))}")
+
+
+#: Below this |sin| or |cos| of (alpha + s_i phi), eq. (4)'s coefficients are treated as
+#: infinite (SPEC section 2, singular points).
+SINGULAR_TOL = 1e-6
+
+
+def singular_heading(vehicle: Vehicle, op: OperatingPoint) -> Array:
+    """``[N]`` bool: wheel i is at a singular heading, sin or cos of alpha + s_i phi ~ 0."""
+    s = wheel_signs(jnp.shape(op.omega)[0])
+    theta = vehicle.alpha + s * op.phi
+    return (jnp.abs(jnp.sin(theta)) < SINGULAR_TOL) | (jnp.abs(jnp.cos(theta)) < SINGULAR_TOL)
+
+
+def check_plant(plant: Plant) -> None:
+    """Validate shapes always and values when concrete; raise ``ValueError`` naming the
+    quantity (wheel numbers are 1-based as in the paper)."""
+    N = int(np.shape(plant.op.omega)[0]) if np.ndim(plant.op.omega) == 1 else -1
+    if N < 1:
+        raise ValueError(f"op.omega must be a 1-D [N] array, got shape {np.shape(plant.op.omega)}")
+    _shape("op.omega_dot", plant.op.omega_dot, (N,))
+    _shape("op.phi", plant.op.phi, ())
+    _shape("op.phi_dot", plant.op.phi_dot, ())
+    for field in ("tau", "S_t", "b"):
+        _shape(f"tire.{field}", getattr(plant.tire, field), (N, 2))
+    _shape("K", plant.K, (N, N))
+    _shape("Gamma", plant.Gamma, (N, N))
+    for field in ("m", "r", "I_w", "alpha"):
+        _shape(f"vehicle.{field}", getattr(plant.vehicle, field), ())
+    if not is_concrete(plant):
+        return
+    v = plant.vehicle
+    for field in ("m", "r", "I_w"):
+        if not float(getattr(v, field)) > 0:
+            raise ValueError(f"vehicle.{field} must be > 0, got {float(getattr(v, field))}")
+    tau = np.asarray(plant.tire.tau)
+    if not np.all(tau > 0):
+        i, ax = np.argwhere(~(tau > 0))[0]
+        raise ValueError(f"tire.tau of wheel {i + 1}, axis {'xy'[ax]} must be > 0, got {tau[i, ax]}")
+    for name, leaf in zip(Plant._fields, plant, strict=True):
+        for sub in jax.tree_util.tree_leaves(leaf):
+            if not np.all(np.isfinite(np.asarray(sub))):
+                raise ValueError(f"plant.{name} contains non-finite values")
+    omega = np.asarray(plant.op.omega)
+    if np.any(omega == 0):
+        i = int(np.argwhere(omega == 0)[0, 0])
+        raise ValueError(
+            f"op.omega of wheel {i + 1} is 0: eq. (4) divides by omega_i (singular operating point)"
+        )
+    bad = np.asarray(singular_heading(v, plant.op))
+    if np.any(bad):
+        i = int(np.argwhere(bad)[0, 0])
+        raise ValueError(
+            f"op.phi = {float(plant.op.phi)} is a singular heading for wheel {i + 1}: "
+            "sin or cos of (alpha + (-1)^i phi) vanishes in eq. (4)"
+        )
+
+
+def _check_symmetric_psd(name: str, M: np.ndarray, *, strict: bool) -> None:
+    scale = max(np.max(np.abs(M)), np.finfo(float).tiny)
+    if not np.all(np.isfinite(M)):
+        raise ValueError(f"{name} contains non-finite values")
+    if np.max(np.abs(M - M.T)) > 1e-10 * scale:
+        raise ValueError(f"{name} must be symmetric (max |{name} - {name}^T| = "
+                         f"{np.max(np.abs(M - M.T)):.3g})")
+    lo = np.min(np.linalg.eigvalsh(0.5 * (M + M.T)))
+    if strict and not lo > 0:
+        raise ValueError(f"{name} must be positive definite (smallest eigenvalue {lo:.3g})")
+    if not strict and lo < -1e-10 * scale:
+        raise ValueError(f"{name} must be positive semidefinite (smallest eigenvalue {lo:.3g})")
+
+
+def check_weights(weights: Weights, num_wheels: int) -> None:
+    """Validate weight shapes always, and symmetry/definiteness/positivity when concrete."""
+    N = num_wheels
+    _shape("weights.Q", weights.Q, (N, N_STATES, N_STATES))
+    _shape("weights.R", weights.R, (N, N_INPUTS, N_INPUTS))
+    for field in ("r_g1", "r_g2", "r_pg1", "r_pg2"):
+        _shape(f"weights.{field}", getattr(weights, field), ())
+    if not is_concrete(weights):
+        return
+    for i in range(N):
+        _check_symmetric_psd(f"weights.Q[{i}] (Q_{i + 1})", np.asarray(weights.Q[i]), strict=False)
+        _check_symmetric_psd(f"weights.R[{i}] (R_{i + 1})", np.asarray(weights.R[i]), strict=True)
+    for field in ("r_g1", "r_g2", "r_pg1", "r_pg2"):
+        val = float(getattr(weights, field))
+        if not (np.isfinite(val) and val >= 0):
+            raise ValueError(f"weights.{field} must be finite and >= 0, got {val}")

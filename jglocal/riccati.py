@@ -1,0 +1,340 @@
+"""Differentiable continuous-time algebraic Riccati (CARE) and Lyapunov solvers.
+
+Problem. Find the stabilizing solution ``P = P^T`` of::
+
+    F(P; A, B, Q, R) = A^T P + P A - P B R^{-1} B^T P + Q = 0          (care_residual)
+
+with ``A - B R^{-1} B^T P`` Hurwitz, for ``(A, B)`` stabilizable, ``R > 0``, ``Q = Q^T >= 0``
+and no unobservable mode of ``(Q, A)`` on the imaginary axis.
+
+Forward solve (never differentiated through):
+
+1. the scaled Newton iteration for the matrix sign function of the Hamiltonian
+   ``H = [[A, -G], [-Q, -A^T]]``, ``G = B R^{-1} B^T``, with determinant scaling
+   (Byers 1987; Kenney & Laub 1995). ``W = sign(H)`` annihilates the stable invariant subspace
+   ``span [I; P]``: ``[W12; W22 + I] P = -[W11 + I; W21]``, solved by normal equations (no QR:
+   SPEC section 8 notes QR + triangular solves can deadlock under vmap(grad) on CPU);
+2. Newton-Kleinman refinement steps ``A_cl^T dP + dP A_cl = -F(P)``, which restore full
+   accuracy (quadratic convergence) even where step 1 lost digits to conditioning.
+
+Only LU factorizations and matrix products are used: no Schur form and no non-symmetric
+eigendecomposition, so it runs natively on GPU and batches with ``vmap``.
+
+Lyapunov equations ``A^T X + X A + C = 0`` (A Hurwitz) are solved by the sign function of
+``[[A^T, C], [0, -A]]`` (Roberts 1980), whose (1,2) block converges to ``2 X``: O(n^3) per
+iteration, so the 16-state network is cheap (a Kronecker solve would be O(n^6)).
+
+Gradient: a single ``custom_vjp`` from the implicit function theorem on ``F(P, theta) = 0``
+(STYLE 6): with ``A_cl = A - G P`` and the cotangent ``P_bar``, solve the adjoint Lyapunov
+equation ``A_cl Y + Y A_cl^T = P_bar`` and pull ``-Y`` back through ``F``'s dependence on
+``(A, B, Q, R)``. One Lyapunov solve per backward pass.
+
+Status (inside jit; see :class:`CareStatus`): the solution is returned with a status code, and
+``P`` is NaN whenever the status is not OK, so a failed design cannot be used silently.
+Called eagerly (concrete arrays), :func:`solve_care` raises instead.
+"""
+
+from __future__ import annotations
+
+import enum
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+from jax import Array
+
+from jglocal.params import is_concrete
+
+__all__ = [
+    "CareStatus",
+    "CareSolution",
+    "CareError",
+    "care_residual",
+    "relative_residual",
+    "solve_lyapunov",
+    "solve_care",
+]
+
+
+class CareStatus(enum.IntEnum):
+    """Status codes returned inside jit (``CareSolution.status``)."""
+
+    OK = 0
+    #: The Hamiltonian sign iteration did not converge: eigenvalues on or near the imaginary
+    #: axis, i.e. (A, B) not stabilizable or (Q, A) with unobservable imaginary-axis modes.
+    NOT_CONVERGED = 1
+    #: A solution was found but ``A - B R^{-1} B^T P`` is not Hurwitz (or not finite): no
+    #: stabilizing solution exists, typically (A, B) not stabilizable.
+    NOT_STABILIZING = 2
+    #: ``R`` not positive definite, ``Q`` not symmetric positive semidefinite, or a non-finite
+    #: input.
+    INVALID_INPUT = 3
+    #: The refined solution's relative residual exceeds ``residual_tol``.
+    INACCURATE = 4
+
+
+class CareError(ValueError):
+    """No stabilizing CARE solution (raised by eager calls; inside jit see ``status``)."""
+
+
+class CareSolution(NamedTuple):
+    """Result of :func:`solve_care`.
+
+    P: ``[n, n]`` stabilizing solution (NaN where ``status != 0``);
+    status: int32 :class:`CareStatus`; residual: relative residual (:func:`relative_residual`);
+    iterations: sign iterations used.
+    """
+
+    P: Array
+    status: Array
+    residual: Array
+    iterations: Array
+
+
+def care_residual(P: Array, A: Array, B: Array, Q: Array, R: Array) -> Array:
+    """``F(P) = A^T P + P A - P B R^{-1} B^T P + Q`` (the optimality condition)."""
+    PB = P @ B
+    return A.T @ P + P @ A - PB @ jnp.linalg.solve(R, PB.T) + Q
+
+
+def relative_residual(P: Array, A: Array, B: Array, Q: Array, R: Array) -> Array:
+    """``||F(P)|| / (2 ||A^T P|| + ||P G P|| + ||Q||)`` in Frobenius norm: the residual judged
+    against the scale of its own terms, never by an absolute threshold (SPEC section 8)."""
+    PB = P @ B
+    PGP = PB @ jnp.linalg.solve(R, PB.T)
+    scale = 2 * jnp.linalg.norm(A.T @ P) + jnp.linalg.norm(PGP) + jnp.linalg.norm(Q)
+    res = jnp.linalg.norm(care_residual(P, A, B, Q, R))
+    return res / jnp.maximum(scale, jnp.finfo(P.dtype).tiny)
+
+
+def _tol(dtype) -> float:
+    """Stopping tolerance of the sign iterations: 10 sqrt(eps). The iteration stagnates at
+    about cond * eps (~1e-11 at the paper's weights), so a tighter test would never pass; one
+    extra step after the test, then Newton-Kleinman refinement, supply the last digits."""
+    return float(10 * np.sqrt(jnp.finfo(dtype).eps))
+
+
+def _lu_inverse_and_logdet(Z: Array) -> tuple[Array, Array]:
+    lu, piv = jsl.lu_factor(Z)
+    inv = jsl.lu_solve((lu, piv), jnp.eye(Z.shape[0], dtype=Z.dtype))
+    logabsdet = jnp.sum(jnp.log(jnp.abs(jnp.diag(lu))))
+    return inv, logabsdet
+
+
+def _sign_iteration(Z0: Array, max_iter: int, tol: float, C0: Array | None = None):
+    """Scaled Newton iteration ``Z <- (mu Z + (mu Z)^{-1}) / 2``, ``mu = |det Z|^{-1/n}``.
+
+    With ``C0`` given, also carries the Lyapunov (1,2) block ``C <- (mu C + E^{-1} C E^{-T} / mu)
+    / 2`` of ``sign([[E, C], [0, -E^T]])`` without forming the 2n x 2n matrix.
+    Returns ``(Z, C, iterations, converged)``.
+    """
+    n = Z0.shape[0]
+    C0 = jnp.zeros_like(Z0) if C0 is None else C0
+
+    def cond(state):
+        _, _, k, delta = state
+        return (k < max_iter) & (delta > tol)
+
+    def body(state):
+        Z, C, k, _ = state
+        Zinv, logdet = _lu_inverse_and_logdet(Z)
+        # Determinant scaling accelerates the early iterations; it tends to 1 near convergence.
+        mu = jnp.exp(-logdet / n)
+        mu = jnp.where(jnp.isfinite(mu) & (mu > 0), mu, 1.0)
+        Z_new = 0.5 * (mu * Z + Zinv / mu)
+        C_new = 0.5 * (mu * C + (Zinv @ C @ Zinv.T) / mu)
+        delta = jnp.linalg.norm(Z_new - Z, 1) / jnp.maximum(jnp.linalg.norm(Z_new, 1), 1.0)
+        delta = jnp.where(jnp.isfinite(delta), delta, 0.0)  # stop: non-finite handled by caller
+        return Z_new, C_new, k + 1, delta
+
+    init = (Z0, C0, jnp.asarray(0, jnp.int32), jnp.asarray(jnp.inf, Z0.dtype))
+    Z, C, k, delta = jax.lax.while_loop(cond, body, init)
+    # One more step after the stopping test: quadratic convergence squares the error.
+    Z, C, k, _ = body((Z, C, k, delta))
+    converged = (delta <= tol) & jnp.all(jnp.isfinite(Z)) & jnp.all(jnp.isfinite(C))
+    return Z, C, k, converged
+
+
+def _lyapunov(A: Array, C: Array, max_iter: int) -> tuple[Array, Array]:
+    """``A^T X + X A + C = 0`` for Hurwitz ``A``; returns ``(X, A_is_hurwitz)``.
+
+    ``sign([[A^T, C], [0, -A]]) = [[-I, 2X], [0, I]]``; ``A`` is Hurwitz iff ``sign(A^T) = -I``.
+    """
+    tol = _tol(A.dtype)
+    E, C_inf, _, converged = _sign_iteration(A.T, max_iter, tol, C0=C)
+    n = A.shape[0]
+    hurwitz = converged & (jnp.max(jnp.abs(E + jnp.eye(n, dtype=E.dtype))) < 1e-3)
+    return 0.5 * C_inf, hurwitz
+
+
+def solve_lyapunov(A: Array, C: Array, *, max_iter: int = 100) -> Array:
+    """Solve ``A^T X + X A + C = 0`` for Hurwitz ``A`` (sign-function method). Jittable.
+
+    Returns NaN if ``A`` is not Hurwitz (the equation then has no meaning for LQR).
+    """
+    A = jnp.asarray(A)
+    C = jnp.asarray(C, dtype=A.dtype)
+    if A.ndim != 2 or A.shape[0] != A.shape[1] or C.shape != A.shape:
+        raise ValueError(f"solve_lyapunov: A and C must be square and equal in shape, got "
+                         f"{A.shape} and {C.shape}")
+    X, ok = _lyapunov(A, C, max_iter)
+    return jnp.where(ok, X, jnp.nan)
+
+
+def _validity(Q: Array, R: Array) -> Array:
+    """In-jit check: R > 0 (Cholesky succeeds), Q symmetric PSD, everything finite."""
+    scale = jnp.maximum(jnp.max(jnp.abs(Q)), jnp.finfo(Q.dtype).tiny)
+    sym = jnp.max(jnp.abs(Q - Q.T)) <= 1e-10 * scale
+    psd = jnp.min(jnp.linalg.eigvalsh(0.5 * (Q + Q.T))) >= -1e-10 * scale
+    chol = jnp.linalg.cholesky(0.5 * (R + R.T))
+    r_pd = jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.diag(chol) > 0) & (
+        jnp.max(jnp.abs(R - R.T)) <= 1e-10 * jnp.max(jnp.abs(R))
+    )
+    return sym & psd & r_pd
+
+
+def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
+    n = A.shape[0]
+    dtype = A.dtype
+    G = B @ jnp.linalg.solve(R, B.T)
+    H = jnp.block([[A, -G], [-Q, -A.T]])
+    W, _, iters, converged = _sign_iteration(H, max_iter, _tol(dtype))
+    eye = jnp.eye(n, dtype=dtype)
+    M = jnp.concatenate([W[:n, n:], W[n:, n:] + eye], axis=0)
+    rhs = -jnp.concatenate([W[:n, :n] + eye, W[n:, :n]], axis=0)
+    P = jnp.linalg.solve(M.T @ M, M.T @ rhs)
+    P = 0.5 * (P + P.T)
+
+    hurwitz = jnp.asarray(True)
+    for _ in range(refine):  # Newton-Kleinman: A_cl^T dP + dP A_cl + F(P) = 0
+        A_cl = A - G @ P
+        dP, hurwitz = _lyapunov(A_cl, care_residual(P, A, B, Q, R), max_iter)
+        P_new = P + 0.5 * (dP + dP.T)
+        P = jnp.where(hurwitz, P_new, P)
+    if refine == 0:
+        _, hurwitz = _lyapunov(A - G @ P, jnp.zeros_like(P), max_iter)
+
+    residual = relative_residual(P, A, B, Q, R)
+    finite = jnp.all(jnp.isfinite(P))
+    status = jnp.select(
+        [~_validity(Q, R), ~converged, ~(hurwitz & finite), ~(residual <= residual_tol)],
+        [CareStatus.INVALID_INPUT, CareStatus.NOT_CONVERGED, CareStatus.NOT_STABILIZING,
+         CareStatus.INACCURATE],
+        default=CareStatus.OK,
+    ).astype(jnp.int32)
+    P = jnp.where(status == CareStatus.OK, P, jnp.nan)
+    return CareSolution(P=P, status=status, residual=residual, iterations=iters)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))
+def _care(A, B, Q, R, max_iter, refine, residual_tol):
+    return _care_forward(A, B, Q, R, max_iter, refine, residual_tol)
+
+
+def _care_fwd(A, B, Q, R, max_iter, refine, residual_tol):
+    sol = _care_forward(A, B, Q, R, max_iter, refine, residual_tol)
+    return sol, (sol.P, A, B, Q, R)
+
+
+def _care_bwd(max_iter, refine, residual_tol, saved, ct):
+    P, A, B, Q, R = saved
+    P_bar = ct.P
+    G = B @ jnp.linalg.solve(R, B.T)
+    A_cl = A - G @ P
+    # Adjoint of L(X) = A_cl^T X + X A_cl is L^T(Y) = A_cl Y + Y A_cl^T; solve L^T(Y) = P_bar.
+    Y, _ = _lyapunov(A_cl.T, -P_bar, max_iter)
+    _, pullback = jax.vjp(lambda a, b, q, r: care_residual(P, a, b, q, r), A, B, Q, R)
+    return pullback(-Y)
+
+
+_care.defvjp(_care_fwd, _care_bwd)
+# Compiled once per shape/dtype/options for eager callers; inlined inside a caller's jit.
+_care_jit = jax.jit(_care, static_argnums=(4, 5, 6))
+
+
+def _check_inputs(A, B, Q, R) -> None:
+    for name, M in (("A", A), ("B", B), ("Q", Q), ("R", R)):
+        if M.ndim != 2:
+            raise ValueError(f"solve_care: {name} must be a 2-D matrix, got shape {M.shape}")
+    n, m = B.shape
+    if A.shape != (n, n):
+        raise ValueError(f"solve_care: A must be square [n, n] with n = B.shape[0] = {n}, "
+                         f"got A {A.shape}, B {B.shape}")
+    if Q.shape != (n, n):
+        raise ValueError(f"solve_care: Q must have shape {(n, n)}, got {Q.shape}")
+    if R.shape != (m, m):
+        raise ValueError(f"solve_care: R must have shape {(m, m)}, got {R.shape}")
+    if not is_concrete(A, B, Q, R):
+        return
+    for name, M in (("A", A), ("B", B), ("Q", Q), ("R", R)):
+        if not np.all(np.isfinite(np.asarray(M))):
+            raise ValueError(f"solve_care: {name} contains non-finite values")
+    Qn, Rn = np.asarray(Q), np.asarray(R)
+    if np.max(np.abs(Qn - Qn.T)) > 1e-10 * max(np.max(np.abs(Qn)), 1e-300):
+        raise ValueError("solve_care: Q must be symmetric")
+    if np.min(np.linalg.eigvalsh(0.5 * (Qn + Qn.T))) < -1e-10 * max(np.max(np.abs(Qn)), 1e-300):
+        raise ValueError("solve_care: Q must be positive semidefinite")
+    if np.max(np.abs(Rn - Rn.T)) > 1e-10 * max(np.max(np.abs(Rn)), 1e-300):
+        raise ValueError("solve_care: R must be symmetric")
+    if not np.min(np.linalg.eigvalsh(0.5 * (Rn + Rn.T))) > 0:
+        raise ValueError("solve_care: R must be positive definite")
+
+
+def solve_care(
+    A,
+    B,
+    Q,
+    R,
+    *,
+    max_iter: int = 100,
+    refine: int = 2,
+    residual_tol: float | None = None,
+    check: bool = True,
+) -> CareSolution:
+    """Stabilizing solution of ``A^T P + P A - P B R^{-1} B^T P + Q = 0``.
+
+    Args:
+      A: ``[n, n]``; B: ``[n, m]``; Q: ``[n, n]`` symmetric PSD; R: ``[m, m]`` positive definite.
+      max_iter: cap on sign iterations (static). ~10 are typical at the paper's weights.
+      refine: Newton-Kleinman refinement steps after the sign iteration (static).
+      residual_tol: largest accepted :func:`relative_residual` (default ``1e-6`` in float64,
+        ``1e-3`` in float32).
+      check: validate inputs in Python (shapes always; values when not traced) and, when the
+        call is eager, raise :class:`CareError` instead of returning a failed status.
+
+    Returns:
+      :class:`CareSolution`. Jittable and vmappable; differentiable in ``(A, B, Q, R)`` by
+      implicit differentiation (reverse mode). Inside jit, inspect ``status``.
+
+    Stabilizable-but-uncontrollable systems are handled (the sign function only needs the
+    Hamiltonian to have no imaginary-axis eigenvalues).
+    """
+    A, B, Q, R = jnp.asarray(A), jnp.asarray(B), jnp.asarray(Q), jnp.asarray(R)
+    dtype = jnp.result_type(A, B, Q, R, jnp.float32)
+    A, B, Q, R = (M.astype(dtype) for M in (A, B, Q, R))
+    if check:
+        _check_inputs(A, B, Q, R)
+    if residual_tol is None:
+        residual_tol = 1e-6 if dtype == jnp.float64 else 1e-3
+    sol = _care_jit(A, B, Q, R, int(max_iter), int(refine), float(residual_tol))
+    if check and is_concrete(sol):
+        status = int(sol.status)
+        if status != CareStatus.OK:
+            raise CareError(
+                f"solve_care: no stabilizing solution ({CareStatus(status).name}); "
+                f"relative residual {float(sol.residual):.3g}. "
+                + STATUS_HINT[CareStatus(status)]
+            )
+    return sol
+
+
+STATUS_HINT = {
+    CareStatus.NOT_CONVERGED: "The Hamiltonian has eigenvalues on the imaginary axis: "
+    "(A, B) is not stabilizable or (Q, A) has unobservable imaginary-axis modes.",
+    CareStatus.NOT_STABILIZING: "A - B R^-1 B^T P is not Hurwitz: (A, B) is not stabilizable.",
+    CareStatus.INVALID_INPUT: "R must be positive definite and Q symmetric positive semidefinite.",
+    CareStatus.INACCURATE: "The problem is too ill-conditioned for this precision (use float64).",
+}
