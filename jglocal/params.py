@@ -261,7 +261,9 @@ def check_plant(plant: Plant) -> None:
     tau = np.asarray(plant.tire.tau)
     if not np.all(tau > 0):
         i, ax = np.argwhere(~(tau > 0))[0]
-        raise ValueError(f"tire.tau of wheel {i + 1}, axis {'xy'[ax]} must be > 0, got {tau[i, ax]}")
+        raise ValueError(
+            f"tire.tau of wheel {i + 1}, axis {'xy'[ax]} must be > 0, got {tau[i, ax]}"
+        )
     for name, leaf in zip(Plant._fields, plant, strict=True):
         for sub in jax.tree_util.tree_leaves(leaf):
             if not np.all(np.isfinite(np.asarray(sub))):

@@ -208,14 +208,29 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
     P = jnp.linalg.solve(M.T @ M, M.T @ rhs)
     P = 0.5 * (P + P.T)
 
-    hurwitz = jnp.asarray(True)
-    for _ in range(refine):  # Newton-Kleinman: A_cl^T dP + dP A_cl + F(P) = 0
-        A_cl = A - G @ P
-        dP, hurwitz = _lyapunov(A_cl, care_residual(P, A, B, Q, R), max_iter)
-        P_new = P + 0.5 * (dP + dP.T)
-        P = jnp.where(hurwitz, P_new, P)
-    if refine == 0:
-        _, hurwitz = _lyapunov(A - G @ P, jnp.zeros_like(P), max_iter)
+    # Newton-Kleinman refinement, A_cl^T dP + dP A_cl + F(P) = 0, until the relative residual
+    # reaches ~100 eps or `refine` steps are spent (2 suffice at the paper's weights; badly
+    # scaled wheels, e.g. on ice past the friction peak, take 3).
+    target = 100 * jnp.finfo(dtype).eps
+
+    def refine_cond(state):
+        _, _, k, res = state
+        return (k < refine) & (res > target)
+
+    def refine_body(state):
+        P, _, k, _ = state
+        dP, hurwitz = _lyapunov(A - G @ P, care_residual(P, A, B, Q, R), max_iter)
+        P = jnp.where(hurwitz, P + 0.5 * (dP + dP.T), P)
+        res = jnp.where(hurwitz, relative_residual(P, A, B, Q, R), 0.0)  # 0: stop, not stable
+        return P, hurwitz, k + 1, res
+
+    P, hurwitz, _, _ = jax.lax.while_loop(
+        refine_cond, refine_body,
+        (P, jnp.asarray(True), jnp.asarray(0, jnp.int32), jnp.asarray(jnp.inf, dtype)),
+    )
+    # The closed loop of the returned P must be Hurwitz (the sign of A_cl^T is -I).
+    _, hurwitz_final = _lyapunov(A - G @ P, jnp.zeros_like(P), max_iter)
+    hurwitz = hurwitz & hurwitz_final
 
     residual = relative_residual(P, A, B, Q, R)
     finite = jnp.all(jnp.isfinite(P))
@@ -290,7 +305,7 @@ def solve_care(
     R,
     *,
     max_iter: int = 100,
-    refine: int = 2,
+    refine: int = 4,
     residual_tol: float | None = None,
     check: bool = True,
 ) -> CareSolution:
@@ -299,7 +314,8 @@ def solve_care(
     Args:
       A: ``[n, n]``; B: ``[n, m]``; Q: ``[n, n]`` symmetric PSD; R: ``[m, m]`` positive definite.
       max_iter: cap on sign iterations (static). ~10 are typical at the paper's weights.
-      refine: Newton-Kleinman refinement steps after the sign iteration (static).
+      refine: most Newton-Kleinman refinement steps after the sign iteration (static); they
+        stop early once the relative residual reaches ~100 eps.
       residual_tol: largest accepted :func:`relative_residual` (default ``1e-6`` in float64,
         ``1e-3`` in float32).
       check: validate inputs in Python (shapes always; values when not traced) and, when the

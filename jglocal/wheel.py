@@ -11,8 +11,9 @@ For wheel i (1-based) with ``s_i = (-1)^i``, ``theta_i = alpha + s_i phi``,
 with ``a31 = -C1 / (omega sin theta)``, ``a33 = -(omega_dot/omega + cot(theta) phi_dot / s)``,
 ``a42 = C1 s / (omega cos theta)``, ``a44 = -(omega_dot/omega - tan(theta) phi_dot / s)``,
 ``c31 = -C2 / (omega sin theta)``, ``c42 = C2 s / (omega cos theta)``, and the aggregate force
-``Fagg_i = sum_j Gamma_ij F_j`` (the force part of ``x_agg,i = sum_j Gamma_ij x_j``) over *all* wheels, j = i included (D1: every wheel's force
-accelerates the one body; the coupling block depends on the receiving wheel i).
+``Fagg_i = sum_j Gamma_ij F_j`` (the force part of ``x_agg,i = sum_j Gamma_ij x_j``) over
+*all* wheels, j = i included (D1: every wheel's force accelerates the one body; the coupling
+block depends on the receiving wheel i).
 
 The field is written once, as printed; its Jacobian (``jglocal.linearize``, D2) gives the
 matrices of eq. (5). The singular operating points (omega_i = 0, sin or cos of theta_i = 0)

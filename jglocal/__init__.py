@@ -1,0 +1,70 @@
+"""jglocal: the glocal (hierarchical LQR) controller of a mecanum vehicle with wheel slip, in JAX.
+
+Pipeline (one module per stage, STYLE):
+``params -> friction -> wheel (eq. 4) -> linearize (jacfwd, D2) -> riccati (CARE, implicit
+gradient) -> hlqr (eqs. 12-19) -> rollout (lax.scan) -> metrics / surrogates -> section5``.
+
+Importing jglocal does not change JAX's global configuration: enable float64 in your entry
+point (``jax.config.update("jax_enable_x64", True)``) for design and gradients (SPEC sec. 8).
+"""
+
+from jglocal import (
+    friction,
+    hlqr,
+    linearize,
+    metrics,
+    params,
+    riccati,
+    rollout,
+    section5,
+    wheel,
+)
+from jglocal.friction import Burckhardt, surface
+from jglocal.hlqr import HlqrDesign, design
+from jglocal.params import (
+    OperatingPoint,
+    Plant,
+    Tire,
+    Vehicle,
+    Weights,
+    complete_graph,
+    default_plant,
+    information_structure,
+    paper_weights,
+    ring_graph,
+    symmetric_plant,
+)
+from jglocal.riccati import CareError, CareSolution, CareStatus, solve_care
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "friction",
+    "params",
+    "wheel",
+    "linearize",
+    "riccati",
+    "hlqr",
+    "rollout",
+    "metrics",
+    "section5",
+    "Burckhardt",
+    "surface",
+    "Vehicle",
+    "Tire",
+    "OperatingPoint",
+    "Plant",
+    "Weights",
+    "default_plant",
+    "symmetric_plant",
+    "paper_weights",
+    "information_structure",
+    "complete_graph",
+    "ring_graph",
+    "solve_care",
+    "CareSolution",
+    "CareStatus",
+    "CareError",
+    "design",
+    "HlqrDesign",
+]

@@ -1,0 +1,119 @@
+"""Closed-loop rollouts: ``lax.scan`` over time, time axis first (STYLE 3).
+
+* Linear time-invariant closed loops (the linearized network in error coordinates, D7) are
+  simulated by exact discretization, ``e_{k+1} = expm(A_cl dt) e_k``: exact at any step, so the
+  step only sets the sampling of the response, not its accuracy (poles reach 1e4-1e5 rad/s at
+  the paper's weights, SPEC D8).
+* Nonlinear or time-varying fields (eq. 4 with scheduling variables that move) use a
+  fixed-step classical Runge-Kutta 4 integrator. RK4 is stable for ``|lambda| dt < 2.78`` on
+  real poles: choose ``dt`` below ``2.5 / |fastest pole|``; :func:`rk4_stable_step` says so.
+
+Batch with ``jax.vmap`` over scenarios; jit at the caller's boundary.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+from jax import Array
+
+from jglocal.params import OperatingPoint, Plant
+from jglocal.wheel import network_field
+
+__all__ = [
+    "discretize",
+    "rollout_linear",
+    "rk4_step",
+    "rollout_rk4",
+    "rk4_stable_step",
+    "simulate_network",
+]
+
+
+def discretize(A: Array, dt: float | Array) -> Array:
+    """Exact zero-input discretization ``Phi = expm(A dt)`` (Pade with scaling and squaring)."""
+    return jsl.expm(A * dt)
+
+
+def rollout_linear(Phi: Array, x0: Array, num_steps: int) -> Array:
+    """``x_{k+1} = Phi x_k``; returns ``X: [num_steps + 1, n]`` (``X[0] = x0``)."""
+
+    def step(x, _):
+        x_next = Phi @ x
+        return x_next, x_next
+
+    _, X = jax.lax.scan(step, x0, None, length=num_steps)
+    return jnp.concatenate([x0[None], X], axis=0)
+
+
+def rk4_step(field: Callable[[Array, Array], Array], t: Array, x: Array, dt: Array) -> Array:
+    """One classical Runge-Kutta step of ``dx/dt = field(t, x)`` (any pytree-free array ``x``)."""
+    k1 = field(t, x)
+    k2 = field(t + 0.5 * dt, x + 0.5 * dt * k1)
+    k3 = field(t + 0.5 * dt, x + 0.5 * dt * k2)
+    k4 = field(t + dt, x + dt * k3)
+    return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+def rollout_rk4(field: Callable[[Array, Array], Array], x0: Array, t: Array) -> Array:
+    """Integrate ``dx/dt = field(t, x)`` on the grid ``t: [T]`` by RK4.
+
+    Returns ``X: [T, *x0.shape]`` with ``X[0] = x0``. The grid may be non-uniform.
+    """
+
+    def step(x, t_pair):
+        t0, t1 = t_pair
+        x_next = rk4_step(field, t0, x, t1 - t0)
+        return x_next, x_next
+
+    _, X = jax.lax.scan(step, x0, (t[:-1], t[1:]))
+    return jnp.concatenate([x0[None], X], axis=0)
+
+
+def rk4_stable_step(A: Array, safety: float = 0.9) -> Array:
+    """Largest RK4 step that keeps ``dt lambda`` inside RK4's stability region for the
+    linear(ized) field ``A``, conservatively ``safety * 2.5 / max |eig(A)|`` (uses a
+    non-symmetric eigendecomposition: call it outside hot paths)."""
+    return safety * 2.5 / jnp.max(jnp.abs(jnp.linalg.eigvals(A)))
+
+
+def simulate_network(
+    plant: Plant,
+    F: Array,
+    x_ref: Array,
+    t: Array,
+    *,
+    x0: Array | None = None,
+    u_ff: Array | None = None,
+    schedule: Callable[[Array], OperatingPoint] | None = None,
+) -> tuple[Array, Array]:
+    """Closed loop of the eq. (4) network (not its linearization), ``u = u_ff + F (x - x_ref)``.
+
+    Args:
+      plant: parameters; ``plant.op`` is the operating point unless ``schedule`` is given.
+      F: ``[N, 4N]`` state-feedback gain (e.g. ``design.F``).
+      x_ref: ``[N, 4]`` reference state; t: ``[T]`` time grid (s).
+      x0: ``[N, 4]`` initial state (default zeros); u_ff: ``[N]`` feedforward torque (default 0).
+      schedule: ``t -> OperatingPoint``: time-varying scheduling variables (omega_i(t), phi(t),
+        ...), so the coefficients of eq. (4) move during the run.
+
+    Returns:
+      ``(X: [T, N, 4], U: [T, N])``. Integrated by RK4 (see :func:`rk4_stable_step`).
+    """
+    N = x_ref.shape[0]
+    x0 = jnp.zeros_like(x_ref) if x0 is None else x0
+    u_ff = jnp.zeros((N,), x_ref.dtype) if u_ff is None else u_ff
+
+    def control(x):
+        return u_ff + F @ (x - x_ref).reshape(-1)
+
+    def field(time, x):
+        p = plant if schedule is None else plant._replace(op=schedule(time))
+        return network_field(x, control(x)[:, None], p)
+
+    X = rollout_rk4(field, x0, t)
+    U = jax.vmap(control)(X)
+    return X, U

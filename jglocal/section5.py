@@ -1,0 +1,146 @@
+"""The Section V experiment: regulation of all wheels to the paper's references (D7).
+
+The paper drives every wheel from ``x = 0`` to ``x* = [-200, 200, 1, 0]`` (odd wheels) and
+``[200, 200, 1, 0]`` (even wheels). With one torque per wheel no equilibrium of eq. (4) holds
+all four references in general, so D7 reads the experiment as regulation in error coordinates::
+
+    e = x - x*,   de/dt = A_cl e,   e(0) = -x*,   x(t) = x* + e(t)
+
+simulated by exact discretization (:mod:`jglocal.rollout`). The responses have sub-millisecond
+modes (closed-loop poles ~1e4 rad/s) and slow lightly damped ones (~-40 +/- 170j rad/s, the
+tire modes), so the default grid is fine at first and coarse later: :data:`DEFAULT_GRID`.
+
+Metrics are those the paper reports: rise time and overshoot of ``F_x`` and ``F_y`` for the
+odd (wheel 1) and even (wheel 2) wheels (wheels 3 and 4 equal 1 and 2 by symmetry on the
+default plant).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from jglocal import metrics
+from jglocal.hlqr import HlqrDesign, design_from_linear
+from jglocal.linearize import linearize
+from jglocal.params import Plant, Weights, wheel_signs
+from jglocal.rollout import discretize, rollout_linear
+
+__all__ = [
+    "DEFAULT_GRID",
+    "QUICK_GRID",
+    "PAPER_METRICS",
+    "Response",
+    "targets",
+    "time_grid",
+    "simulate",
+    "response",
+    "step_metrics",
+    "surrogate_metrics",
+    "loss",
+]
+
+#: ``((dt, steps), ...)`` segments: 10 us steps for the first 20 ms, then 0.2 ms to 200 ms.
+DEFAULT_GRID: tuple[tuple[float, int], ...] = ((1e-5, 2000), (2e-4, 900))
+#: A coarser grid for quick runs and tests (same horizon).
+QUICK_GRID: tuple[tuple[float, int], ...] = ((2e-5, 500), (5e-4, 360))
+
+#: Paper-reported (rise time [ms], overshoot [%]) by figure, wheel class and signal (SPEC D7).
+PAPER_METRICS: dict[tuple[str, str, str], tuple[float, float]] = {
+    ("fig4", "odd", "Fx"): (2.2108, 1.993),
+    ("fig4", "odd", "Fy"): (2.7212, 7.314),
+    ("fig4", "even", "Fx"): (2.4656, 0.197),
+    ("fig4", "even", "Fy"): (1.1227, 22.494),
+    ("fig5", "odd", "Fx"): (1.1396, 89.56),
+    ("fig5", "odd", "Fy"): (0.5063, 57.97),
+    ("fig5", "even", "Fx"): (1.5514, 4.565),
+    ("fig5", "even", "Fy"): (8.8114, 149.674),
+}
+
+#: Wheels whose responses are reported: wheel 1 (odd) and wheel 2 (even), as 0-based rows.
+REPORTED_WHEELS = {"odd": 0, "even": 1}
+SIGNALS = {"Fx": 0, "Fy": 1}
+
+
+class Response(NamedTuple):
+    """A closed-loop response. t: ``[T]`` s; x: ``[T, N, 4]`` wheel states; u: ``[T, N]``
+    torques (N m); x_star: ``[N, 4]`` references."""
+
+    t: Array
+    x: Array
+    u: Array
+    x_star: Array
+
+
+def targets(num_wheels: int = 4) -> Array:
+    """``x*: [N, 4]``, ``[-200, 200, 1, 0]`` for odd and ``[200, 200, 1, 0]`` for even wheels."""
+    s = wheel_signs(num_wheels)
+    return jnp.asarray(np.stack([200.0 * s, np.full_like(s, 200.0), np.ones_like(s),
+                                 np.zeros_like(s)], axis=1))
+
+
+def time_grid(segments=DEFAULT_GRID) -> np.ndarray:
+    """Sample times ``[1 + sum(steps)]`` (s) of a segmented grid, starting at 0."""
+    dts = np.concatenate([np.full(steps, dt) for dt, steps in segments])
+    return np.concatenate([[0.0], np.cumsum(dts)])
+
+
+def simulate(d: HlqrDesign, x_star: Array, segments=DEFAULT_GRID) -> Response:
+    """Error-coordinate regulation (D7) of the design's closed loop on a segmented grid."""
+    N = x_star.shape[0]
+    e = -x_star.reshape(-1)
+    pieces = [e[None]]
+    for dt, steps in segments:
+        E = rollout_linear(discretize(d.A_cl, dt), e, steps)
+        pieces.append(E[1:])
+        e = E[-1]
+    E = jnp.concatenate(pieces, axis=0)  # [T, 4N]
+    x = E.reshape(-1, N, 4) + x_star
+    u = E @ d.F.T  # u = F e (torque about the operating point)
+    return Response(t=jnp.asarray(time_grid(segments)), x=x, u=u, x_star=x_star)
+
+
+def response(plant: Plant, weights: Weights, segments=DEFAULT_GRID) -> tuple[HlqrDesign, Response]:
+    """Design (Sec. IV) and simulate (Sec. V) in one pure, jittable call (no input checks:
+    validate with :func:`jglocal.hlqr.design` first when the inputs come from a user)."""
+    lin = linearize(plant)
+    d = design_from_linear(lin, weights, plant.K, plant.Gamma)
+    return d, simulate(d, targets(plant.num_wheels), segments)
+
+
+def _reported(r: Response) -> tuple[Array, Array]:
+    """``y: [T, 2, 2]`` (wheel class odd/even, signal Fx/Fy) and its references ``[2, 2]``."""
+    rows = jnp.asarray(list(REPORTED_WHEELS.values()))
+    cols = jnp.asarray(list(SIGNALS.values()))
+    y = r.x[:, rows][:, :, cols]
+    return y, r.x_star[rows][:, cols]
+
+
+def step_metrics(r: Response) -> metrics.StepInfo:
+    """Exact step metrics of the reported signals; each field ``[2, 2]`` (odd/even, Fx/Fy)."""
+    y, y_final = _reported(r)
+    return metrics.step_info(r.t, y, 0.0, y_final)
+
+
+def surrogate_metrics(r: Response, temperature: float = 0.02) -> metrics.StepInfo:
+    """Smooth surrogates of :func:`step_metrics` (D9), for gradients."""
+    y, y_final = _reported(r)
+    return metrics.soft_step_info(r.t, y, 0.0, y_final, temperature=temperature)
+
+
+def loss(
+    plant: Plant,
+    weights: Weights,
+    segments=QUICK_GRID,
+    temperature: float = 0.02,
+    rise_scale: float = 1e-3,
+    overshoot_scale: float = 10.0,
+) -> Array:
+    """A Section V loss: mean of ``rise_time / 1 ms + overshoot / 10 %`` over the four reported
+    signals, on surrogates. Differentiable in ``weights`` through CARE, gains and rollout."""
+    _, r = response(plant, weights, segments)
+    m = surrogate_metrics(r, temperature)
+    return jnp.mean(m.rise_time / rise_scale + m.overshoot / overshoot_scale)

@@ -1,0 +1,105 @@
+"""Rollouts: exact discretization, RK4 on the eq. (4) network, batching (issue item 6)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg as sl
+
+import jglocal
+from jglocal import section5 as s5
+from jglocal.rollout import discretize, rollout_linear, rollout_rk4, simulate_network
+
+
+def test_exact_discretization_matches_matrix_exponential():
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(6, 6)) - 3 * np.eye(6)
+    x0 = rng.normal(size=6)
+    dt, steps = 0.01, 50
+    X = rollout_linear(discretize(jnp.asarray(A), dt), jnp.asarray(x0), steps)
+    assert X.shape == (steps + 1, 6)
+    for k in (0, 1, 17, 50):
+        expected = sl.expm(A * k * dt) @ x0
+        np.testing.assert_allclose(X[k], expected, rtol=1e-10, atol=1e-12)
+
+
+def test_rk4_is_fourth_order():
+    A = jnp.array([[0.0, 1.0], [-4.0, -0.4]])
+    x0 = jnp.array([1.0, 0.0])
+    exact = sl.expm(np.asarray(A) * 2.0) @ np.asarray(x0)
+    errors = []
+    for steps in (50, 100, 200):
+        t = jnp.linspace(0.0, 2.0, steps + 1)
+        X = rollout_rk4(lambda _t, x: A @ x, x0, t)
+        errors.append(np.linalg.norm(np.asarray(X[-1]) - exact))
+    ratios = np.array(errors[:-1]) / np.array(errors[1:])
+    np.testing.assert_allclose(ratios, 16.0, rtol=0.1)  # halving dt divides the error by 2^4
+
+
+def _affine_exact(A, c, x0, t):
+    """Exact solution of dx/dt = A x + c via the augmented matrix exponential."""
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n], M[:n, n] = A, c
+    z0 = np.append(x0, 1.0)
+    return np.stack([(sl.expm(M * tk) @ z0)[:n] for tk in t])
+
+
+def test_nonlinear_network_rollout_equals_exact_affine_solution_at_fixed_operating_point():
+    # At a constant operating point eq. (4) is affine: x' = A_net x + B u + f, and with
+    # u = F (x - x*) the closed loop is x' = A_cl x + (f - B F x*), solvable exactly.
+    plant = jglocal.default_plant()
+    d = jglocal.design(plant, jglocal.paper_weights("fig5"))
+    x_star = s5.targets()
+    dt = 2.0e-5  # below RK4's stability limit for the fastest pole (~1.8e4 rad/s at fig5)
+    t = jnp.arange(0, 401) * dt
+    X, U = jax.jit(simulate_network)(plant, d.F, x_star, t)
+    lin = jglocal.linearize.linearize(plant)
+    c = np.asarray(lin.f).reshape(-1) - np.asarray(d.B @ d.F @ x_star.reshape(-1))
+    expected = _affine_exact(np.asarray(d.A_cl), c, np.zeros(16), np.asarray(t[::100]))
+    got = np.asarray(X[::100]).reshape(len(expected), -1)
+    scale = np.max(np.abs(expected), axis=0) + 1e-12
+    assert np.max(np.abs(got - expected) / scale) < 1e-6
+    np.testing.assert_allclose(U, (X - x_star).reshape(len(t), -1) @ np.asarray(d.F).T)
+
+
+def test_time_varying_schedule_converges_with_step():
+    # omega_i(t) and phi(t) move during the run: halving the RK4 step changes the result by
+    # less than 1e-6 relative (the integrator, not the step, sets the answer).
+    plant = jglocal.default_plant()
+    d = jglocal.design(plant, jglocal.paper_weights("fig5"))
+    x_star = s5.targets()
+
+    def schedule(time):
+        return plant.op._replace(
+            omega=plant.op.omega * (1.0 + 5.0 * time),
+            phi=0.2 * jnp.sin(100.0 * time),
+            phi_dot=20.0 * jnp.cos(100.0 * time),
+        )
+
+    run = jax.jit(lambda t: simulate_network(plant, d.F, x_star, t, schedule=schedule)[0][-1])
+    coarse = run(jnp.linspace(0.0, 8e-3, 401))
+    fine = run(jnp.linspace(0.0, 8e-3, 801))
+    assert np.all(np.isfinite(fine))
+    rel = np.max(np.abs(coarse - fine)) / np.max(np.abs(fine))
+    assert rel < 1e-6
+    # ...and the schedule matters: the result differs from the constant operating point.
+    const = jax.jit(lambda t: simulate_network(plant, d.F, x_star, t)[0][-1])(
+        jnp.linspace(0.0, 8e-3, 801)
+    )
+    assert np.max(np.abs(const - fine)) / np.max(np.abs(fine)) > 1e-3
+
+
+@pytest.mark.parametrize("batch_axis_surfaces", [("dry_concrete", "wet_asphalt", "snow")])
+def test_batch_over_scenarios_equals_python_loop(batch_axis_surfaces):
+    weights = jglocal.paper_weights("fig4")
+    plants = [jglocal.default_plant(name) for name in batch_axis_surfaces]
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *plants)
+    batched = jax.jit(
+        jax.vmap(lambda p: s5.response(p, weights, s5.QUICK_GRID)[1].x)
+    )(stacked)
+    single = jax.jit(lambda p: s5.response(p, weights, s5.QUICK_GRID)[1].x)
+    for k, plant in enumerate(plants):
+        np.testing.assert_allclose(batched[k], single(plant), rtol=1e-9, atol=1e-9)
+    # Different surfaces really give different responses (the batch is not degenerate).
+    assert np.max(np.abs(batched[0] - batched[2])) > 1.0
