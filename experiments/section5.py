@@ -46,9 +46,9 @@ X_REF_COLOR, Y_REF_COLOR = "gold", "tab:purple"
 
 def run_figure(plant, name: str, segments):
     weights = jglocal.paper_weights(name)
-    jglocal.design(plant, weights)  # validates and raises with names on bad input
-    d, r = jax.jit(s5.response, static_argnums=2)(plant, weights, segments)
-    m = s5.step_metrics(r)
+    d = jglocal.design(plant, weights)  # validates; raises naming the quantity on bad input
+    r = jax.jit(s5.simulate, static_argnums=2)(d, s5.targets(plant.num_wheels), segments)
+    m = jax.jit(s5.step_metrics)(r)
     return d, r, m
 
 
@@ -60,8 +60,8 @@ def plot_figure(r, name: str, path: Path, zoom_ms: float) -> None:
     panels = [
         ("(a) driving force, odd wheel", 0, 0, "F [N]"),
         ("(b) driving force, even wheel", 1, 0, "F [N]"),
-        ("(c) slip, odd wheel", 0, 2, "slip ratio [-]"),
-        ("(d) slip, even wheel", 1, 2, "slip ratio [-]"),
+        ("(c) slip, odd wheel (first 1 ms clipped)", 0, 2, "slip ratio [-]"),
+        ("(d) slip, even wheel (first 1 ms clipped)", 1, 2, "slip ratio [-]"),
     ]
     for ax, (title, wheel, col, ylabel) in zip(axes.flat, panels, strict=True):
         ax.plot(t_ms, x[:, wheel, col], color=X_COLOR, lw=1.4, label="x")
@@ -69,6 +69,11 @@ def plot_figure(r, name: str, path: Path, zoom_ms: float) -> None:
         ax.axhline(x_star[wheel, col], color=X_REF_COLOR, ls=":", lw=2, label="x reference")
         ax.axhline(x_star[wheel, col + 1], color=Y_REF_COLOR, ls=":", lw=2, label="y reference")
         ax.set_xlim(0, zoom_ms)
+        if col == 2:  # slips jump in the first ~0.2 ms; frame the rest (the spike is clipped)
+            late = x[(t_ms > 1.0) & (t_ms < zoom_ms), wheel, col:col + 2]
+            lo, hi = min(late.min(), x_star[wheel, col:col + 2].min()), late.max()
+            pad = 0.15 * (hi - lo + 1e-9)
+            ax.set_ylim(lo - pad, hi + pad)
         ax.set_title(title)
         ax.set_xlabel("time [ms]")
         ax.set_ylabel(ylabel)

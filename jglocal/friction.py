@@ -19,6 +19,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 __all__ = [
@@ -29,6 +30,13 @@ __all__ = [
     "mu",
     "dmu",
     "tangent",
+    "Scenario",
+    "scenario",
+    "named_scenarios",
+    "peak_slip",
+    "mix",
+    "load_transfer",
+    "WHEEL_POSITIONS",
 ]
 
 
@@ -92,3 +100,95 @@ def tangent(coeffs: Burckhardt, lam0: Array | float, F_N: Array | float) -> tupl
     S_t = F_N * slope
     b = F_N * (mu(coeffs, lam0) - slope * lam0)
     return S_t, b
+
+
+# ----------------------------------------------------------------------------------------------
+# Friction scenarios (SPEC section 7): a surface, an operating slip and a normal load per wheel.
+#
+# Wheel layout (used for split friction and load transfer): wheels are numbered around the
+# vehicle, 1 front-left, 2 front-right, 3 rear-right, 4 rear-left, so that the diagonal pairs
+# (1, 3) and (2, 4) share a roller orientation, matching the (-1)^i pattern of eq. (4).
+
+#: ``[N, 2]`` signs of each wheel's position: (+1 front / -1 rear, +1 left / -1 right).
+WHEEL_POSITIONS = ((1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0))
+LEFT_WHEELS = (0, 3)  # 0-based rows of wheels 1 and 4
+RIGHT_WHEELS = (1, 2)
+
+
+class Scenario(NamedTuple):
+    """Per-wheel road conditions; every field ``[N]`` (a batch adds leading axes).
+
+    coeffs: Burckhardt curves per wheel; lam0: operating slip; F_N: normal load (N);
+    tau_scale: multiplier of the nominal relaxation times (a scenario may change tau too).
+    """
+
+    coeffs: Burckhardt
+    lam0: Array
+    F_N: Array
+    tau_scale: Array
+
+
+def peak_slip(coeffs: Burckhardt) -> Array:
+    """Slip of the friction peak, ``argmax mu``: ``ln(c1 c2 / c3) / c2`` for ``c3 > 0``; for a
+    monotone curve (``c3 = 0``, ice) the slip where mu reaches 95 % of ``c1``, ``ln 20 / c2``."""
+    c1, c2, c3 = (jnp.asarray(c) for c in coeffs)
+    safe_c3 = jnp.where(c3 > 0, c3, 1.0)
+    return jnp.where(c3 > 0, jnp.log(c1 * c2 / safe_c3) / c2, jnp.log(20.0) / c2)
+
+
+def mix(a: Burckhardt, b: Burckhardt, w) -> Burckhardt:
+    """Coefficients interpolated between two surfaces, ``(1 - w) a + w b`` (w in [0, 1])."""
+    return Burckhardt(*((1.0 - w) * jnp.asarray(x) + w * jnp.asarray(y)
+                        for x, y in zip(a, b, strict=True)))
+
+
+#: Operating slip as a fraction of the surface's peak slip. 0.05 / peak(dry concrete) = 0.31,
+#: so the "dry_concrete" scenario reproduces the SPEC D8 plant (lambda_0 = 0.05).
+DEFAULT_SLIP_FRACTION = 0.05 / float(
+    np.log(1.1973 * 25.168 / 0.5373) / 25.168
+)
+
+
+def scenario(surfaces, *, F_N, slip_fraction=DEFAULT_SLIP_FRACTION, lam0=None,
+             tau_scale=1.0) -> Scenario:
+    """A scenario from one surface name per wheel (a single name: all wheels).
+
+    ``lam0`` (absolute operating slip) overrides ``slip_fraction`` (of each surface's peak).
+    ``F_N`` broadcasts to ``[N]``.
+    """
+    names = [surfaces] * 4 if isinstance(surfaces, str) else list(surfaces)
+    per_wheel = [surface(name) for name in names]
+    coeffs = Burckhardt(*(jnp.asarray([c[k] for c in per_wheel], dtype=float) for k in range(3)))
+    N = len(names)
+    if lam0 is None:
+        lam0 = slip_fraction * peak_slip(coeffs)
+    return Scenario(
+        coeffs=coeffs,
+        lam0=jnp.broadcast_to(jnp.asarray(lam0, dtype=float), (N,)),
+        F_N=jnp.broadcast_to(jnp.asarray(F_N, dtype=float), (N,)),
+        tau_scale=jnp.broadcast_to(jnp.asarray(tau_scale, dtype=float), (N,)),
+    )
+
+
+def named_scenarios(F_N: float) -> dict[str, Scenario]:
+    """The named scenarios: every wheel on each surface (``uniform_<surface>``); split friction
+    (left wheels on ice, right on dry concrete, and the mirror); one wheel (wheel 1) on ice."""
+    out = {f"uniform_{name}": scenario(name, F_N=F_N) for name in SURFACES}
+    split = ["dry_concrete"] * 4
+    for i in LEFT_WHEELS:
+        split[i] = "ice"
+    out["split_left_ice"] = scenario(split, F_N=F_N)
+    mirror = ["ice" if s == "dry_concrete" else "dry_concrete" for s in split]
+    out["split_right_ice"] = scenario(mirror, F_N=F_N)
+    out["one_wheel_ice"] = scenario(["ice", "dry_concrete", "dry_concrete", "dry_concrete"],
+                                    F_N=F_N)
+    return out
+
+
+def load_transfer(F_N_static, ax_frac, ay_frac) -> Array:
+    """Normal loads ``[N]`` with longitudinal/lateral transfer: wheel i carries
+    ``F_N_static (1 + ax_frac p_x,i + ay_frac p_y,i)`` (p = :data:`WHEEL_POSITIONS` signs), so
+    the total load is conserved; fractions of +/-0.2 move 20 % of a wheel's load front/rear or
+    left/right."""
+    p = jnp.asarray(WHEEL_POSITIONS)
+    return F_N_static * (1.0 + ax_frac * p[:, 0] + ay_frac * p[:, 1])

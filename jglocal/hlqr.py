@@ -173,7 +173,8 @@ def design_from_linear(lin: LinearNetwork, weights: Weights, K: Array, Gamma: Ar
         jnp.where(lin.op_ok, 0, DesignStatus.SINGULAR_OPERATING_POINT)
         + jnp.where(jnp.all(sols.status == CareStatus.OK), 0, DesignStatus.LOCAL_CARE_FAILED)
         + jnp.where(min_eig_R > 0, 0, DesignStatus.R_TOTAL_NOT_PD)
-        + jnp.where(abscissa < 0, 0, DesignStatus.UNSTABLE)
+        # UNSTABLE only for a closed loop that exists (a failed local CARE has none).
+        + jnp.where((abscissa < 0) | ~jnp.isfinite(abscissa), 0, DesignStatus.UNSTABLE)
     ).astype(jnp.int32)
     diagnostics = Diagnostics(
         global_residual=global_residual,

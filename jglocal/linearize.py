@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from jglocal.params import N_INPUTS, N_STATES, Plant, singular_heading
+from jglocal.params import N_INPUTS, N_STATES, Plant, check_plant, is_concrete, singular_heading
 from jglocal.wheel import network_field, wheel_fields_split
 
 __all__ = ["LinearNetwork", "linearize", "block_diag", "assemble_coupling"]
@@ -63,8 +63,17 @@ def linearize(plant: Plant) -> LinearNetwork:
     """Linearize eq. (6) at ``plant.op`` by ``jax.jacfwd`` (D2). Pure and jittable.
 
     Eq. (4) is affine in ``(x, u)`` at a fixed operating point, so the expansion point for
-    ``(x, u)`` does not matter; it is ``0``.
+    ``(x, u)`` does not matter; it is ``0``. The plant is validated first
+    (:func:`~jglocal.params.check_plant`: shapes always; singular operating points and other
+    bad values when concrete); inside jit, ``op_ok`` is the status.
     """
+    check_plant(plant)
+    if is_concrete(plant):
+        return _linearize_jit(plant)
+    return _linearize(plant)
+
+
+def _linearize(plant: Plant) -> LinearNetwork:
     N = plant.num_wheels
     field_i = wheel_fields_split(plant)
     x0 = jnp.zeros((N_STATES,))
@@ -86,6 +95,9 @@ def linearize(plant: Plant) -> LinearNetwork:
         singular_heading(plant.vehicle, plant.op)
     )
     return LinearNetwork(a=a, b=b, a_c=a_c, f=f, A_net=A_net, A_c=A_c, B=B, op_ok=op_ok)
+
+
+_linearize_jit = jax.jit(_linearize)  # eager callers compile once instead of op by op
 
 
 def network_jacobian(plant: Plant) -> tuple[Array, Array]:

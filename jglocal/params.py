@@ -33,6 +33,7 @@ __all__ = [
     "complete_graph",
     "ring_graph",
     "tire_from_friction",
+    "with_scenario",
     "default_plant",
     "symmetric_plant",
     "paper_weights",
@@ -154,6 +155,21 @@ def tire_from_friction(
     )
 
 
+def with_scenario(nominal: Plant, scenario: friction.Scenario) -> Plant:
+    """The plant on the road conditions of ``scenario``: per wheel, ``(S_t, b)`` on both axes
+    are the tangent of ``F_N mu`` at the scenario's slip and ``tau = nominal tau * tau_scale``.
+
+    Pure and vmappable over a batch of scenarios (the design is then recomputed per scenario).
+    ``nominal`` supplies the vehicle, operating point, graphs and nominal relaxation times.
+    """
+    coeffs = friction.Burckhardt(*(jnp.asarray(c)[:, None] for c in scenario.coeffs))
+    tau = nominal.tire.tau * jnp.asarray(scenario.tau_scale)[:, None]
+    tire = tire_from_friction(
+        coeffs, jnp.asarray(scenario.lam0)[:, None], jnp.asarray(scenario.F_N)[:, None], tau
+    )
+    return nominal._replace(tire=tire)
+
+
 def default_plant(
     surface: str = "dry_concrete",
     *,
@@ -264,10 +280,18 @@ def check_plant(plant: Plant) -> None:
         raise ValueError(
             f"tire.tau of wheel {i + 1}, axis {'xy'[ax]} must be > 0, got {tau[i, ax]}"
         )
-    for name, leaf in zip(Plant._fields, plant, strict=True):
-        for sub in jax.tree_util.tree_leaves(leaf):
-            if not np.all(np.isfinite(np.asarray(sub))):
-                raise ValueError(f"plant.{name} contains non-finite values")
+    for group, leaf in zip(Plant._fields, plant, strict=True):
+        fields = leaf._fields if hasattr(leaf, "_fields") else (None,)
+        values = leaf if hasattr(leaf, "_fields") else (leaf,)
+        for field, value in zip(fields, values, strict=True):
+            arr = np.asarray(value)
+            if not np.all(np.isfinite(arr)):
+                name = group if field is None else f"{group}.{field}"
+                where = np.argwhere(~np.isfinite(arr))
+                at = "" if arr.ndim == 0 else f" at index {tuple(int(k) for k in where[0])}"
+                wheel = f" (wheel {int(where[0][0]) + 1})" if group in ("tire", "op") and \
+                    arr.ndim >= 1 else ""
+                raise ValueError(f"plant.{name} contains non-finite values{at}{wheel}")
     omega = np.asarray(plant.op.omega)
     if np.any(omega == 0):
         i = int(np.argwhere(omega == 0)[0, 0])

@@ -184,7 +184,7 @@ def solve_lyapunov(A: Array, C: Array, *, max_iter: int = 100) -> Array:
     return jnp.where(ok, X, jnp.nan)
 
 
-def _validity(Q: Array, R: Array) -> Array:
+def _validity(A: Array, B: Array, Q: Array, R: Array) -> Array:
     """In-jit check: R > 0 (Cholesky succeeds), Q symmetric PSD, everything finite."""
     scale = jnp.maximum(jnp.max(jnp.abs(Q)), jnp.finfo(Q.dtype).tiny)
     sym = jnp.max(jnp.abs(Q - Q.T)) <= 1e-10 * scale
@@ -193,7 +193,10 @@ def _validity(Q: Array, R: Array) -> Array:
     r_pd = jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.diag(chol) > 0) & (
         jnp.max(jnp.abs(R - R.T)) <= 1e-10 * jnp.max(jnp.abs(R))
     )
-    return sym & psd & r_pd
+    finite = jnp.all(jnp.isfinite(A)) & jnp.all(jnp.isfinite(B)) & jnp.all(jnp.isfinite(Q)) & (
+        jnp.all(jnp.isfinite(R))
+    )
+    return finite & sym & psd & r_pd
 
 
 def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
@@ -235,7 +238,7 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
     residual = relative_residual(P, A, B, Q, R)
     finite = jnp.all(jnp.isfinite(P))
     status = jnp.select(
-        [~_validity(Q, R), ~converged, ~(hurwitz & finite), ~(residual <= residual_tol)],
+        [~_validity(A, B, Q, R), ~converged, ~(hurwitz & finite), ~(residual <= residual_tol)],
         [CareStatus.INVALID_INPUT, CareStatus.NOT_CONVERGED, CareStatus.NOT_STABILIZING,
          CareStatus.INACCURATE],
         default=CareStatus.OK,
@@ -339,9 +342,10 @@ def solve_care(
     if check and is_concrete(sol):
         status = int(sol.status)
         if status != CareStatus.OK:
+            residual = float(sol.residual)
+            detail = f"; relative residual {residual:.3g}" if np.isfinite(residual) else ""
             raise CareError(
-                f"solve_care: no stabilizing solution ({CareStatus(status).name}); "
-                f"relative residual {float(sol.residual):.3g}. "
+                f"solve_care: no stabilizing solution ({CareStatus(status).name}){detail}. "
                 + STATUS_HINT[CareStatus(status)]
             )
     return sol
