@@ -21,10 +21,11 @@ import json
 import sys
 import time
 
-import jax
+from jglocal import runtime
 
-jax.config.update("jax_enable_x64", True)
+runtime.configure()  # float64 for the design (SPEC section 8) and the XLA CPU workaround
 
+import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 

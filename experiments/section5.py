@@ -26,10 +26,11 @@ import sys
 import time
 from pathlib import Path
 
-import jax
+from jglocal import runtime
 
-jax.config.update("jax_enable_x64", True)  # design needs float64 (SPEC section 8)
+runtime.configure()  # float64 for the design (SPEC section 8) and the XLA CPU workaround
 
+import jax  # noqa: E402
 import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")

@@ -298,7 +298,9 @@ def check_plant(plant: Plant) -> None:
         raise ValueError(
             f"op.omega of wheel {i + 1} is 0: eq. (4) divides by omega_i (singular operating point)"
         )
-    bad = np.asarray(singular_heading(v, plant.op))
+    # numpy, not jnp: inside a caller's jit even constant jnp operations are staged.
+    theta = float(v.alpha) + wheel_signs(N) * float(plant.op.phi)
+    bad = (np.abs(np.sin(theta)) < SINGULAR_TOL) | (np.abs(np.cos(theta)) < SINGULAR_TOL)
     if np.any(bad):
         i = int(np.argwhere(bad)[0, 0])
         raise ValueError(

@@ -180,18 +180,30 @@ def solve_lyapunov(A: Array, C: Array, *, max_iter: int = 100) -> Array:
     if A.ndim != 2 or A.shape[0] != A.shape[1] or C.shape != A.shape:
         raise ValueError(f"solve_lyapunov: A and C must be square and equal in shape, got "
                          f"{A.shape} and {C.shape}")
+    return _solve_lyapunov_jit(A, C, int(max_iter))
+
+
+@partial(jax.jit, static_argnums=2)
+def _solve_lyapunov_jit(A, C, max_iter):
     X, ok = _lyapunov(A, C, max_iter)
     return jnp.where(ok, X, jnp.nan)
 
 
+def _input_tol(dtype) -> float:
+    """Relative tolerance of the symmetry/definiteness checks: 1e-10 in float64, ~1e-4 in
+    float32 (never below rounding of the dtype)."""
+    return max(1e-10, 1e3 * float(jnp.finfo(dtype).eps))
+
+
 def _validity(A: Array, B: Array, Q: Array, R: Array) -> Array:
     """In-jit check: R > 0 (Cholesky succeeds), Q symmetric PSD, everything finite."""
+    tol = _input_tol(Q.dtype)
     scale = jnp.maximum(jnp.max(jnp.abs(Q)), jnp.finfo(Q.dtype).tiny)
-    sym = jnp.max(jnp.abs(Q - Q.T)) <= 1e-10 * scale
-    psd = jnp.min(jnp.linalg.eigvalsh(0.5 * (Q + Q.T))) >= -1e-10 * scale
+    sym = jnp.max(jnp.abs(Q - Q.T)) <= tol * scale
+    psd = jnp.min(jnp.linalg.eigvalsh(0.5 * (Q + Q.T))) >= -tol * scale
     chol = jnp.linalg.cholesky(0.5 * (R + R.T))
     r_pd = jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.diag(chol) > 0) & (
-        jnp.max(jnp.abs(R - R.T)) <= 1e-10 * jnp.max(jnp.abs(R))
+        jnp.max(jnp.abs(R - R.T)) <= tol * jnp.max(jnp.abs(R))
     )
     finite = jnp.all(jnp.isfinite(A)) & jnp.all(jnp.isfinite(B)) & jnp.all(jnp.isfinite(Q)) & (
         jnp.all(jnp.isfinite(R))
@@ -259,7 +271,10 @@ def _care_fwd(A, B, Q, R, max_iter, refine, residual_tol):
 
 def _care_bwd(max_iter, refine, residual_tol, saved, ct):
     P, A, B, Q, R = saved
-    P_bar = ct.P
+    # The forward pass returns sym(P), so only the symmetric part of the cotangent is seen;
+    # symmetrizing keeps dL/dQ symmetric. (residual/status/iterations are diagnostics with no
+    # gradient: their cotangents are ignored.)
+    P_bar = 0.5 * (ct.P + ct.P.T)
     G = B @ jnp.linalg.solve(R, B.T)
     A_cl = A - G @ P
     # Adjoint of L(X) = A_cl^T X + X A_cl is L^T(Y) = A_cl Y + Y A_cl^T; solve L^T(Y) = P_bar.
@@ -291,11 +306,12 @@ def _check_inputs(A, B, Q, R) -> None:
         if not np.all(np.isfinite(np.asarray(M))):
             raise ValueError(f"solve_care: {name} contains non-finite values")
     Qn, Rn = np.asarray(Q), np.asarray(R)
-    if np.max(np.abs(Qn - Qn.T)) > 1e-10 * max(np.max(np.abs(Qn)), 1e-300):
+    tol = _input_tol(Q.dtype)
+    if np.max(np.abs(Qn - Qn.T)) > tol * max(np.max(np.abs(Qn)), 1e-300):
         raise ValueError("solve_care: Q must be symmetric")
-    if np.min(np.linalg.eigvalsh(0.5 * (Qn + Qn.T))) < -1e-10 * max(np.max(np.abs(Qn)), 1e-300):
+    if np.min(np.linalg.eigvalsh(0.5 * (Qn + Qn.T))) < -tol * max(np.max(np.abs(Qn)), 1e-300):
         raise ValueError("solve_care: Q must be positive semidefinite")
-    if np.max(np.abs(Rn - Rn.T)) > 1e-10 * max(np.max(np.abs(Rn)), 1e-300):
+    if np.max(np.abs(Rn - Rn.T)) > tol * max(np.max(np.abs(Rn)), 1e-300):
         raise ValueError("solve_care: R must be symmetric")
     if not np.min(np.linalg.eigvalsh(0.5 * (Rn + Rn.T))) > 0:
         raise ValueError("solve_care: R must be positive definite")
@@ -354,7 +370,8 @@ def solve_care(
 STATUS_HINT = {
     CareStatus.NOT_CONVERGED: "The Hamiltonian has eigenvalues on the imaginary axis: "
     "(A, B) is not stabilizable or (Q, A) has unobservable imaginary-axis modes.",
-    CareStatus.NOT_STABILIZING: "A - B R^-1 B^T P is not Hurwitz: (A, B) is not stabilizable.",
+    CareStatus.NOT_STABILIZING: "A - B R^-1 B^T P is not Hurwitz: (A, B) is not stabilizable "
+    "(in float32, also a sign of too little precision for this problem's conditioning).",
     CareStatus.INVALID_INPUT: "R must be positive definite and Q symmetric positive semidefinite.",
     CareStatus.INACCURATE: "The problem is too ill-conditioned for this precision (use float64).",
 }

@@ -38,6 +38,7 @@ __all__ = [
     "time_grid",
     "simulate",
     "response",
+    "force_signals",
     "step_metrics",
     "surrogate_metrics",
     "loss",
@@ -117,6 +118,11 @@ def _reported(r: Response) -> tuple[Array, Array]:
     cols = jnp.asarray(list(SIGNALS.values()))
     y = r.x[:, rows][:, :, cols]
     return y, r.x_star[rows][:, cols]
+
+
+def force_signals(r: Response) -> tuple[Array, Array]:
+    """Forces of every wheel, ``y: [T, N, 2]`` (F_x, F_y), and their references ``[N, 2]``."""
+    return r.x[:, :, :2], r.x_star[:, :2]
 
 
 def step_metrics(r: Response) -> metrics.StepInfo:

@@ -1,5 +1,6 @@
-"""Test configuration: float64 everywhere (the library never flips JAX config on import)."""
+"""Test configuration: float64 everywhere and the XLA CPU scheduler workaround
+(``jglocal.runtime``); the library itself never changes JAX config on import."""
 
-import jax
+from jglocal import runtime
 
-jax.config.update("jax_enable_x64", True)
+runtime.configure()
