@@ -1,0 +1,178 @@
+"""``tune-gains``: tune the hierarchical LQR weights over friction scenarios.
+
+With no arguments it runs the embedded default: the SPEC D8 plant, the paper's Fig. 5 weights
+as the starting point, 32 training scenarios (a dry-to-icy Monte Carlo mixture with the named
+scenarios mixed in), Adam for 150 steps (about a minute on 2 CPU cores), then an exact
+evaluation on 256 held-out scenarios of the paper's Fig. 4 and Fig. 5 weights and the tuned
+ones. Outputs go to ``--out`` (default ``results/tune-gains``).
+
+Exit codes: 0 done; 2 bad arguments or config (nothing written); 130 interrupted (a
+checkpoint was written: continue with ``--resume DIR``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from jglocal import runtime
+
+DEFAULT_OUT = Path("results/tune-gains")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="tune-gains",
+        description="Tune the glocal (hierarchical LQR) weights Q_i, R_i, r_g, r_pg over "
+        "friction scenarios by gradient descent on smooth step-metric surrogates.",
+        epilog="Config files are TOML with sections [weights], [scenarios], [objective], "
+        "[optimizer]; see the README. Command-line flags override the file.",
+    )
+    p.add_argument("--config", type=Path, help="TOML config file (all options)")
+    p.add_argument("--steps", type=int, help="optimizer steps (overrides the config)")
+    p.add_argument("--scenarios", type=int, help="training scenarios (overrides the config)")
+    p.add_argument("--heldout", type=int, help="held-out evaluation scenarios")
+    p.add_argument("--seed", type=int, help="seed of the training scenarios")
+    p.add_argument("--objective", choices=["section5"], help="objective kind")
+    p.add_argument("--out", type=Path, help=f"output directory (default {DEFAULT_OUT})")
+    p.add_argument("--resume", type=Path, metavar="DIR",
+                   help="continue the run whose checkpoint is in DIR (its config is used; "
+                   "--steps may extend it); outputs go to DIR")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    return p
+
+
+def resolve_config(args):
+    """The run's config from the file/checkpoint and flags; raises ConfigError."""
+    from tuning.config import (
+        ConfigError,
+        TunerConfig,
+        config_from_dict,
+        config_to_dict,
+        load_config,
+    )
+    from tuning.train import read_checkpoint_config
+
+    if args.resume is not None:
+        if args.config is not None:
+            raise ConfigError("--resume uses the checkpoint's config; do not pass --config")
+        for flag in ("scenarios", "seed", "heldout", "objective"):
+            if getattr(args, flag) is not None:
+                raise ConfigError(f"--{flag} cannot change on --resume (the run must stay the "
+                                  "same run); only --steps may extend it")
+        try:
+            cfg = read_checkpoint_config(args.resume)
+        except FileNotFoundError as err:
+            raise ConfigError(f"--resume: no checkpoint in {args.resume}") from err
+    else:
+        cfg = load_config(args.config) if args.config is not None else TunerConfig()
+    data = config_to_dict(cfg)
+    if args.steps is not None:
+        data["steps"] = args.steps
+    if args.seed is not None:
+        data["seed"] = args.seed
+    if args.objective is not None:
+        data["objective_kind"] = args.objective
+    if args.scenarios is not None:
+        data["scenarios"]["count"] = args.scenarios
+    if args.heldout is not None:
+        data["scenarios"]["heldout"] = args.heldout
+    try:
+        return config_from_dict(data)
+    except ConfigError as err:
+        # Name the flag when a flag supplied the value.
+        raise ConfigError(str(err).replace("scenarios.count", "--scenarios / scenarios.count")
+                          ) from None
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    runtime.configure()  # float64 and the XLA CPU workaround, before any computation
+
+    from tuning.config import ConfigError
+
+    try:
+        cfg = resolve_config(args)
+    except ConfigError as err:
+        print(f"tune-gains: error: {err}", file=sys.stderr)
+        return 2
+    out = args.resume if args.resume is not None else (args.out or DEFAULT_OUT)
+    return run(cfg, Path(out), resume=args.resume is not None, quiet=args.quiet)
+
+
+def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=None) -> int:
+    """Tune, evaluate and write every output to ``out``; returns the exit code."""
+    import jax
+
+    import jglocal
+    from tuning import evaluate as ev
+    from tuning import report
+    from tuning.config import dumps_toml
+    from tuning.parametrize import to_weights
+    from tuning.scenarios import heldout_scenarios, static_load
+    from tuning.train import Interrupted, atomic_write_text, fit
+
+    def say(msg):
+        if not quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "config.toml", dumps_toml(cfg))
+    say(f"tune-gains: {cfg.scenarios.count} scenarios, {cfg.steps} steps, seed {cfg.seed}, "
+        f"{len(jax.devices())} {jax.devices()[0].platform} device(s) -> {out}")
+    t0 = time.perf_counter()
+    try:
+        result = fit(cfg, out, resume=resume, progress=not quiet, callback=callback)
+    except Interrupted as stop:
+        say(f"\ntune-gains: interrupted at step {stop.result.steps_done}; checkpoint in {out}. "
+            f"Continue with: tune-gains --resume {out}")
+        return 130
+    t_fit = time.perf_counter() - t0
+    say(f"tune-gains: {result.steps_done} steps in {t_fit:.1f} s (compile "
+        f"{result.compile_s:.1f} s), best training loss {result.best_loss:.4g}"
+        + (", stopped early on a plateau" if result.stopped_early else "")
+        + (f", {result.skipped} non-finite steps skipped" if result.skipped else ""))
+
+    plant = jglocal.default_plant()
+    weights = {
+        "fig4": jglocal.paper_weights("fig4"),
+        "fig5": jglocal.paper_weights("fig5"),
+        "tuned": to_weights(result.best_params, result.spec),
+    }
+    t1 = time.perf_counter()
+    heldout = heldout_scenarios(cfg.scenarios, cfg.seed, static_load(plant))
+    results = {name: ev.evaluate(w, heldout, plant) for name, w in weights.items()}
+    rows = ev.summary_table(results)
+    table = ev.format_table(rows)
+    say(f"tune-gains: held-out evaluation ({cfg.scenarios.heldout} scenarios, seed "
+        f"{cfg.seed + cfg.scenarios.heldout_seed_offset}, exact metrics) in "
+        f"{time.perf_counter() - t1:.1f} s")
+
+    nominal = {name: ev.nominal_metrics(w, plant) for name, w in weights.items()}
+    report.write_gains(
+        out / "gains.json", result, plant,
+        {"tuned": weights["tuned"], "initial": to_weights(result.initial_params, result.spec)},
+        nominal, rows,
+        extra={"heldout_seed": cfg.seed + cfg.scenarios.heldout_seed_offset,
+               "wall_time_s": {"fit": t_fit, "compile": result.compile_s,
+                               "evaluate": time.perf_counter() - t1}},
+    )
+    atomic_write_text(out / "heldout_table.txt", table + "\n")
+    atomic_write_text(out / "heldout_summary.json", json.dumps(rows, indent=2))
+    report.plot_loss(result.history, out / "loss.png")
+    report.plot_responses(plant, weights, out / "responses.png")
+    report.plot_distributions(results, out / "heldout_distributions.png")
+    if not quiet:
+        print(table)
+    say(f"tune-gains: wrote gains.json, history.csv, heldout_table.txt, loss.png, "
+        f"responses.png, heldout_distributions.png to {out} "
+        f"({time.perf_counter() - t0:.1f} s in all)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

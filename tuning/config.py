@@ -1,0 +1,328 @@
+"""Tuner configuration: frozen dataclasses that round-trip through TOML (STYLE 12).
+
+A config file has top-level keys (``seed``, ``steps``, ``checkpoint_every``, ``objective_kind``)
+and one table per section, ``[weights]``, ``[scenarios]``, ``[objective]``, ``[optimizer]``;
+every key is optional and defaults to the embedded default below. Unknown keys and bad values
+raise :class:`ConfigError` naming the key (``scenarios.count``), before anything runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "ConfigError",
+    "WeightsConfig",
+    "ScenarioConfig",
+    "ObjectiveConfig",
+    "OptimizerConfig",
+    "TunerConfig",
+    "load_config",
+    "config_from_dict",
+    "config_to_dict",
+    "dumps_toml",
+]
+
+
+class ConfigError(ValueError):
+    """A bad tuner configuration; the message names the offending key."""
+
+
+@dataclass(frozen=True)
+class WeightsConfig:
+    """What is tuned and from where.
+
+    init: starting weights, ``"fig4"`` or ``"fig5"`` (the paper's, SPEC D7);
+    sharing: ``"paper"`` (odd and even wheels share Q and R, as in Sec. V) or ``"per_wheel"``;
+    q_form: ``"diag"`` (log-diagonal Q) or ``"cholesky"`` (full Q = L L^T, log-diagonal L).
+    """
+
+    init: str = "fig5"
+    sharing: str = "paper"
+    q_form: str = "diag"
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """The friction scenario distribution (see :mod:`tuning.scenarios`).
+
+    count: training scenarios (a multiple of the device count when sharded);
+    heldout: held-out evaluation scenarios, drawn with ``seed + heldout_seed_offset``;
+    surfaces: surfaces mixed per wheel (coefficients interpolated between two random picks);
+    load_transfer: largest longitudinal/lateral load-transfer fraction (+/-);
+    slip_fraction: range of the operating slip as a fraction of each surface's peak slip;
+    tau_scale: range of the relaxation-time multiplier;
+    named_fraction: share of training scenarios replaced by the named ones (uniform
+    surfaces, split friction, one wheel on ice), so they are always covered.
+    """
+
+    count: int = 32
+    heldout: int = 256
+    heldout_seed_offset: int = 1000
+    surfaces: tuple[str, ...] = ("dry_concrete", "dry_asphalt", "wet_asphalt", "wet_cobblestone",
+                                 "snow", "ice")
+    load_transfer: float = 0.2
+    slip_fraction: tuple[float, float] = (0.2, 0.8)
+    tau_scale: tuple[float, float] = (0.8, 1.25)
+    named_fraction: float = 0.25
+
+
+@dataclass(frozen=True)
+class ObjectiveConfig:
+    """Soft goals (weighted surrogates, each normalized by its scale) and hard goals
+    (penalties), aggregated over scenarios, in the spirit of ``systune``.
+
+    rise/overshoot/settling/torque weights and scales: soft goals on the Sec. V responses of
+    F_x and F_y of all wheels; ``torque`` is a soft peak |T| (N m);
+    overshoot_cap_pct, margin: hard goals, overshoot <= cap and spectral abscissa <= -margin
+    (rad/s), each ``penalty_weight * softplus(violation / scale)``;
+    aggregate: ``"mean"``, ``"worst"`` (soft max with ``worst_temperature``) or ``"cvar"`` (mean
+    of the worst ``1 - cvar_alpha`` fraction);
+    temperature: surrogate temperature (normalized response units, D9);
+    grid: ``"quick"`` or ``"default"`` time grid of :mod:`jglocal.section5`.
+    """
+
+    rise_weight: float = 1.0
+    rise_scale_ms: float = 1.0
+    overshoot_weight: float = 1.0
+    overshoot_scale_pct: float = 10.0
+    settling_weight: float = 0.2
+    settling_scale_ms: float = 10.0
+    torque_weight: float = 0.0
+    torque_scale: float = 100.0
+    overshoot_cap_pct: float = 100.0
+    margin: float = 10.0
+    penalty_weight: float = 10.0
+    aggregate: str = "mean"
+    cvar_alpha: float = 0.8
+    worst_temperature: float = 0.5
+    temperature: float = 0.05
+    grid: str = "quick"
+
+
+@dataclass(frozen=True)
+class OptimizerConfig:
+    """optax optimizer: ``name`` in adam/adamw/sgd, peak ``learning_rate`` (on log-weights),
+    ``schedule`` constant/cosine/warmup_cosine, global-norm ``clip_norm``; early stop after
+    ``patience`` steps without a relative improvement of ``min_delta``."""
+
+    name: str = "adam"
+    learning_rate: float = 0.1
+    schedule: str = "warmup_cosine"
+    warmup_steps: int = 10
+    clip_norm: float = 1.0
+    patience: int = 60
+    min_delta: float = 1e-4
+
+
+@dataclass(frozen=True)
+class TunerConfig:
+    """Everything a tuning run needs. ``steps``: optimizer steps; ``checkpoint_every``: steps
+    between checkpoints; ``objective_kind``: ``"section5"`` (the paper's wheel-level experiment)."""
+
+    seed: int = 0
+    steps: int = 150
+    checkpoint_every: int = 25
+    objective_kind: str = "section5"
+    weights: WeightsConfig = field(default_factory=WeightsConfig)
+    scenarios: ScenarioConfig = field(default_factory=ScenarioConfig)
+    objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
+    optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+
+    def replace(self, **changes) -> TunerConfig:
+        return dataclasses.replace(self, **changes)
+
+
+_SECTIONS = {
+    "weights": WeightsConfig,
+    "scenarios": ScenarioConfig,
+    "objective": ObjectiveConfig,
+    "optimizer": OptimizerConfig,
+}
+
+_CHOICES = {
+    "weights.init": ("fig4", "fig5"),
+    "weights.sharing": ("paper", "per_wheel"),
+    "weights.q_form": ("diag", "cholesky"),
+    "objective.aggregate": ("mean", "worst", "cvar"),
+    "objective.grid": ("quick", "default"),
+    "optimizer.name": ("adam", "adamw", "sgd"),
+    "optimizer.schedule": ("constant", "cosine", "warmup_cosine"),
+    "objective_kind": ("section5",),
+}
+
+_POSITIVE = {
+    "steps", "checkpoint_every", "scenarios.count", "scenarios.heldout",
+    "objective.rise_scale_ms", "objective.overshoot_scale_pct", "objective.settling_scale_ms",
+    "objective.torque_scale", "objective.temperature", "objective.worst_temperature",
+    "objective.overshoot_cap_pct", "optimizer.learning_rate", "optimizer.clip_norm",
+    "optimizer.patience",
+}
+_NON_NEGATIVE = {
+    "seed", "scenarios.load_transfer", "scenarios.named_fraction", "scenarios.heldout_seed_offset",
+    "objective.rise_weight", "objective.overshoot_weight", "objective.settling_weight",
+    "objective.torque_weight", "objective.margin", "objective.penalty_weight",
+    "optimizer.warmup_steps", "optimizer.min_delta",
+}
+
+
+def _coerce(key: str, value: Any, default: Any) -> Any:
+    """Check ``value`` against the type of ``default``; return it in that type."""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} must be true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key} must be an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key} must be a number, got {value!r}")
+        if not math.isfinite(float(value)):
+            raise ConfigError(f"{key} must be finite, got {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} must be a string, got {value!r}")
+        return value
+    if isinstance(default, tuple):
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{key} must be a list, got {value!r}")
+        if default and isinstance(default[0], str):
+            if not all(isinstance(v, str) for v in value) or not value:
+                raise ConfigError(f"{key} must be a non-empty list of strings, got {value!r}")
+            return tuple(value)
+        if len(value) != len(default):
+            raise ConfigError(f"{key} must have {len(default)} entries, got {value!r}")
+        return tuple(_coerce(f"{key}[{k}]", v, d) for k, (v, d) in
+                     enumerate(zip(value, default, strict=True)))
+    raise ConfigError(f"{key}: unsupported type")  # pragma: no cover
+
+
+def _check_values(cfg: TunerConfig) -> None:
+    flat = config_to_dict(cfg)
+
+    def get(key):
+        node = flat
+        for part in key.split("."):
+            node = node[part]
+        return node
+
+    for key, choices in _CHOICES.items():
+        if get(key) not in choices:
+            raise ConfigError(f"{key} must be one of {list(choices)}, got {get(key)!r}")
+    for key in _POSITIVE:
+        if not get(key) > 0:
+            raise ConfigError(f"{key} must be > 0, got {get(key)!r}")
+    for key in _NON_NEGATIVE:
+        if not get(key) >= 0:
+            raise ConfigError(f"{key} must be >= 0, got {get(key)!r}")
+    from jglocal import friction  # surface names are the library's
+
+    for name in cfg.scenarios.surfaces:
+        if name not in friction.SURFACES:
+            raise ConfigError(
+                f"scenarios.surfaces: unknown surface {name!r}; known: {list(friction.SURFACES)}"
+            )
+    lo, hi = cfg.scenarios.slip_fraction
+    if not 0 < lo <= hi:
+        raise ConfigError(f"scenarios.slip_fraction must satisfy 0 < low <= high, got {[lo, hi]}")
+    lo, hi = cfg.scenarios.tau_scale
+    if not 0 < lo <= hi:
+        raise ConfigError(f"scenarios.tau_scale must satisfy 0 < low <= high, got {[lo, hi]}")
+    if not cfg.scenarios.load_transfer < 0.5:
+        raise ConfigError("scenarios.load_transfer must be < 0.5 (loads stay positive)")
+    if not cfg.scenarios.named_fraction <= 1:
+        raise ConfigError("scenarios.named_fraction must be <= 1")
+    if not 0 < cfg.objective.cvar_alpha < 1:
+        raise ConfigError(f"objective.cvar_alpha must be in (0, 1), got {cfg.objective.cvar_alpha}")
+
+
+def config_from_dict(data: dict) -> TunerConfig:
+    """Build and validate a config from nested dicts (as parsed from TOML)."""
+    if not isinstance(data, dict):
+        raise ConfigError("config must be a table")
+    base = TunerConfig()
+    top = {}
+    sections = {}
+    for key, value in data.items():
+        if key in _SECTIONS:
+            if not isinstance(value, dict):
+                raise ConfigError(f"[{key}] must be a table")
+            cls = _SECTIONS[key]
+            default = cls()
+            kwargs = {}
+            names = {f.name for f in dataclasses.fields(cls)}
+            for sub, sub_value in value.items():
+                if sub not in names:
+                    raise ConfigError(f"unknown key {key}.{sub}; known: {sorted(names)}")
+                kwargs[sub] = _coerce(f"{key}.{sub}", sub_value, getattr(default, sub))
+            sections[key] = cls(**kwargs)
+        else:
+            names = {f.name for f in dataclasses.fields(TunerConfig)} - set(_SECTIONS)
+            if key not in names:
+                raise ConfigError(f"unknown key {key}; known: {sorted(names | set(_SECTIONS))}")
+            top[key] = _coerce(key, value, getattr(base, key))
+    cfg = TunerConfig(**top, **sections)
+    _check_values(cfg)
+    return cfg
+
+
+def load_config(path: str | Path) -> TunerConfig:
+    """Read and validate a TOML config file."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError as err:
+        raise ConfigError(f"config file not found: {path}") from err
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: invalid TOML: {err}") from err
+    return config_from_dict(data)
+
+
+def config_to_dict(cfg: TunerConfig) -> dict:
+    """Nested plain dict (tuples become lists), the inverse of :func:`config_from_dict`."""
+
+    def plain(x):
+        if isinstance(x, tuple):
+            return [plain(v) for v in x]
+        return x
+
+    out = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            out[f.name] = {g.name: plain(getattr(value, g.name)) for g in dataclasses.fields(value)}
+        else:
+            out[f.name] = plain(value)
+    return out
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def dumps_toml(cfg: TunerConfig) -> str:
+    """The config as TOML text; ``config_from_dict(tomllib.loads(dumps_toml(c))) == c``."""
+    data = config_to_dict(cfg)
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
+    for k, v in data.items():
+        if isinstance(v, dict):
+            lines.append("")
+            lines.append(f"[{k}]")
+            lines.extend(f"{sk} = {_toml_value(sv)}" for sk, sv in v.items())
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,88 @@
+"""Seeded friction-scenario distributions for robust tuning (``jglocal.friction`` builds them).
+
+The Monte Carlo distribution draws, per wheel and independently:
+
+* a surface mixture: coefficients interpolated between two surfaces picked from
+  ``config.surfaces`` with a uniform weight (dry-to-icy mixtures);
+* an operating slip, a uniform fraction of that mixture's peak slip (``slip_fraction``);
+* a relaxation-time multiplier, log-uniform in ``tau_scale``;
+
+and per vehicle a longitudinal and a lateral load-transfer fraction, uniform in
+``+/- load_transfer`` (loads conserved, :func:`jglocal.friction.load_transfer`).
+
+A fraction ``named_fraction`` of the training batch is replaced by the named scenarios (every
+wheel on each listed surface, split friction, one wheel on ice), so they are always covered.
+Held-out scenarios use another seed and no named ones.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jglocal import friction
+from jglocal.friction import Burckhardt, Scenario
+from jglocal.params import GRAVITY, Plant
+
+__all__ = ["sample_scenarios", "stack_scenarios", "named_batch", "training_scenarios",
+           "heldout_scenarios", "static_load"]
+
+
+def static_load(plant: Plant) -> float:
+    """Static normal load per wheel, ``m g / N`` (N)."""
+    return float(plant.vehicle.m) * GRAVITY / plant.num_wheels
+
+
+def stack_scenarios(scenarios) -> Scenario:
+    """Stack a list of scenarios into one batched scenario (leading axis)."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *scenarios)
+
+
+def sample_scenarios(key, count: int, cfg, F_N_static: float, num_wheels: int = 4) -> Scenario:
+    """``count`` Monte Carlo scenarios (fields ``[count, N]``); pure function of ``key``."""
+    table = np.array([tuple(friction.surface(s)) for s in cfg.surfaces])  # [K, 3]
+    K = len(cfg.surfaces)
+    k_a, k_b, k_w, k_s, k_t, k_l = jax.random.split(key, 6)
+    a = jax.random.randint(k_a, (count, num_wheels), 0, K)
+    b = jax.random.randint(k_b, (count, num_wheels), 0, K)
+    w = jax.random.uniform(k_w, (count, num_wheels))
+    table = jnp.asarray(table)
+    coeffs = (1.0 - w)[..., None] * table[a] + w[..., None] * table[b]  # [count, N, 3]
+    coeffs = Burckhardt(coeffs[..., 0], coeffs[..., 1], coeffs[..., 2])
+    lo, hi = cfg.slip_fraction
+    frac = jax.random.uniform(k_s, (count, num_wheels), minval=lo, maxval=hi)
+    lam0 = frac * friction.peak_slip(coeffs)
+    tlo, thi = cfg.tau_scale
+    tau_scale = jnp.exp(jax.random.uniform(k_t, (count, num_wheels), minval=np.log(tlo),
+                                           maxval=np.log(thi)))
+    transfer = jax.random.uniform(k_l, (count, 2), minval=-cfg.load_transfer,
+                                  maxval=cfg.load_transfer)
+    F_N = jax.vmap(lambda t: friction.load_transfer(F_N_static, t[0], t[1]))(transfer)
+    return Scenario(coeffs=coeffs, lam0=lam0, F_N=F_N, tau_scale=tau_scale)
+
+
+def named_batch(cfg, F_N_static: float) -> tuple[list[str], Scenario]:
+    """The named scenarios restricted to ``cfg.surfaces`` for the uniform ones."""
+    named = friction.named_scenarios(F_N_static)
+    keep = [k for k in named if not k.startswith("uniform_") or k[8:] in cfg.surfaces]
+    return keep, stack_scenarios([named[k] for k in keep])
+
+
+def training_scenarios(cfg, seed: int, F_N_static: float) -> Scenario:
+    """The training batch: Monte Carlo draws with ``seed``, the first
+    ``round(named_fraction * count)`` replaced by named scenarios (cycled)."""
+    batch = sample_scenarios(jax.random.PRNGKey(seed), cfg.count, cfg, F_N_static)
+    n_named = int(round(cfg.named_fraction * cfg.count))
+    if n_named == 0:
+        return batch
+    _, named = named_batch(cfg, F_N_static)
+    idx = np.arange(n_named) % named.lam0.shape[0]
+    picked = jax.tree_util.tree_map(lambda x: x[idx], named)
+    return jax.tree_util.tree_map(lambda x, y: x.at[:n_named].set(y), batch, picked)
+
+
+def heldout_scenarios(cfg, seed: int, F_N_static: float) -> Scenario:
+    """Held-out Monte Carlo scenarios: seed ``seed + heldout_seed_offset``, none named."""
+    return sample_scenarios(jax.random.PRNGKey(seed + cfg.heldout_seed_offset), cfg.heldout, cfg,
+                            F_N_static)
