@@ -1,0 +1,29 @@
+"""The README's API example runs as printed (the front door must not rot)."""
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def test_readme_api_example_runs():
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+    assert blocks, "README has no python example"
+    namespace: dict = {}
+    exec(compile(blocks[0], "README.md", "exec"), namespace)  # noqa: S102
+    d, info, g = namespace["d"], namespace["info"], namespace["g"]
+    assert d.F.shape == (4, 16) and d.A_cl.shape == (16, 16)
+    assert int(d.diagnostics.status) == 0
+    assert np.all(np.isfinite(np.asarray(info.rise_time)))
+    assert np.all(np.isfinite(np.asarray(g.Q)))
+    assert np.allclose(namespace["P1"], d.P_local[0], rtol=1e-10)
+
+
+def test_readme_quick_start_has_two_command_lines():
+    text = README.read_text()
+    quick = text.split("## Quick start", 1)[1].split("##", 1)[0]
+    commands = re.findall(r"```bash\n(.*?)```", quick, flags=re.S)[0].strip().splitlines()
+    assert len(commands) == 2
+    assert "tune-gains" in commands[0] and "pytest" in commands[1]
