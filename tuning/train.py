@@ -333,17 +333,22 @@ def fit(
     try:
         for k in range(start_step, cfg.steps):
             t0 = time.perf_counter()
-            evaluated = state.params  # the step's loss is that of the parameters before it
-            state, metrics = step_fn(state, scenarios)
-            loss = float(metrics.loss)  # blocks until the step is done
+            new_state, metrics = step_fn(state, scenarios)
+            metrics = jax.device_get(metrics)  # blocks until the step is done
             if k == start_step:
                 compile_s = time.perf_counter() - t0
-            if bool(metrics.finite) and loss < best_loss - cfg.optimizer.min_delta * abs(
+            loss = float(metrics.loss)
+            improved = bool(metrics.finite) and loss < best_loss - cfg.optimizer.min_delta * abs(
                 best_loss if math.isfinite(best_loss) else loss
-            ):
-                best_loss, best_params, since_best = loss, evaluated, 0
+            )
+            # Commit the step in plain assignments (no blocking call in between), so that a
+            # Ctrl-C leaves state, best and history consistent with each other. The step's
+            # loss belongs to the parameters *before* its update.
+            if improved:
+                best_loss, best_params, since_best = loss, state.params, 0
             else:
                 since_best += 1
+            state = new_state
             row = _row(k + 1, metrics, best_loss, elapsed0 + time.perf_counter() - t_start)
             history.append(row)
             done = k + 1 - start_step
