@@ -18,10 +18,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
-from jglocal import runtime
+# The scipy baseline runs single-threaded OpenBLAS: once JAX has started, multithreaded
+# OpenBLAS on 2 cores slowed small scipy solves ~100x here, which would flatter the ratios.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from jglocal import runtime  # noqa: E402
 
 runtime.configure()  # float64 for the design (SPEC section 8) and the XLA CPU workaround
 

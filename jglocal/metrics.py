@@ -203,11 +203,12 @@ def step_info(
 
 
 def _smooth_clip01(x, k):
-    """A C-infinity ``clip(x, 0, 1)`` of width ``k``: ``k softplus(x/k) - k softplus((x-1)/k)``,
-    evaluated in the cancellation-free form on each side of 1/2 (the same function)."""
-    lower = k * jax.nn.softplus(x / k) - k * jax.nn.softplus((x - 1.0) / k)
-    upper = 1.0 - k * jax.nn.softplus((1.0 - x) / k) + k * jax.nn.softplus(-x / k)
-    return jnp.where(x < 0.5, lower, upper)
+    """A C-infinity ``clip(x, 0, 1)`` of width ``k``: ``k softplus(x/k) - k softplus((x-1)/k)``.
+
+    Callers bound ``|x| <= 1e3`` (beyond that the value is 0 or 1 to rounding), which keeps the
+    cancellation between the two terms below ``1e3 eps`` (2e-13 in float64, 6e-5 in float32).
+    """
+    return k * (jax.nn.softplus(x / k) - jax.nn.softplus((x - 1.0) / k))
 
 
 def _soft_first_reach(t, w, level, k):
@@ -235,7 +236,7 @@ def _soft_first_reach(t, w, level, k):
     den = w[1:] - w[:-1]
     ok = den != 0
     ratio = jnp.where(ok, (level - w[:-1]) / jnp.where(ok, den, 1.0), 0.0)
-    frac = _smooth_clip01(jnp.clip(ratio, -1e6, 1e6), k)
+    frac = _smooth_clip01(jnp.clip(ratio, -1e3, 1e3), k)
     dt = _bcast(dt, w)
     return t[0] + jnp.sum(dt * (S[1:] + (S[:-1] - S[1:]) * frac), axis=0)
 
