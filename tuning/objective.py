@@ -104,7 +104,8 @@ def aggregate(losses: Array, how: str, *, alpha: float = 0.8, temperature: float
     if how == "worst":
         return temperature * (jax.nn.logsumexp(losses / temperature) - math.log(S))
     if how == "cvar":
-        k = max(1, math.ceil((1.0 - alpha) * S))
+        # The tolerance keeps exact multiples exact: (1 - 0.7) * 10 = 3.0000000000000004.
+        k = max(1, math.ceil((1.0 - alpha) * S - 1e-9))
         return jnp.mean(jnp.sort(losses)[S - k:])
     raise ValueError(f"unknown aggregate {how!r}; expected 'mean', 'worst' or 'cvar'")
 

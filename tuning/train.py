@@ -123,7 +123,7 @@ def make_step(nominal: Plant, spec: WeightSpec, cfg: TunerConfig,
         params = optax.apply_updates(state.params, updates)
         new_state = TrainState(params=params, opt_state=opt_state, step=state.step + 1,
                                skipped=state.skipped + (~finite).astype(jnp.int32))
-        metrics = StepMetrics(loss=loss, aux=aux, grad_norm=optax.global_norm(grads),
+        metrics = StepMetrics(loss=loss, aux=aux, grad_norm=optax.tree.norm(grads),
                               finite=finite)
         return new_state, metrics
 
@@ -171,6 +171,10 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        # mkstemp creates 0600 files; give outputs the usual umask-based permissions.
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()

@@ -1,0 +1,340 @@
+"""Tuning benchmark: scenario-gradients per second, against a scipy + python-control baseline.
+
+A *scenario-gradient* is the gradient of one scenario's tuning loss with respect to the 14
+log-weights of the paper sharing (Q_odd, Q_even diagonals, R_odd, R_even, r_g1, r_g2, r_pg1,
+r_pg2), started from the paper's Fig. 5 weights. Printed, each against a baseline measured in
+the same run (machines are noisy):
+
+1. **Baseline** (what a scipy + python-control user would write), per scenario: central finite
+   differences over the 14 log-weights (28 loss evaluations, plus 1 for the value); each
+   evaluation solves the four local CAREs with ``scipy.linalg.solve_continuous_are``, builds
+   the hierarchical gain ``F = -(R_l^{-1} + R_g + R_pg) B^T P_l`` (eq. 9, SPEC D5) with numpy,
+   simulates the Sec. V error-coordinate regulation (D7) with ``scipy.linalg.expm`` on the
+   same time grid (``jglocal.section5.QUICK_GRID``), runs ``control.step_info`` on each of the
+   eight force signals and forms the same loss as :mod:`tuning.objective` with exact metrics in
+   place of the surrogates (rise / 1 ms + overshoot / 10 % + 0.2 settling / 10 ms + the hard
+   penalties). The linearized matrices come from :func:`jglocal.linearize.linearize` of
+   :func:`jglocal.params.with_scenario`, computed once per scenario outside the timed region.
+   It is timed on a handful of scenarios (the tuner's training batch of 4, or 8 without
+   ``--quick``); its rate is scenario-gradients per second.
+2. **Ours**: one ``jax.jit(jax.value_and_grad(tuning.objective.objective, has_aux=True))``
+   over S training scenarios (the tuner's own batch of that size: :mod:`tuning.scenarios`,
+   seed 0, a quarter of them the named scenarios) with the
+   default :class:`~tuning.config.ObjectiveConfig` (quick grid); S = 64, 1024, 8192
+   (``--quick``: 16, 64, 256). Compile time is reported separately; steady-state times are
+   medians of repeated calls. Batches above ``--chunk`` (default 1024) run as equal chunks
+   through the same compiled function and their means are averaged, which is the full-batch
+   value and gradient for the default ``aggregate = "mean"``: one batch of 1024 already needs
+   about 2.2 GB of XLA temporaries, so 8192 at once (about 18 GB) does not fit this machine.
+3. With ``--with-cli``: the wall time of the default ``tune-gains`` run
+   (``tuning.cli.run(TunerConfig(), ...)``, about a minute) and where it goes (compile, steps,
+   held-out evaluation, report), from its ``gains.json``.
+
+The plant is the SPEC D8 default (an assumption: the paper gives no values). No test asserts
+these timings.
+
+Usage::
+
+    python experiments/bench_tuning.py [--quick] [--with-cli] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+# One BLAS thread, set before numpy loads: the baseline's LAPACK calls are on 4x4 and 16x16
+# matrices, where threads only cost. On this 2-core machine, once JAX's thread pool is up,
+# multithreaded OpenBLAS made scipy's solve_triangular ~300x slower (33 us -> 12 ms) and
+# would flatter the ratio; JAX's figures do not change measurably with it.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from jglocal import runtime  # noqa: E402
+
+runtime.configure()  # float64 for the design (SPEC section 8) and the XLA CPU workaround
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.flatten_util import ravel_pytree  # noqa: E402
+
+import jglocal  # noqa: E402
+from jglocal import section5 as s5  # noqa: E402
+from jglocal.linearize import linearize  # noqa: E402
+from jglocal.params import with_scenario  # noqa: E402
+from tuning.config import ObjectiveConfig, ScenarioConfig, TunerConfig  # noqa: E402
+from tuning.objective import grid_of, objective  # noqa: E402
+from tuning.parametrize import WeightSpec, group_of_wheel, init_params  # noqa: E402
+from tuning.scenarios import static_load, training_scenarios  # noqa: E402
+
+
+def median_time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+# ------------------------------------------------------------------------------------ baseline
+def _softplus(x: float) -> float:
+    return max(x, 0.0) + math.log1p(math.exp(-abs(x)))
+
+
+class NumpyScenario:
+    """One scenario's linearized network (eqs. 5-6) as numpy arrays, for the baseline.
+
+    a, b: ``[N, 4, 4]``, ``[N, 4, 1]`` local blocks; A_net ``[4N, 4N]``; B ``[4N, N]``;
+    K, Gamma ``[N, N]``; x_star ``[N, 4]``.
+    """
+
+    def __init__(self, nominal, scenario):
+        plant = with_scenario(nominal, scenario)
+        lin = linearize(plant)
+        self.a, self.b = np.asarray(lin.a), np.asarray(lin.b)
+        self.A_net, self.B = np.asarray(lin.A_net), np.asarray(lin.B)
+        self.K, self.Gamma = np.asarray(plant.K), np.asarray(plant.Gamma)
+        self.x_star = np.asarray(s5.targets(plant.num_wheels))
+
+
+def baseline_design(sc: NumpyScenario, theta: np.ndarray, groups: np.ndarray):
+    """The hierarchical design (Sec. IV, D4-D5) with scipy: ``(F [N, 4N], A_cl [4N, 4N],
+    R_total [N, N])`` for the 14 log-weights ``theta`` (ravel order of ``TunableParams``)."""
+    import scipy.linalg as sl
+
+    q, log_R, log_r = theta[:8].reshape(2, 4), theta[8:10], theta[10:14]
+    r_g1, r_g2, r_pg1, r_pg2 = np.exp(log_r)
+    N = sc.a.shape[0]
+    P = [sl.solve_continuous_are(sc.a[i], sc.b[i], np.diag(np.exp(q[groups[i]])),
+                                 np.array([[np.exp(log_R[groups[i]])]])) for i in range(N)]
+    P_l = sl.block_diag(*P)
+    R_inv = np.diag(np.exp(-log_R[groups]))
+    R_g = r_g1 * sc.K + r_g2 * np.diag(np.diag(sc.K))
+    R_pg = r_pg1 * sc.Gamma + r_pg2 * np.diag(np.diag(sc.Gamma))
+    R_total = R_inv + R_g + R_pg
+    F = -R_total @ sc.B.T @ P_l
+    return F, sc.A_net + sc.B @ F, R_total
+
+
+def baseline_loss(sc: NumpyScenario, theta: np.ndarray, groups: np.ndarray, segments,
+                  t: np.ndarray, cfg: ObjectiveConfig) -> float:
+    """One scenario's tuning loss, the :mod:`tuning.objective` terms with exact
+    ``control.step_info`` metrics in place of the surrogates (torque weight 0 by default)."""
+    import control
+    import scipy.linalg as sl
+
+    _, A_cl, R_total = baseline_design(sc, theta, groups)
+    e = -sc.x_star.reshape(-1)
+    E = [e]
+    for dt, steps in segments:  # exact discretization, as jglocal.rollout
+        Phi = sl.expm(A_cl * dt)
+        for _ in range(steps):
+            e = Phi @ e
+            E.append(e)
+    x = np.asarray(E).reshape(len(E), *sc.x_star.shape) + sc.x_star
+    rise, overshoot, settling = [], [], []
+    for wheel in range(sc.x_star.shape[0]):
+        for col in (0, 1):  # F_x, F_y
+            try:
+                info = control.step_info(x[:, wheel, col], T=t, yfinal=sc.x_star[wheel, col])
+                rise.append(info["RiseTime"])
+                overshoot.append(info["Overshoot"])
+                settling.append(info["SettlingTime"])
+            except IndexError:  # a level never reached within the horizon
+                rise.append(np.nan)
+                overshoot.append(np.nan)
+                settling.append(np.nan)
+    abscissa = float(np.max(np.linalg.eigvals(A_cl).real))
+    min_eig_R = float(np.min(np.linalg.eigvalsh(0.5 * (R_total + R_total.T))))
+    soft = (cfg.rise_weight * np.mean(rise) / (cfg.rise_scale_ms * 1e-3)
+            + cfg.overshoot_weight * np.mean(overshoot) / cfg.overshoot_scale_pct
+            + cfg.settling_weight * np.mean(settling) / (cfg.settling_scale_ms * 1e-3))
+    hard = cfg.penalty_weight * (
+        np.mean([_softplus((os - cfg.overshoot_cap_pct) / cfg.overshoot_scale_pct)
+                 for os in overshoot])
+        + _softplus((abscissa + cfg.margin) / 2.0) + _softplus(-min_eig_R / 1e-3))
+    return float(soft + hard)
+
+
+def baseline_gradient(sc, theta, groups, segments, t, cfg, h: float = 1e-2):
+    """Value and central finite-difference gradient: ``1 + 2 * theta.size`` evaluations."""
+    value = baseline_loss(sc, theta, groups, segments, t, cfg)
+    grad = np.empty_like(theta)
+    for k in range(theta.size):
+        step = np.zeros_like(theta)
+        step[k] = h
+        grad[k] = (baseline_loss(sc, theta + step, groups, segments, t, cfg)
+                   - baseline_loss(sc, theta - step, groups, segments, t, cfg)) / (2 * h)
+    return value, grad
+
+
+def bench_baseline(nominal, scenarios, count: int, theta: np.ndarray, spec: WeightSpec,
+                   cfg: ObjectiveConfig):
+    segments = grid_of(cfg)
+    t = s5.time_grid(segments)
+    groups = group_of_wheel(spec)
+    prepared = [NumpyScenario(nominal, jax.tree_util.tree_map(lambda x, i=i: x[i], scenarios))
+                for i in range(count)]  # outside the timed region
+    # The baseline designs what jglocal designs (same F to rounding), so it times the same work.
+    from jglocal.hlqr import design_from_linear
+    from tuning.parametrize import to_weights
+
+    weights = to_weights(init_params(jglocal.paper_weights("fig5"), spec), spec)
+    sc0 = jax.tree_util.tree_map(lambda x: x[0], scenarios)
+    p0 = with_scenario(nominal, sc0)
+    F_jax = np.asarray(design_from_linear(linearize(p0), weights, p0.K, p0.Gamma).F)
+    F_np = baseline_design(prepared[0], theta, groups)[0]
+    f_err = float(np.max(np.abs(F_np - F_jax)) / np.max(np.abs(F_jax)))
+
+    start = time.perf_counter()
+    values = [baseline_gradient(sc, theta, groups, segments, t, cfg)[0] for sc in prepared]
+    elapsed = time.perf_counter() - start
+    rate = count / elapsed
+    evaluations = 1 + 2 * theta.size
+    print(f"baseline (scipy CARE + expm + control.step_info, central FD, {evaluations} "
+          f"evaluations per gradient): {rate:8.3f} scenario-gradients/s "
+          f"({elapsed / count * 1e3:.0f} ms per scenario-gradient, "
+          f"{elapsed / count / evaluations * 1e3:.1f} ms per evaluation, {count} scenarios; "
+          f"gain matches jglocal to {f_err:.1e} relative)")
+    return {"scenario_gradients_per_s": rate, "ms_per_scenario_gradient": elapsed / count * 1e3,
+            "evaluations_per_gradient": evaluations, "scenarios_timed": count,
+            "gain_relative_difference_vs_jglocal": f_err,
+            "mean_exact_loss": float(np.nanmean(values))}
+
+
+# ------------------------------------------------------------------------------------- jglocal
+def chunks(scenarios, size: int) -> list:
+    """Split a scenario batch along its leading axis into batches of ``size``."""
+    count = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
+    return [jax.tree_util.tree_map(lambda x, k=k: x[k:k + size], scenarios)
+            for k in range(0, count, size)]
+
+
+def mean_of(outs: list):
+    """Combine ``((loss, aux), grads)`` of equal chunks: mean loss and gradient (the full-batch
+    ones for ``aggregate = "mean"``), failed designs summed; other aux fields of chunk 0."""
+    if len(outs) == 1:
+        return outs[0]
+    loss = sum(o[0][0] for o in outs) / len(outs)
+    aux = outs[0][0][1]._replace(failed=sum(o[0][1].failed for o in outs))
+    grads = jax.tree_util.tree_map(lambda *gs: sum(gs) / len(gs), *(o[1] for o in outs))
+    return (loss, aux), grads
+
+
+def bench_jglocal(nominal, batch, sizes, params0, spec: WeightSpec, cfg: ObjectiveConfig,
+                  repeats: int, baseline_rate: float, chunk: int):
+    value_and_grad = jax.jit(jax.value_and_grad(objective, has_aux=True), static_argnums=(3, 4))
+    if max(sizes) > chunk and cfg.aggregate != "mean":
+        raise ValueError("chunked batches need aggregate = 'mean' (the mean of chunk means)")
+    rows = []
+    for S in sizes:
+        size = min(S, chunk)
+        if S % size:
+            raise ValueError(f"S = {S} is not a multiple of --chunk {chunk}")
+        parts = chunks(batch(S), size)
+
+        def call(parts=parts):
+            return mean_of([value_and_grad(params0, part, nominal, spec, cfg) for part in parts])
+
+        start = time.perf_counter()
+        (loss, aux), grads = jax.block_until_ready(call())
+        first_s = time.perf_counter() - start
+        t = median_time(call, repeats if S <= 1024 else max(1, repeats // 2))
+        compile_s = max(first_s - t, 0.0)
+        rate = S / t
+        finite = bool(np.isfinite(float(loss))) and all(
+            bool(np.all(np.isfinite(g))) for g in jax.tree_util.tree_leaves(grads))
+        rows.append({"scenarios": S, "chunks": len(parts), "seconds_per_call": t,
+                     "scenario_gradients_per_s": rate, "ratio_vs_baseline": rate / baseline_rate,
+                     "compile_s": compile_s, "first_call_s": first_s, "loss": float(loss),
+                     "finite": finite, "failed_designs": int(aux.failed)})
+        how = f"{len(parts)} chunks of {size}; " if len(parts) > 1 else ""
+        print(f"jglocal value_and_grad(objective), S = {S:5d}: {rate:9.1f} scenario-gradients/s "
+              f"= {rate / baseline_rate:7.0f} x baseline  ({how}{t:.3f} s per call; compile "
+              f"{compile_s:.1f} s; loss {float(loss):.4g}, finite {finite}, "
+              f"{int(aux.failed)} failed designs)")
+    return rows
+
+
+# ------------------------------------------------------------------------------------- the CLI
+def bench_cli():
+    from tuning import cli
+
+    cfg = TunerConfig()
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        code = cli.run(cfg, Path(tmp), quiet=True)
+        total = time.perf_counter() - start
+        if code != 0:
+            raise RuntimeError(f"tune-gains exited with {code}")
+        gains = json.loads((Path(tmp) / "gains.json").read_text())
+    training, wall = gains["training"], gains["wall_time_s"]
+    steps_s = wall["fit"] - wall["compile"]
+    steps = training["steps_done"]
+    report_s = total - wall["fit"] - wall["evaluate"]
+    print(f"tune-gains default run ({cfg.scenarios.count} scenarios, {steps} steps, "
+          f"{cfg.scenarios.heldout} held-out): {total:.1f} s wall = compile {wall['compile']:.1f}"
+          f" s (first step) + steps {steps_s:.1f} s ({steps_s / max(steps - 1, 1) * 1e3:.0f} ms "
+          f"per step) + held-out evaluation {wall['evaluate']:.1f} s + report/plots "
+          f"{report_s:.1f} s")
+    return {"total_s": total, "compile_s": wall["compile"], "steps_s": steps_s,
+            "steps_done": steps, "evaluate_s": wall["evaluate"], "report_s": report_s,
+            "fit_s": wall["fit"], "training": training}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="smaller batches, fewer repeats")
+    parser.add_argument("--with-cli", action="store_true",
+                        help="also time the default tune-gains run (about a minute)")
+    parser.add_argument("--baseline-scenarios", type=int, default=None,
+                        help="scenarios the baseline is timed on (default 4 quick, 8 full)")
+    parser.add_argument("--chunk", type=int, default=1024,
+                        help="largest batch per call; bigger S runs in chunks (memory)")
+    parser.add_argument("--json", help="also write the figures to this JSON file")
+    args = parser.parse_args(argv)
+    sizes = (16, 64, 256) if args.quick else (64, 1024, 8192)
+    repeats = 3 if args.quick else 5
+    n_base = args.baseline_scenarios or (4 if args.quick else 8)
+
+    load_start = os.getloadavg()  # the machine may be shared: record how busy it was
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform} "
+          f"({len(jax.devices())} device(s)), float64; SPEC D8 plant (assumed)")
+    nominal = jglocal.default_plant()
+    spec = WeightSpec()  # paper sharing, diagonal Q: 14 log-weights
+    cfg = ObjectiveConfig()  # default objective, quick grid
+    params0 = init_params(jglocal.paper_weights("fig5"), spec)
+    theta, _ = ravel_pytree(params0)
+    def batch(count: int):  # the tuner's own training batch of that size (seed 0)
+        return training_scenarios(ScenarioConfig(count=count), 0, static_load(nominal))
+
+    steps = sum(n for _, n in grid_of(cfg))
+    print(f"objective: default ObjectiveConfig ({cfg.grid} grid, {steps} time steps), "
+          f"{theta.size} log-weights from the Fig. 5 weights, paper sharing")
+
+    base = bench_baseline(nominal, batch(n_base), n_base, np.asarray(theta), spec, cfg)
+    ours = bench_jglocal(nominal, batch, sizes, params0, spec, cfg, repeats,
+                         base["scenario_gradients_per_s"], args.chunk)
+    at = {row["scenarios"]: row["ratio_vs_baseline"] for row in ours}
+    if 1024 in at:
+        print(f"ratio at S = 1024: {at[1024]:.0f} x baseline (target >= 100 x, aim 1000 x)")
+    result = {"device": str(jax.devices()[0]), "quick": args.quick, "cpu_count": os.cpu_count(),
+              "load_average_start": load_start, "load_average_end": os.getloadavg(),
+              "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"), "baseline": base,
+              "jglocal": ours}
+    if args.with_cli:
+        result["tune_gains"] = bench_cli()
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(result, fh, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,448 @@
+"""End-to-end tests of ``tune-gains`` (:mod:`tuning.cli`) on a tiny budget: the outputs of a run,
+bad configs (exit 2, nothing written), Ctrl-C and ``--resume`` (exit 130, then the same result
+as an uninterrupted run), atomic writes, and ``--resume`` errors.
+
+Runs go through ``tuning.cli.main`` / ``tuning.cli.run`` in this process (compiled functions
+are reused between runs); one real ``tune-gains`` process is interrupted with SIGINT.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import jax
+import numpy as np
+import pytest
+
+import jglocal
+from tuning import cli, train
+from tuning.config import (
+    OptimizerConfig,
+    ScenarioConfig,
+    TunerConfig,
+    config_to_dict,
+    dumps_toml,
+    load_config,
+)
+from tuning.parametrize import TunableParams, WeightSpec, init_params, to_weights
+
+#: What ``tune-gains --steps 3 --scenarios 4 --heldout 8`` resolves to.
+TINY = TunerConfig(steps=3, scenarios=ScenarioConfig(count=4, heldout=8))
+TINY_ARGS = ["--steps", "3", "--scenarios", "4", "--heldout", "8"]
+#: The Ctrl-C / resume pair: 6 steps, interrupted after 3.
+RESUMED = TunerConfig(steps=6, scenarios=ScenarioConfig(count=4, heldout=8))
+OUTPUTS = ("gains.json", "history.csv", "config.toml", "checkpoint.npz", "heldout_table.txt",
+           "heldout_summary.json", "loss.png", "responses.png", "heldout_distributions.png")
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+SIGINT_TEST = "test_sigint_writes_a_checkpoint_and_says_how_to_resume"
+
+
+def temporaries(directory: Path) -> list[Path]:
+    """Leftovers of atomic writes (``.<name>.<random>.tmp``)."""
+    return sorted(Path(directory).glob(".*.tmp"))
+
+
+def history(directory: Path) -> list[dict]:
+    with open(Path(directory) / "history.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def tuned_weights(directory: Path) -> dict:
+    return json.loads((Path(directory) / "gains.json").read_text())["tuned_weights"]
+
+
+def snapshot(directory: Path) -> dict:
+    """``{name: (bytes, mtime_ns)}`` of every file in ``directory``."""
+    return {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in Path(directory).iterdir()}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def shared_steps():
+    """``fit`` builds (and compiles, ~10 s) a new jitted step for every run. Runs of the same
+    config here share one: the step is a pure function of the plant, the parametrization, the
+    objective and optimizer configs and the step count (the schedule), and the CLI always uses
+    the default plant, so that key identifies it."""
+    cache = {}
+    make_step = train.make_step
+
+    def cached_make_step(nominal, spec, cfg, optimizer):
+        key = (spec, cfg.objective, cfg.optimizer, cfg.steps)
+        if key not in cache:
+            cache[key] = make_step(nominal, spec, cfg, optimizer)
+        return cache[key]
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(train, "make_step", cached_make_step)
+        yield cache
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """``tune-gains --steps 3 --scenarios 4 --heldout 8 --out DIR --quiet``, in-process."""
+    out = tmp_path_factory.mktemp("tiny") / "run"
+    rc = cli.main([*TINY_ARGS, "--out", str(out), "--quiet"])
+    return SimpleNamespace(rc=rc, out=out)
+
+
+# ------------------------------------------------------------------------------ a whole run
+def test_run_writes_every_output(tiny_run):
+    out = tiny_run.out
+    assert tiny_run.rc == 0
+    for name in OUTPUTS:
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    assert temporaries(out) == []
+
+    gains = json.loads((out / "gains.json").read_text())
+    for key in ("tuned_weights", "initial_weights", "tuned_design", "nominal_metrics",
+                "heldout_summary", "training", "config", "config_toml", "versions"):
+        assert key in gains, key
+    design = gains["tuned_design"]
+    for key in ("F_l", "F_u", "F_pu"):
+        assert np.asarray(design[key]).shape == (4, 1, 4), key
+        assert np.all(np.isfinite(design[key])), key
+    diag = design["diagnostics"]
+    assert diag["status"] == 0 and diag["spectral_abscissa"] < 0
+    assert diag["min_eig_R_total"] > 0 and diag["global_riccati_residual"] < 1e-8
+    assert set(gains["nominal_metrics"]) == {"fig4", "fig5", "tuned"}
+    assert set(gains["nominal_metrics"]["tuned"]) == {"odd_Fx", "odd_Fy", "even_Fx", "even_Fy"}
+    assert {r["weights"] for r in gains["heldout_summary"]} == {"fig4", "fig5", "tuned"}
+    assert all(r["scenarios"] + r["failed_designs"] == 8 for r in gains["heldout_summary"])
+    assert gains["config"] == config_to_dict(TINY)
+    assert {"jglocal", "jax", "numpy", "optax", "python"} <= set(gains["versions"])
+    assert gains["training"]["steps_done"] == 3
+
+    # The tuned weights are those of the best parameters in the checkpoint.
+    with np.load(out / "checkpoint.npz") as ckpt:
+        best = TunableParams(*(ckpt[f"best_{k}"] for k in range(3)))
+    expected = to_weights(best, WeightSpec())
+    np.testing.assert_allclose(gains["tuned_weights"]["Q"], np.asarray(expected.Q), rtol=1e-14)
+    np.testing.assert_allclose(gains["tuned_weights"]["R"], np.asarray(expected.R), rtol=1e-14)
+
+    rows = history(out)
+    assert len(rows) == 3
+    assert {"step", "loss", "best_loss"} <= set(rows[0])
+    assert [int(r["step"]) for r in rows] == [1, 2, 3]
+    best = [float(r["best_loss"]) for r in rows]
+    assert all(np.isfinite(float(r["loss"])) for r in rows)
+    assert best == sorted(best, reverse=True)  # the best loss never grows
+    assert gains["training"]["best_loss"] == best[-1]
+
+    assert load_config(out / "config.toml") == TINY  # the config round-trips
+    for name in ("loss.png", "responses.png", "heldout_distributions.png"):
+        data = (out / name).read_bytes()
+        assert data.startswith(PNG_MAGIC) and len(data) > 5000, name
+    table = (out / "heldout_table.txt").read_text()
+    assert "tuned median" in table and "fig4 worst" in table
+    assert sum(line.split()[:1] in (["odd"], ["even"]) for line in table.splitlines()) == 12
+
+
+# ------------------------------------------------------------------------------ bad configs
+BAD_CONFIGS = {
+    "unknown top-level key": ("stepz = 3\n", "stepz"),
+    "unknown key in a section": ("[scenarios]\ncout = 4\n", "scenarios.cout"),
+    "negative count": ("[scenarios]\ncount = -4\n", "scenarios.count"),
+    "unknown aggregate": ('[objective]\naggregate = "median"\n', "objective.aggregate"),
+    "wrong type (top level)": ('steps = "ten"\n', "steps"),
+    "wrong type (section)": ('[optimizer]\nlearning_rate = "fast"\n', "optimizer.learning_rate"),
+    "section not a table": ("scenarios = 4\n", "[scenarios]"),
+    "unknown surface": ('[scenarios]\nsurfaces = ["lava"]\n', "scenarios.surfaces"),
+    "invalid TOML": ("steps = \n", "invalid TOML"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_CONFIGS))
+def test_bad_config_file_exits_2_and_writes_nothing(tmp_path, capsys, case):
+    text, key = BAD_CONFIGS[case]
+    config = tmp_path / "bad.toml"
+    config.write_text(text)
+    out = tmp_path / "out"
+    assert cli.main(["--config", str(config), "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "error" in err and key in err, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv, key", [
+    (["--scenarios", "-4"], "scenarios.count"),
+    (["--steps", "0"], "steps"),
+    (["--heldout", "-1"], "scenarios.heldout"),
+    (["--config", "no/such/file.toml"], "not found"),
+])
+def test_bad_flags_exit_2_and_write_nothing(tmp_path, capsys, argv, key):
+    out = tmp_path / "out"
+    assert cli.main([*argv, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert key in err, err
+    assert not out.exists()
+
+
+def test_unparsable_flag_exits_2_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as stop:
+        cli.main(["--steps", "ten", "--out", str(out)])
+    assert stop.value.code == 2
+    assert "--steps" in capsys.readouterr().err
+    assert not out.exists()
+
+
+# ------------------------------------------------------------------------- Ctrl-C and resume
+class InterruptOnFetch:
+    """A step loss whose conversion raises KeyboardInterrupt: Ctrl-C while ``fit`` waits for
+    the step's result (the likeliest moment, since dispatch is asynchronous)."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def __float__(self):
+        raise KeyboardInterrupt
+
+
+def interrupt_by_callback(monkeypatch):
+    """After step 3 is recorded, from the per-step callback."""
+
+    def callback(step, state, row):
+        if step == 3:
+            raise KeyboardInterrupt  # fit handles it exactly like Ctrl-C
+
+    return callback, 3
+
+
+def interrupt_while_waiting(monkeypatch):
+    """While step 4 is being fetched: it must not count (3 steps on disk)."""
+    make_step = train.make_step  # the shared one
+
+    def interrupting_make_step(*args):
+        step, calls = make_step(*args), []
+
+        def step_fn(state, scenarios):
+            new_state, metrics = step(state, scenarios)
+            calls.append(1)
+            if len(calls) == 4:
+                metrics = metrics._replace(loss=InterruptOnFetch(metrics.loss))
+            return new_state, metrics
+
+        return step_fn
+
+    monkeypatch.setattr(train, "make_step", interrupting_make_step)
+    return None, 3
+
+
+@pytest.fixture(scope="module")
+def uninterrupted_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("uninterrupted") / "run"
+    return SimpleNamespace(rc=cli.run(RESUMED, out, quiet=True), out=out)
+
+
+@pytest.mark.parametrize("interrupt", [interrupt_by_callback, interrupt_while_waiting],
+                         ids=["callback", "while-waiting"])
+def test_interrupted_and_resumed_run_equals_uninterrupted_run(uninterrupted_run, tmp_path,
+                                                              capsys, monkeypatch, interrupt):
+    out_a, out_b = uninterrupted_run.out, tmp_path / "b"
+    assert uninterrupted_run.rc == 0
+
+    callback, steps_on_disk = interrupt(monkeypatch)
+    assert cli.run(RESUMED, out_b, callback=callback) == 130
+    monkeypatch.undo()  # the resumed run is a plain one
+    err = capsys.readouterr().err
+    assert f"interrupted at step {steps_on_disk}" in err and f"--resume {out_b}" in err
+    assert (out_b / "checkpoint.npz").is_file() and not (out_b / "gains.json").exists()
+    assert len(history(out_b)) == steps_on_disk
+    assert train.read_checkpoint_config(out_b) == RESUMED
+    assert temporaries(out_b) == []
+
+    assert cli.main(["--resume", str(out_b), "--quiet"]) == 0
+    for out in (out_a, out_b):
+        assert temporaries(out) == []
+    rows_a, rows_b = history(out_a), history(out_b)
+    assert len(rows_a) == len(rows_b) == RESUMED.steps
+    for field in ("step", "loss", "best_loss", "grad_norm", "margin"):
+        assert [r[field] for r in rows_a] == [r[field] for r in rows_b], field  # same digits
+    w_a, w_b = tuned_weights(out_a), tuned_weights(out_b)
+    for key in ("Q", "R", "r_g1", "r_g2", "r_pg1", "r_pg2"):
+        np.testing.assert_allclose(w_b[key], w_a[key], rtol=1e-12, err_msg=key)
+    gains_a = json.loads((out_a / "gains.json").read_text())
+    gains_b = json.loads((out_b / "gains.json").read_text())
+    assert gains_b["training"]["steps_done"] == gains_a["training"]["steps_done"] == 6
+    assert gains_b["training"]["best_loss"] == gains_a["training"]["best_loss"]
+    assert gains_b["config"] == gains_a["config"] == config_to_dict(RESUMED)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def interrupted_process(request, tmp_path_factory):
+    """A real ``tune-gains`` process, started when this module starts (if the SIGINT test is
+    selected) so that its start-up and compilation overlap the in-process tests. A watcher
+    thread sends SIGINT once history.csv (written with every checkpoint, checkpoint_every = 1)
+    shows 3 steps, then waits for the exit."""
+    if not any(item.name == SIGINT_TEST for item in request.session.items):
+        yield None
+        return
+    root = tmp_path_factory.mktemp("sigint")
+    cfg = TunerConfig(steps=2000, checkpoint_every=1,
+                      scenarios=ScenarioConfig(count=4, heldout=8),
+                      optimizer=OptimizerConfig(patience=10**6))  # no early stop
+    (root / "config.toml").write_text(dumps_toml(cfg))
+    out = root / "out"
+    exe = shutil.which("tune-gains")
+    cmd = [exe] if exe else [sys.executable, "-m", "tuning.cli"]
+    cmd += ["--config", str(root / "config.toml"), "--out", str(out)]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    with open(root / "stdout", "w") as stdout, open(root / "stderr", "w") as stderr:
+        proc = subprocess.Popen(cmd, env=env, stdout=stdout, stderr=stderr)
+    run = SimpleNamespace(proc=proc, cfg=cfg, root=root, out=out, signalled_at=None)
+
+    def watch():
+        deadline = time.monotonic() + 400
+        while proc.poll() is None and time.monotonic() < deadline:
+            try:
+                rows = len(history(out))
+            except (FileNotFoundError, ValueError):
+                rows = 0
+            if rows >= 3:
+                run.signalled_at = rows
+                proc.send_signal(signal.SIGINT)
+                break
+            time.sleep(0.05)
+        try:
+            proc.wait(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+    run.watcher = threading.Thread(target=watch, daemon=True)
+    run.watcher.start()
+    yield run
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
+def test_sigint_writes_a_checkpoint_and_says_how_to_resume(interrupted_process):
+    run = interrupted_process
+    run.watcher.join(timeout=600)
+    assert not run.watcher.is_alive()
+    stderr = (run.root / "stderr").read_text()
+    assert run.signalled_at is not None, f"no 3 steps seen before the deadline:\n{stderr[-3000:]}"
+    assert run.proc.returncode == 130, stderr[-3000:]
+    assert f"tune-gains --resume {run.out}" in stderr
+    assert temporaries(run.out) == []
+    assert not (run.out / "gains.json").exists()
+    # The checkpoint loads, with the run's config, and is consistent: as many history rows as
+    # optimizer steps taken (otherwise a resumed run would lose a row).
+    assert train.read_checkpoint_config(run.out) == run.cfg
+    spec = WeightSpec(run.cfg.weights.sharing, run.cfg.weights.q_form)
+    params0 = init_params(jglocal.paper_weights(run.cfg.weights.init), spec)
+    optimizer = train.make_optimizer(run.cfg.optimizer, run.cfg.steps)
+    state, best, meta = train.load_checkpoint(run.out, train.init_state(params0, optimizer),
+                                              params0)
+    steps = int(state.step)
+    assert steps >= run.signalled_at
+    assert len(meta["history"]) == steps == len(history(run.out))
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves(state))
+    assert not np.allclose(np.asarray(state.params.q), np.asarray(params0.q))
+
+
+# --------------------------------------------------------------------------- atomic outputs
+def test_a_failed_rename_keeps_the_previous_file(tmp_path, monkeypatch):
+    path = tmp_path / "gains.json"
+    train.atomic_write_text(path, "previous")
+
+    def failing_replace(src, dst):
+        raise OSError("simulated crash before the rename")
+
+    monkeypatch.setattr(train.os, "replace", failing_replace)
+    with pytest.raises(OSError, match="simulated"):
+        train.atomic_write_text(path, "new content")
+    monkeypatch.undo()
+    assert path.read_text() == "previous"
+    assert temporaries(tmp_path) == []
+
+
+def test_a_write_failing_midway_keeps_the_previous_file(tmp_path, monkeypatch):
+    path = tmp_path / "history.csv"
+    train.atomic_write_text(path, "previous")
+    fdopen = os.fdopen
+
+    class HalfWriter:
+        """Writes half the data, then fails (a full disk)."""
+
+        def __init__(self, fh):
+            self.fh = fh
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.fh.close()
+
+        def write(self, data):
+            self.fh.write(data[: len(data) // 2])
+            self.fh.flush()
+            raise OSError("simulated: no space left on device")
+
+    monkeypatch.setattr(train.os, "fdopen", lambda fd, mode: HalfWriter(fdopen(fd, mode)))
+    with pytest.raises(OSError, match="no space"):
+        train.atomic_write_text(path, "a longer new content that does not fit")
+    monkeypatch.undo()
+    assert path.read_text() == "previous"
+    assert temporaries(tmp_path) == []
+
+
+def test_a_crash_while_checkpointing_keeps_the_previous_checkpoint(tiny_run, tmp_path,
+                                                                   monkeypatch):
+    out = tmp_path / "run"
+    shutil.copytree(tiny_run.out, out)
+    before = snapshot(out)
+    spec = WeightSpec()
+    params0 = init_params(jglocal.paper_weights("fig5"), spec)
+    state = train.init_state(params0, train.make_optimizer(TINY.optimizer, TINY.steps))
+
+    def failing_replace(src, dst):
+        raise OSError("simulated crash before the rename")
+
+    monkeypatch.setattr(train.os, "replace", failing_replace)
+    with pytest.raises(OSError):
+        train.save_checkpoint(out, state, params0, {"history": []})
+    with pytest.raises(OSError):
+        train.write_history(out / "history.csv", [])
+    monkeypatch.undo()
+    assert snapshot(out) == before  # same files, same bytes, untouched
+    assert train.read_checkpoint_config(out) == TINY
+
+
+# ---------------------------------------------------------------------------- resume errors
+def test_resume_without_checkpoint_exits_2(tmp_path, capsys):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert cli.main(["--resume", str(empty), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "no checkpoint" in err and str(empty) in err
+    assert list(empty.iterdir()) == []
+    missing = tmp_path / "missing"
+    assert cli.main(["--resume", str(missing), "--quiet"]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+    assert not missing.exists()
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["--scenarios", "8"], "--scenarios"),
+    (["--seed", "1"], "--seed"),
+    (["--heldout", "16"], "--heldout"),
+    (["--config", "x.toml"], "--config"),
+])
+def test_resume_cannot_change_the_run(tiny_run, capsys, argv, flag):
+    before = snapshot(tiny_run.out)
+    assert cli.main(["--resume", str(tiny_run.out), *argv, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert flag in err and "resume" in err, err
+    assert snapshot(tiny_run.out) == before
+
