@@ -250,8 +250,15 @@ def soft_step_info(
     temperature,
     rise_limits=(0.1, 0.9),
     settling_threshold=0.02,
+    settling_temperature=None,
 ) -> StepInfo:
     """Smooth surrogates of the interpolated :func:`step_info` metrics (D9).
+
+    ``settling_temperature`` (default: ``temperature``) is the temperature of the settling
+    surrogate alone. It must be well below ``settling_threshold``: inside the band each sample
+    still drains the soft "stayed inside" survival by about ``exp(-threshold / k)`` (times
+    its weight ``dt / min dt``), so at ``k`` comparable to the band the surrogate sits at the
+    end of the record and carries no gradient. ``threshold / 20`` is a safe choice.
 
     ``temperature = k > 0`` is in units of the normalized response ``z``; every field converges
     to ``step_info(..., interpolate=True)`` as ``k -> 0`` and is differentiable in ``y``,
@@ -283,8 +290,9 @@ def soft_step_info(
     lo, hi = rise_limits
     rise = _soft_first_reach(t, z, hi, k) - _soft_first_reach(t, z, lo, k)
 
-    err = jnp.sqrt((z - 1.0) ** 2 + (1e-3 * k) ** 2)
-    final_stay = _soft_first_reach(t[-1] - t[::-1], err[::-1], settling_threshold, k)
+    k_s = k if settling_temperature is None else settling_temperature
+    err = jnp.sqrt((z - 1.0) ** 2 + (1e-3 * k_s) ** 2)
+    final_stay = _soft_first_reach(t[-1] - t[::-1], err[::-1], settling_threshold, k_s)
     settling = (t[-1] - t0) - final_stay  # final_stay: soft length of the last stay inside
 
     w = jax.nn.softmax(z / k, axis=0)

@@ -281,7 +281,7 @@ def objective_value_and_grad(problem):
     nominal, spec, params0, scenarios, _ = problem
     out = {}
     for how in AGGREGATES:
-        cfg = ObjectiveConfig(grid="quick", aggregate=how)
+        cfg = ObjectiveConfig(grid="quick", aggregate=how, **SMOOTH)
         fn = jax.jit(jax.value_and_grad(
             lambda p, s, c=cfg: objective(p, s, nominal, spec, c), has_aux=True))
         (loss, aux), grad = fn(params0, scenarios)
@@ -290,7 +290,13 @@ def objective_value_and_grad(problem):
 
 
 #: scenario_terms ignores the aggregation settings: one config, hence one compilation.
-TERMS_CFG = ObjectiveConfig(grid="quick")
+# The finite-difference checks use one temperature for every surrogate. The default settling
+# surrogate runs much colder (1e-3, below the 2 % band: warmer, it saturates and carries no
+# gradient), which gives the objective kinks at the time-grid scale that 5-point stencils of
+# width 1e-2 (and 2e-3) straddle: 4.6e-4 (1.2e-3) relative disagreement measured. The gradient
+# code path is the same; only the function's smoothness differs.
+SMOOTH = {"settling_temperature": 0.05}
+TERMS_CFG = ObjectiveConfig(grid="quick", **SMOOTH)
 
 
 def loop_terms(terms_fn, params, scenarios, nominal, spec) -> list:
@@ -347,7 +353,7 @@ def stencil_losses(problem, one_scenario_terms):
 def test_objective_gradient_matches_finite_differences(problem, objective_value_and_grad,
                                                        stencil_losses, one_scenario_terms, how):
     nominal, spec, params0, scenarios, _ = problem
-    cfg = ObjectiveConfig(grid="quick", aggregate=how)
+    cfg = ObjectiveConfig(grid="quick", aggregate=how, **SMOOTH)
     _, _, grad = objective_value_and_grad[how]
     g, _ = ravel_pytree(grad)
     g = np.asarray(g)

@@ -84,6 +84,8 @@ class ObjectiveConfig:
     aggregate: ``"mean"``, ``"worst"`` (soft max with ``worst_temperature``) or ``"cvar"`` (mean
     of the worst ``1 - cvar_alpha`` fraction);
     temperature: surrogate temperature (normalized response units, D9);
+    settling_temperature: the settling surrogate's own temperature, well below the 2 % band
+    (at 0.05 the settling surrogate saturates at the end of the record: no gradient);
     grid: ``"quick"`` or ``"default"`` time grid of :mod:`jglocal.section5`.
     """
 
@@ -102,6 +104,7 @@ class ObjectiveConfig:
     cvar_alpha: float = 0.8
     worst_temperature: float = 0.5
     temperature: float = 0.05
+    settling_temperature: float = 0.001
     grid: str = "quick"
 
 
@@ -160,6 +163,7 @@ _POSITIVE = {
     "steps", "checkpoint_every", "scenarios.count", "scenarios.heldout",
     "objective.rise_scale_ms", "objective.overshoot_scale_pct", "objective.settling_scale_ms",
     "objective.torque_scale", "objective.temperature", "objective.worst_temperature",
+    "objective.settling_temperature",
     "objective.overshoot_cap_pct", "optimizer.learning_rate", "optimizer.clip_norm",
     "optimizer.patience",
 }

@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jglocal import metrics
@@ -56,6 +57,8 @@ def evaluate(weights: Weights, scenarios: Scenario, nominal: Plant,
              segments=s5.DEFAULT_GRID, chunk: int = 256) -> ScenarioMetrics:
     """Exact metrics of ``weights`` on every scenario of the batch (in chunks of ``chunk``)."""
     count = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
+    # Arrays, not Python floats, so the paper's and the tuned weights share one compilation.
+    weights = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=float), weights)
     parts = []
     for start in range(0, count, chunk):
         part = jax.tree_util.tree_map(lambda x, s=start: x[s:s + chunk], scenarios)

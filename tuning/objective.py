@@ -72,7 +72,8 @@ def scenario_terms(
     d = design_from_linear(linearize(plant), weights, plant.K, plant.Gamma)
     r = s5.simulate(d, s5.targets(plant.num_wheels), grid_of(cfg))
     y, y_final = s5.force_signals(r)
-    m = metrics.soft_step_info(r.t, y, 0.0, y_final, temperature=cfg.temperature)
+    m = metrics.soft_step_info(r.t, y, 0.0, y_final, temperature=cfg.temperature,
+                               settling_temperature=cfg.settling_temperature)
     tau_T = 0.01 * cfg.torque_scale  # soft max over time and wheels of |T|
     peak_torque = tau_T * jax.nn.logsumexp(jnp.abs(r.u) / tau_T)
     soft = (

@@ -105,6 +105,7 @@ def plot_loss(history: list[dict], path: Path) -> None:
     axes[1].set_xlabel("step")
     axes[1].legend()
     axes[1].grid(alpha=0.3)
+    fig.suptitle("Tuning on training scenarios, SPEC D8 plant (assumed)", fontsize=10)
     write_figure(fig, path)
 
 
@@ -151,6 +152,6 @@ def plot_distributions(results: dict[str, ScenarioMetrics], path: Path) -> None:
         ax.set_title(metric.replace("_", " "))
         ax.set_yscale("log" if metric != "overshoot_pct" else "linear")
         ax.grid(alpha=0.3)
-    fig.suptitle("Held-out friction scenarios (all wheels, F_x and F_y): exact metrics",
-                 fontsize=10)
+    fig.suptitle("Held-out friction scenarios (all wheels, F_x and F_y): exact metrics; "
+                 "SPEC D8 plant (assumed)", fontsize=10)
     write_figure(fig, path)
