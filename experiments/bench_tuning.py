@@ -298,8 +298,11 @@ def main(argv=None) -> int:
     parser.add_argument("--chunk", type=int, default=1024,
                         help="largest batch per call; bigger S runs in chunks (memory)")
     parser.add_argument("--json", help="also write the figures to this JSON file")
+    parser.add_argument("--sizes", type=int, nargs="+", help="scenario batch sizes to time")
     args = parser.parse_args(argv)
     sizes = (16, 64, 256) if args.quick else (64, 1024, 8192)
+    if args.sizes:
+        sizes = tuple(args.sizes)
     repeats = 3 if args.quick else 5
     n_base = args.baseline_scenarios or (4 if args.quick else 8)
 
