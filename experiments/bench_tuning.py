@@ -8,19 +8,18 @@ the same run (machines are noisy):
 1. **Baseline** (what a scipy + python-control user would write), per scenario: central finite
    differences over the 14 log-weights (28 loss evaluations, plus 1 for the value); each
    evaluation solves the four local CAREs with ``scipy.linalg.solve_continuous_are``, builds
-   the hierarchical gain ``F = -(R_l^{-1} + R_g + R_pg) B^T P_l`` (eq. 9, SPEC D5) with numpy,
-   simulates the Sec. V error-coordinate regulation (D7) with ``scipy.linalg.expm`` on the
-   same time grid (``jglocal.section5.QUICK_GRID``), runs ``control.step_info`` on each of the
-   eight force signals and forms the same loss as :mod:`tuning.objective` with exact metrics in
-   place of the surrogates (rise / 1 ms + overshoot / 10 % + 0.2 settling / 10 ms + the hard
-   penalties). The linearized matrices come from :func:`jglocal.linearize.linearize` of
-   :func:`jglocal.params.with_scenario`, computed once per scenario outside the timed region.
-   It is timed on a handful of scenarios (the tuner's training batch of 4, or 8 without
-   ``--quick``); its rate is scenario-gradients per second.
+   the hierarchical gain ``F = -(R_l^{-1} + R_g + R_pg) B^T P_l`` (eq. 9, SPEC D5) with
+   numpy, simulates the Sec. V error-coordinate regulation (D7) with ``scipy.linalg.expm`` on
+   the objective's own scoring grid (``grid_of(cfg)``), runs ``control.step_info`` on each of
+   the eight force signals and forms the same loss as :mod:`tuning.objective` with exact
+   metrics in place of the surrogates (rise / 1 ms + overshoot / 10 % + 0.2 settling / 10 ms
+   + the hard penalties). The linearized matrices come from ``linearize(with_scenario(...))``,
+   computed once per scenario outside the timed region. It is timed on a handful of scenarios
+   (4, or 8 without ``--quick``); its rate is scenario-gradients per second.
 2. **Ours**: one ``jax.jit(jax.value_and_grad(tuning.objective.objective, has_aux=True))``
    over S training scenarios (the tuner's own batch of that size: :mod:`tuning.scenarios`,
    seed 0, a quarter of them the named scenarios) with the
-   default :class:`~tuning.config.ObjectiveConfig` (quick grid); S = 64, 1024, 8192
+   default :class:`~tuning.config.ObjectiveConfig` (its coarse grid); S = 64, 1024, 8192
    (``--quick``: 16, 64, 256). Compile time is reported separately; steady-state times are
    medians of repeated calls. Batches above ``--chunk`` (default 1024) run as equal chunks
    through the same compiled function and their means are averaged, which is the full-batch
@@ -311,7 +310,7 @@ def main(argv=None) -> int:
           f"({len(jax.devices())} device(s)), float64; SPEC D8 plant (assumed)")
     nominal = jglocal.default_plant()
     spec = WeightSpec()  # paper sharing, diagonal Q: 14 log-weights
-    cfg = ObjectiveConfig()  # default objective, quick grid
+    cfg = ObjectiveConfig()  # default objective and scoring grid
     params0 = init_params(jglocal.paper_weights("fig5"), spec)
     theta, _ = ravel_pytree(params0)
     def batch(count: int):  # the tuner's own training batch of that size (seed 0)

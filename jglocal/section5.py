@@ -32,6 +32,7 @@ from jglocal.rollout import discretize, rollout_linear
 __all__ = [
     "DEFAULT_GRID",
     "QUICK_GRID",
+    "COARSE_GRID",
     "PAPER_METRICS",
     "Response",
     "targets",
@@ -48,6 +49,10 @@ __all__ = [
 DEFAULT_GRID: tuple[tuple[float, int], ...] = ((1e-5, 2000), (2e-4, 900))
 #: A coarser grid for quick runs and tests (same horizon).
 QUICK_GRID: tuple[tuple[float, int], ...] = ((2e-5, 500), (5e-4, 360))
+#: The tuner's scoring grid: half the samples of QUICK_GRID (40 us steps for the first 10 ms,
+#: then 1 ms). The surrogates cost ~3/4 of a tuning gradient, so this halves it; evaluation
+#: always uses exact metrics on DEFAULT_GRID.
+COARSE_GRID: tuple[tuple[float, int], ...] = ((4e-5, 250), (1e-3, 180))
 
 #: Paper-reported (rise time [ms], overshoot [%]) by figure, wheel class and signal (SPEC D7).
 PAPER_METRICS: dict[tuple[str, str, str], tuple[float, float]] = {

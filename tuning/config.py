@@ -86,7 +86,9 @@ class ObjectiveConfig:
     temperature: surrogate temperature (normalized response units, D9);
     settling_temperature: the settling surrogate's own temperature, well below the 2 % band
     (at 0.05 the settling surrogate saturates at the end of the record: no gradient);
-    grid: ``"quick"`` or ``"default"`` time grid of :mod:`jglocal.section5`.
+    grid: ``"coarse"`` (430 samples, the default), ``"quick"`` (860) or ``"default"`` (2900)
+    time grid of :mod:`jglocal.section5` for the surrogates; evaluation always uses exact
+    metrics on the default grid.
     """
 
     rise_weight: float = 1.0
@@ -105,7 +107,7 @@ class ObjectiveConfig:
     worst_temperature: float = 0.5
     temperature: float = 0.05
     settling_temperature: float = 0.001
-    grid: str = "quick"
+    grid: str = "coarse"
 
 
 @dataclass(frozen=True)
@@ -153,7 +155,7 @@ _CHOICES = {
     "weights.sharing": ("paper", "per_wheel"),
     "weights.q_form": ("diag", "cholesky"),
     "objective.aggregate": ("mean", "worst", "cvar"),
-    "objective.grid": ("quick", "default"),
+    "objective.grid": ("coarse", "quick", "default"),
     "optimizer.name": ("adam", "adamw", "sgd"),
     "optimizer.schedule": ("constant", "cosine", "warmup_cosine"),
     "objective_kind": ("section5",),

@@ -56,7 +56,7 @@ class ScenarioTerms(NamedTuple):
 
 
 def grid_of(cfg: ObjectiveConfig):
-    return s5.QUICK_GRID if cfg.grid == "quick" else s5.DEFAULT_GRID
+    return {"coarse": s5.COARSE_GRID, "quick": s5.QUICK_GRID, "default": s5.DEFAULT_GRID}[cfg.grid]
 
 
 def scenario_terms(
