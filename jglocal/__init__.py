@@ -4,8 +4,9 @@ Pipeline (one module per stage, STYLE):
 ``params -> friction -> wheel (eq. 4) -> linearize (jacfwd, D2) -> riccati (CARE, implicit
 gradient) -> hlqr (eqs. 12-19) -> rollout (lax.scan) -> metrics / surrogates -> section5``.
 
-Importing jglocal does not change JAX's global configuration: enable float64 in your entry
-point (``jax.config.update("jax_enable_x64", True)``) for design and gradients (SPEC sec. 8).
+Importing jglocal does not change JAX's global configuration: call
+``jglocal.runtime.configure()`` in your entry point (script, notebook, test session) to turn on
+float64 for design and gradients (SPEC sec. 8).
 """
 
 from jglocal import (
