@@ -2,7 +2,9 @@
 
 Pipeline (one module per stage, STYLE):
 ``params -> friction -> wheel (eq. 4) -> linearize (jacfwd, D2) -> riccati (CARE, implicit
-gradient) -> hlqr (eqs. 12-19) -> rollout (lax.scan) -> metrics / surrogates -> section5``.
+gradient) -> hlqr (eqs. 12-19) -> rollout (lax.scan) -> metrics / surrogates -> section5``,
+and at the vehicle level ``vehicle (nonlinear plant) -> trajectory -> upper (tracking,
+allocation) -> lower (the hierarchical LQR on the plant) -> closed_loop (simulation)``.
 
 Importing jglocal does not change JAX's global configuration: call
 ``jglocal.runtime.configure()`` in your entry point (script, notebook, test session) to turn on
@@ -10,14 +12,19 @@ float64 for design and gradients (SPEC sec. 8).
 """
 
 from jglocal import (
+    closed_loop,
     friction,
     hlqr,
     linearize,
+    lower,
     metrics,
     params,
     riccati,
     rollout,
     section5,
+    trajectory,
+    upper,
+    vehicle,
     wheel,
 )
 from jglocal.friction import Burckhardt, surface
@@ -34,6 +41,7 @@ from jglocal.params import (
     paper_weights,
     ring_graph,
     symmetric_plant,
+    vehicle_weights,
 )
 from jglocal.riccati import CareError, CareSolution, CareStatus, solve_care
 
@@ -49,6 +57,11 @@ __all__ = [
     "rollout",
     "metrics",
     "section5",
+    "vehicle",
+    "trajectory",
+    "upper",
+    "lower",
+    "closed_loop",
     "Burckhardt",
     "surface",
     "Vehicle",
@@ -59,6 +72,7 @@ __all__ = [
     "default_plant",
     "symmetric_plant",
     "paper_weights",
+    "vehicle_weights",
     "information_structure",
     "complete_graph",
     "ring_graph",

@@ -37,6 +37,7 @@ __all__ = [
     "default_plant",
     "symmetric_plant",
     "paper_weights",
+    "vehicle_weights",
     "wheel_signs",
     "is_concrete",
     "check_plant",
@@ -224,6 +225,23 @@ def paper_weights(name: str = "fig4", num_wheels: int = 4) -> Weights:
     Q = jnp.asarray(scales[:, None, None] * np.eye(N_STATES))
     R = jnp.full((num_wheels, N_INPUTS, N_INPUTS), 10.0)
     return Weights(Q=Q, R=R, r_g1=0.01, r_g2=0.01, r_pg1=0.01, r_pg2=0.01)
+
+
+def vehicle_weights(q_force: float = 1e-2, q_slip: float = 1e4, R: float = 1.0,
+                    r_global: float = 0.01, num_wheels: int = 4) -> Weights:
+    """Weights scaled for the closed-loop vehicle (:mod:`jglocal.closed_loop`), an assumption.
+
+    ``Q_i = diag(q_force, q_force, q_slip, q_slip)``, ``R_i = R`` and all four global weights
+    ``r_global``. On the D8 design plant they give torque gains of about 0.06 N m per N of force
+    error and 90 N m per unit of slip error (slip poles of a few hundred rad/s). The Sec. V
+    weights (:func:`paper_weights`) give gains near 6e5 N m per unit: any real motor saturates
+    and the torque loop turns bang-bang (docs/vehicle_model.md)."""
+    Q = np.diag([q_force, q_force, q_slip, q_slip])
+    return Weights(
+        Q=jnp.asarray(np.broadcast_to(Q, (num_wheels, N_STATES, N_STATES)).copy()),
+        R=jnp.full((num_wheels, N_INPUTS, N_INPUTS), float(R)),
+        r_g1=r_global, r_g2=r_global, r_pg1=r_global, r_pg2=r_global,
+    )
 
 
 # ----------------------------------------------------------------------------------------------

@@ -4,6 +4,8 @@
   simulated by exact discretization, ``e_{k+1} = expm(A_cl dt) e_k``: exact at any step, so the
   step only sets the sampling of the response, not its accuracy (poles reach 1e4-1e5 rad/s at
   the paper's weights, SPEC D8).
+* Stiff nonlinear fields (the vehicle plant under high-gain wheel control, :mod:`jglocal.vehicle`)
+  use :func:`rosenbrock2_step`, a linearly implicit, L-stable second-order method.
 * Nonlinear or time-varying fields (eq. 4 with scheduling variables that move) use a
   fixed-step classical Runge-Kutta 4 integrator. RK4 is stable for ``|lambda| dt < 2.78`` on
   real poles: choose ``dt`` below ``2.5 / |fastest pole|``; :func:`rk4_stable_step` says so.
@@ -30,6 +32,7 @@ __all__ = [
     "rollout_rk4",
     "rk4_stable_step",
     "simulate_network",
+    "rosenbrock2_step",
 ]
 
 
@@ -117,3 +120,30 @@ def simulate_network(
     X = rollout_rk4(field, x0, t)
     U = jax.vmap(control)(X)
     return X, U
+
+
+#: ROS2's parameter ``gamma = 1 + 1/sqrt(2)``: L-stable, second order.
+ROS2_GAMMA = 1.0 + 1.0 / jnp.sqrt(2.0)
+
+
+def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
+                     J: Array | None = None) -> Array:
+    """One step of the two-stage Rosenbrock method ROS2 for ``dx/dt = field(x)``.
+
+    ``W = I - gamma dt J``, ``k1 = W^{-1} field(x)``, ``k2 = W^{-1} (field(x + dt k1) - 2 k1)``,
+    ``x+ = x + dt (3 k1 + k2) / 2`` with ``gamma = 1 + 1/sqrt(2)`` (Verwer, Spee, Blom and
+    Hundsdorfer, SIAM J. Sci. Comput. 20, 1999). It is L-stable, so modes far faster than
+    ``1/dt`` (tire-slip loops under high-gain control) are damped rather than amplified, and it
+    is second order for any ``J`` (a W-method); ``J`` defaults to the exact Jacobian
+    ``jacfwd(field)(x)``. One LU factorization and two solves per step, no Newton iteration:
+    cost is fixed, so it scans and vmaps. Time-varying inputs are held over the step by the
+    caller (zero-order hold).
+    """
+    if J is None:
+        J = jax.jacfwd(field)(x)
+    n = x.shape[0]
+    W = jnp.eye(n, dtype=x.dtype) - (ROS2_GAMMA * dt) * J
+    lu = jsl.lu_factor(W)
+    k1 = jsl.lu_solve(lu, field(x))
+    k2 = jsl.lu_solve(lu, field(x + dt * k1) - 2.0 * k1)
+    return x + dt * (1.5 * k1 + 0.5 * k2)

@@ -1,0 +1,349 @@
+"""Closed-loop simulation of the vehicle: upper layer + hierarchical LQR lower layer + plant.
+
+One scenario, one maneuver; batch with ``jax.vmap`` (over roads, controllers or
+trajectories); jitted at this boundary. Time stepping is ``lax.scan`` with the L-stable
+Rosenbrock method :func:`jglocal.rollout.rosenbrock2_step` at a fixed step ``dt`` (default
+:data:`DEFAULT_DT` = 2 ms; tests/test_vehicle.py shows that halving it changes the path by far
+less than the tracking error). The lower layer (the hierarchical LQR torque loop, where the
+stiffness is) acts continuously inside the integrated field; the upper layer is a sampled
+controller that runs once per step (``1 / dt`` = 500 Hz by default, zero-order hold), as upper
+layers do on real vehicles. The scheduled variant holds its lower-layer gains for
+``schedule_every`` steps between redesigns.
+
+Outputs are plain arrays, time axis first. A step that produced a non-finite state is not
+taken: the state freezes and ``status`` carries :data:`NONFINITE` (never NaN in the state).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from jglocal.lower import (
+    ScheduleLimits,
+    design_gain,
+    feedforward,
+    schedule_point,
+    torque_command,
+    wheel_coordinates,
+)
+from jglocal.params import Plant, Weights, check_plant, check_weights, is_concrete
+from jglocal.rollout import rosenbrock2_step
+from jglocal.trajectory import Trajectory, check_trajectory, evaluate
+from jglocal.upper import TrackingGains, UpperCommand, upper_layer
+from jglocal.vehicle import Chassis, Road, check_chassis, check_road, outputs, vehicle_field
+
+__all__ = [
+    "Controller",
+    "VehicleRun",
+    "RunMetrics",
+    "DEFAULT_DT",
+    "NONFINITE",
+    "DESIGN_FAILED",
+    "closed_loop_field",
+    "lower_layer_torque",
+    "make_controller",
+    "DEFAULT_TORQUE_LIMIT",
+    "simulate",
+    "run_metrics",
+    "num_steps_for",
+    "simulate_many",
+    "stack_roads",
+]
+
+DEFAULT_DT = 2e-3  # s; see the module docstring and tests/test_vehicle.py (step halving)
+
+NONFINITE = 1  # a step produced a non-finite state; the state froze there
+DESIGN_FAILED = 2  # a scheduled redesign failed; the previous gains were kept
+
+
+class Controller(NamedTuple):
+    """Everything the two layers need (a pytree; vmappable over any leaf).
+
+    tracking: upper-layer gains; gain: ``[N, 4N]`` fixed lower-layer network gain (eq. 9);
+    weights and design_plant: used by the scheduled variant, which redesigns on
+    ``design_plant`` at the current operating point; torque_limit: ``T_max`` [N m];
+    belief: the road the controller assumes (allocation limits and slip references).
+    """
+
+    tracking: TrackingGains
+    gain: Array
+    weights: Weights
+    design_plant: Plant
+    torque_limit: Array | float
+    belief: Road
+
+
+class VehicleRun(NamedTuple):
+    """A simulated run (T steps). ``t [T+1]``; ``x [T+1, 6 + 2N]`` plant states;
+    ``ref [T+1, 3]`` reference poses; ``torque [T+1, N]``, ``slip [T+1, N]``,
+    ``F_ref [T+1, N]``, ``slip_ref [T+1, N]`` evaluated at each sample; ``status`` scalar int
+    (0 = OK, else :data:`NONFINITE` / :data:`DESIGN_FAILED` bits)."""
+
+    t: Array
+    x: Array
+    ref: Array
+    torque: Array
+    slip: Array
+    F_ref: Array
+    slip_ref: Array
+    status: Array
+
+
+def lower_layer_torque(x: Array, cmd: UpperCommand, chassis: Chassis, road: Road,
+                       ctrl: Controller, gain: Array, phi_s: Array) -> Array:
+    """``[N]`` lower-layer torques at plant state ``x`` for the upper layer's command ``cmd``."""
+    out = outputs(x, chassis, road)
+    F = x[6 + road.F_N.shape[0]:]
+    xw = wheel_coordinates(F, out.slip, phi_s, chassis.alpha)
+    xw_ref = wheel_coordinates(cmd.F_ref, cmd.slip_ref, phi_s, chassis.alpha)
+    return torque_command(gain, xw, xw_ref, feedforward(cmd.F_ref, chassis.r, chassis.alpha),
+                          ctrl.torque_limit)
+
+
+def closed_loop_field(x: Array, cmd: UpperCommand, chassis: Chassis, road: Road,
+                      ctrl: Controller, gain: Array, phi_s: Array) -> Array:
+    """``dx/dt`` of the plant under the continuous lower layer, for a held upper-layer
+    command ``cmd`` (the upper layer is sampled once per step: module docstring)."""
+    T = lower_layer_torque(x, cmd, chassis, road, ctrl, gain, phi_s)
+    return vehicle_field(x, T, chassis, road)
+
+
+def num_steps_for(traj: Trajectory, dt: float = DEFAULT_DT) -> int:
+    """Steps that cover the trajectory's last waypoint."""
+    return int(np.ceil(float(np.asarray(traj.t)[-1]) / dt - 1e-9))
+
+
+def _check(x0, traj, chassis, road, ctrl, dt, num_steps, schedule_every) -> None:
+    check_chassis(chassis)
+    N = np.shape(road.F_N)[0] if np.ndim(road.F_N) == 1 else -1
+    check_road(road, N)
+    check_road(ctrl.belief, N)
+    check_trajectory(traj)
+    check_plant(ctrl.design_plant)
+    check_weights(ctrl.weights, N)
+    if tuple(np.shape(x0)) != (6 + 2 * N,):
+        raise ValueError(f"x0 must have shape ({6 + 2 * N},), got {np.shape(x0)}")
+    if tuple(np.shape(ctrl.gain)) != (N, 4 * N):
+        raise ValueError(f"controller.gain must have shape ({N}, {4 * N}), got "
+                         f"{np.shape(ctrl.gain)}")
+    if not (isinstance(num_steps, int) and num_steps >= 1):
+        raise ValueError(f"num_steps must be a positive int, got {num_steps!r}")
+    if not (isinstance(schedule_every, int) and schedule_every >= 1):
+        raise ValueError(f"schedule_every must be a positive int, got {schedule_every!r}")
+    if is_concrete(x0, ctrl, dt):
+        if not np.all(np.isfinite(np.asarray(x0))):
+            raise ValueError("x0 contains non-finite values")
+        if not (np.isfinite(float(dt)) and float(dt) > 0):
+            raise ValueError(f"dt must be finite and > 0, got {float(dt)}")
+        T_max = np.asarray(ctrl.torque_limit, dtype=float)
+        if not (np.all(np.isfinite(T_max)) and np.all(T_max >= 0)):
+            raise ValueError(f"controller.torque_limit must be finite and >= 0, got {T_max}")
+        if not np.all(np.isfinite(np.asarray(ctrl.gain))):
+            raise ValueError("controller.gain contains non-finite values (a failed design?)")
+
+
+DEFAULT_LIMITS = ScheduleLimits()
+
+
+def simulate(x0: Array, traj: Trajectory, chassis: Chassis, road: Road, ctrl: Controller, *,
+             dt: float = DEFAULT_DT, num_steps: int | None = None, scheduled: bool = False,
+             schedule_every: int = 20, limits: ScheduleLimits = DEFAULT_LIMITS) -> VehicleRun:
+    """Simulate the closed loop from ``x0 [6 + 2N]`` for ``num_steps`` steps of ``dt``.
+
+    ``num_steps`` defaults to the trajectory's duration. ``scheduled`` redesigns the lower layer
+    every ``schedule_every`` steps at :func:`jglocal.lower.schedule_point` of the current state
+    (``num_steps`` is rounded up to a multiple of it); otherwise ``ctrl.gain`` is used
+    throughout. Inputs are validated in Python (errors name the quantity); vmap over scenarios
+    by calling :func:`simulate_batch` or ``jax.vmap`` of the jitted core.
+    """
+    if num_steps is None:
+        num_steps = num_steps_for(traj, dt)
+    _check(x0, traj, chassis, road, ctrl, dt, num_steps, schedule_every)
+    if not scheduled:
+        schedule_every = num_steps
+    num_blocks = -(-num_steps // schedule_every)
+    return _simulate(x0, traj, chassis, road, ctrl, jnp.asarray(dt), num_blocks,
+                     schedule_every, scheduled, limits)
+
+
+@partial(jax.jit, static_argnums=(6, 7, 8, 9))
+def _simulate(x0, traj, chassis, road, ctrl, dt, num_blocks, block_len, scheduled, limits):
+    return simulate_core(x0, traj, chassis, road, ctrl, dt, num_blocks, block_len, scheduled,
+                         limits)
+
+
+def simulate_core(x0, traj, chassis, road, ctrl, dt, num_blocks: int, block_len: int,
+                  scheduled: bool, limits: ScheduleLimits = DEFAULT_LIMITS) -> VehicleRun:
+    """The traced simulation (no validation): ``num_blocks * block_len`` steps. Pure;
+    vmappable; differentiable in every float leaf of ``ctrl``, ``road`` and ``chassis``."""
+    N = road.F_N.shape[0]
+    z0 = jnp.concatenate([jnp.asarray(x0, dtype=dt.dtype), jnp.zeros((1,), dt.dtype)])
+
+    def gains_at(x):
+        if not scheduled:
+            return ctrl.gain, jnp.zeros((), dt.dtype), jnp.zeros((), jnp.int32)
+        op = schedule_point(x[6:6 + N], x[2], x[5], limits)
+        gain, status = design_gain(ctrl.design_plant._replace(op=op), ctrl.weights)
+        return gain, op.phi, status
+
+    def sample(z, gain, phi_s):
+        x, t = z[:-1], z[-1]
+        ref = evaluate(traj, t)
+        cmd = upper_layer(x, ref, ctrl.tracking, chassis, ctrl.belief)
+        T = lower_layer_torque(x, cmd, chassis, road, ctrl, gain, phi_s)
+        slip = outputs(x, chassis, road).slip
+        return cmd, (x, t, ref.pose, T, slip, cmd.F_ref, cmd.slip_ref)
+
+    def step(carry, _, gain, phi_s):
+        z, status = carry
+        cmd, rec = sample(z, gain, phi_s)
+        field = partial(closed_loop_field, cmd=cmd, chassis=chassis, road=road, ctrl=ctrl,
+                        gain=gain, phi_s=phi_s)
+        x_next = rosenbrock2_step(field, z[:-1], dt)
+        ok = jnp.all(jnp.isfinite(x_next))
+        z_next = jnp.concatenate([jnp.where(ok, x_next, z[:-1]), z[-1:] + dt])
+        status = status | jnp.where(ok, 0, NONFINITE).astype(jnp.int32)
+        return (z_next, status), rec
+
+    def block(carry, _):
+        z, status, gain_prev, phi_prev = carry
+        gain, phi_s, dstatus = gains_at(z[:-1])
+        failed = (dstatus != 0) | ~jnp.all(jnp.isfinite(gain))
+        gain = jnp.where(failed, gain_prev, gain)
+        phi_s = jnp.where(failed, phi_prev, phi_s)
+        status = status | jnp.where(failed, DESIGN_FAILED, 0).astype(jnp.int32)
+        (z, status), recs = jax.lax.scan(partial(step, gain=gain, phi_s=phi_s), (z, status),
+                                         None, length=block_len)
+        return (z, status, gain, phi_s), (recs, gain)
+
+    init = (z0, jnp.zeros((), jnp.int32), jnp.asarray(ctrl.gain, dt.dtype),
+            jnp.zeros((), dt.dtype))
+    (z_end, status, gain_end, phi_end), (recs, _) = jax.lax.scan(block, init, None,
+                                                                 length=num_blocks)
+    recs = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), recs)
+    _, last = sample(z_end, gain_end, phi_end)
+    x, t, ref, T, slip, F_ref, slip_ref = (
+        jnp.concatenate([a, b[None]], axis=0) for a, b in zip(recs, last, strict=True)
+    )
+    return VehicleRun(t=t, x=x, ref=ref, torque=T, slip=slip, F_ref=F_ref, slip_ref=slip_ref,
+                      status=status)
+
+
+class RunMetrics(NamedTuple):
+    """Scalar summaries of a run: position error RMS and max (m), final position error (m),
+    max heading error (rad), peak ``|slip|``, peak ``|T|`` (N m), RMS torque (N m)."""
+
+    rms_path_error: Array
+    max_path_error: Array
+    final_error: Array
+    max_heading_error: Array
+    peak_slip: Array
+    peak_torque: Array
+    rms_torque: Array
+
+
+def run_metrics(run: VehicleRun) -> RunMetrics:
+    """Exact (non-smooth) metrics of a run; vmappable."""
+    e = jnp.linalg.norm(run.x[:, :2] - run.ref[:, :2], axis=-1)
+    dphi = run.x[:, 2] - run.ref[:, 2]
+    e_phi = jnp.abs(jnp.arctan2(jnp.sin(dphi), jnp.cos(dphi)))
+    return RunMetrics(
+        rms_path_error=jnp.sqrt(jnp.mean(e ** 2)),
+        max_path_error=jnp.max(e),
+        final_error=e[-1],
+        max_heading_error=jnp.max(e_phi),
+        peak_slip=jnp.max(jnp.abs(run.slip)),
+        peak_torque=jnp.max(jnp.abs(run.torque)),
+        rms_torque=jnp.sqrt(jnp.mean(run.torque ** 2)),
+    )
+
+
+#: Default torque limit per wheel [N m]: 1.4x what the peak friction on dry concrete can take
+#: (r sin(alpha) mu_peak F_N = 0.05 * 0.707 * 1.0 * 122.6 = 4.3 N m).
+DEFAULT_TORQUE_LIMIT = 6.0
+
+
+def make_controller(weights: Weights, belief: Road, *, design_plant: Plant | None = None,
+                    tracking: TrackingGains | None = None,
+                    torque_limit: float = DEFAULT_TORQUE_LIMIT) -> Controller:
+    """A controller with the fixed lower layer designed once on ``design_plant`` (default: the
+    SPEC D8 plant at the Sec. V operating point, omega_i = 20 rad/s, phi = phi_dot = 0).
+    Raises if that design fails (:func:`jglocal.hlqr.design` names the wheel)."""
+    from jglocal.hlqr import design
+    from jglocal.params import default_plant
+    from jglocal.upper import default_tracking
+
+    design_plant = default_plant() if design_plant is None else design_plant
+    d = design(design_plant, weights)
+    return Controller(
+        tracking=default_tracking() if tracking is None else tracking,
+        gain=d.F, weights=weights, design_plant=design_plant,
+        torque_limit=jnp.asarray(torque_limit, dtype=float), belief=belief,
+    )
+
+
+def stack_roads(roads) -> Road:
+    """Stack a sequence of :class:`~jglocal.vehicle.Road` into one with a leading batch axis."""
+    return jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(v) for v in a]), *roads)
+
+
+@partial(jax.jit, static_argnums=(6, 7, 8, 9))
+def _many(x0, traj, chassis, roads, ctrl, dt, num_blocks, block_len, scheduled, limits):
+    def one(road):
+        run = simulate_core(x0, traj, chassis, road, ctrl, dt, num_blocks, block_len, scheduled,
+                            limits)
+        return run_metrics(run), run.status
+    return jax.vmap(one)(roads)
+
+
+def simulate_many(x0: Array, traj: Trajectory, chassis: Chassis, roads: Road, ctrl: Controller,
+                  *, dt: float = DEFAULT_DT, num_steps: int | None = None,
+                  scheduled: bool = False, schedule_every: int = 20,
+                  limits: ScheduleLimits = DEFAULT_LIMITS, chunk_size: int = 1024,
+                  progress=None) -> tuple[RunMetrics, np.ndarray]:
+    """Metrics of one maneuver on a batch of roads (every leaf of ``roads`` is ``[B, N]``).
+
+    One vmapped, jitted simulation per chunk of ``chunk_size`` roads (the last chunk is padded,
+    so one compilation serves all); only :class:`RunMetrics` and the status come back, so
+    10,000 scenarios fit in memory. ``progress(done, total)`` is called after each chunk.
+    Returns ``(RunMetrics with [B] leaves, status [B])`` as numpy arrays.
+    """
+    B = int(np.shape(roads.F_N)[0]) if np.ndim(roads.F_N) == 2 else -1
+    if B < 1:
+        raise ValueError(f"roads.F_N must be [B, N] (a batch of roads), got {np.shape(roads.F_N)}")
+    first = jax.tree_util.tree_map(lambda a: a[0], roads)
+    if num_steps is None:
+        num_steps = num_steps_for(traj, dt)
+    _check(x0, traj, chassis, first, ctrl, dt, num_steps, schedule_every)
+    for k, leaf in enumerate(jax.tree_util.tree_leaves(roads)):
+        if not np.all(np.isfinite(np.asarray(leaf))):
+            raise ValueError(f"roads leaf {k} contains non-finite values (scenario "
+                             f"{int(np.argwhere(~np.isfinite(np.asarray(leaf)))[0, 0])})")
+    if np.any(np.asarray(roads.F_N) < 0) or np.any(np.asarray(roads.tau) <= 0):
+        raise ValueError("roads: normal loads must be >= 0 and relaxation times > 0")
+    if not scheduled:
+        schedule_every = num_steps
+    num_blocks = -(-num_steps // schedule_every)
+    chunk = min(int(chunk_size), B)
+    metrics, status = [], []
+    for start in range(0, B, chunk):
+        part = jax.tree_util.tree_map(lambda a, s=start: np.asarray(a)[s:s + chunk], roads)
+        n = int(np.shape(part.F_N)[0])
+        if n < chunk:  # pad with copies of the first road: one compiled shape
+            part = jax.tree_util.tree_map(
+                lambda a, n=n: np.concatenate([a, np.repeat(a[:1], chunk - n, axis=0)]), part)
+        m, st = _many(jnp.asarray(x0, dtype=float), traj, chassis, part, ctrl,
+                      jnp.asarray(dt, dtype=float), num_blocks, schedule_every, scheduled,
+                      limits)
+        metrics.append(jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[:n], m))
+        status.append(np.asarray(st)[:n])
+        if progress is not None:
+            progress(min(start + chunk, B), B)
+    merged = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *metrics)
+    return merged, np.concatenate(status)

@@ -1,0 +1,366 @@
+"""The nonlinear plant: a planar rigid body on four mecanum wheels with slip.
+
+Derivation and assumptions: docs/vehicle_model.md.
+
+State (flat ``[6 + 2N]`` vector, see :class:`VehicleState`)::
+
+    x = [X, Y, phi, Vx, Vy, phi_dot, omega_1..omega_N, F_1..F_N]
+
+with the pose and velocity in the world frame, wheel spins ``omega_i`` (rad/s) and each wheel's
+tire force ``F_i`` (N) along the direction the rollers can transmit. Wheel i sits at body
+position ``p_i = (l_x P_i0, l_y P_i1)`` with ``P = friction.WHEEL_POSITIONS`` (1 front-left,
+2 front-right, 3 rear-right, 4 rear-left) and rollers at ``alpha`` (45 degrees) whose
+handedness is ``s_i = (-1)^i``: the diagonal pairs (1, 3) and (2, 4) share a roller orientation,
+which is the (-1)^i pattern of eq. (4) (SPEC section 1). A roller spins freely about its own
+axis, so the ground force on wheel i is along the body-frame unit vector
+``e_i = (sin alpha, s_i cos alpha)``; with that sign a positive force drives the vehicle forward.
+
+Equations (docs/vehicle_model.md derives them)::
+
+    v_c,i    = R(phi)^T V + phi_dot x p_i                (contact-point velocity, body frame)
+    v_t,i    = e_i . v_c,i                               (ground speed along the force direction)
+    v_w,i    = r omega_i sin(alpha)                      (wheel's circumferential speed, same axis)
+    lambda_i = (v_w - v_t) / sqrt(max(v_w^2, v_t^2) + v_eps^2)       (sign-aware slip ratio)
+    tau_i dF_i/dt  = F_N,i mu_i(lambda_i) - F_i          (eq. 3 with the Burckhardt curve)
+    I_w domega_i/dt = T_i - r sin(alpha) F_i             (eq. 1: torque minus tire reaction)
+    m dV/dt  = R(phi) sum_i F_i e_i
+    I_z d phi_dot/dt = sum_i F_i (p_i x e_i)
+
+The slip ratio is the usual ``(v_w - v_t) / max(|v_w|, |v_t|)`` with the denominator kept above
+``v_eps``: it lies in [-1, 1], is 0 at pure rolling and is well defined at standstill
+(``lambda = 0`` there, no division by zero). Normal loads are static (``m g / N`` unless a
+road sets them) with optional load transfer from the body acceleration when ``h_cg > 0``.
+
+All functions are pure jnp, jittable and vmappable over roads and states.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from jglocal import friction
+from jglocal.params import GRAVITY, is_concrete, wheel_signs
+
+__all__ = [
+    "Chassis",
+    "Road",
+    "VehicleState",
+    "default_chassis",
+    "road_from_scenario",
+    "uniform_road",
+    "check_chassis",
+    "check_road",
+    "pack",
+    "unpack",
+    "state_size",
+    "rest_state",
+    "rolling_state",
+    "wheel_positions",
+    "force_directions",
+    "force_map",
+    "contact_speeds",
+    "slip_ratio",
+    "normal_loads",
+    "vehicle_field",
+    "PlantOutputs",
+    "outputs",
+    "inverse_kinematics",
+    "forward_kinematics",
+    "kinetic_energy",
+    "rotation",
+]
+
+
+class Chassis(NamedTuple):
+    """Rigid-body and wheel constants (SI units).
+
+    m: mass [kg]; I_z: yaw inertia [kg m^2]; r: wheel radius [m]; I_w: wheel spin inertia
+    [kg m^2]; alpha: roller angle [rad]; l_x, l_y: half wheelbase and half track [m];
+    h_cg: height of the centre of mass [m] (0: static normal loads, > 0: load transfer);
+    v_eps: the slip ratio's low-speed regularization [m/s].
+    """
+
+    m: Array | float
+    I_z: Array | float
+    r: Array | float
+    I_w: Array | float
+    alpha: Array | float
+    l_x: Array | float
+    l_y: Array | float
+    h_cg: Array | float
+    v_eps: Array | float
+
+
+class Road(NamedTuple):
+    """What each wheel stands on (every field ``[N]``): Burckhardt curves ``coeffs``, static
+    normal loads ``F_N`` [N] and tire relaxation times ``tau`` [s]."""
+
+    coeffs: friction.Burckhardt
+    F_N: Array
+    tau: Array
+
+
+class VehicleState(NamedTuple):
+    """The state, unpacked: ``pose [3] = (X, Y, phi)``, ``twist [3] = (Vx, Vy, phi_dot)`` in
+    the world frame, ``omega [N]`` wheel spins, ``F [N]`` tire forces along ``e_i``."""
+
+    pose: Array
+    twist: Array
+    omega: Array
+    F: Array
+
+
+#: Nominal tire relaxation time [s] of the plant: SPEC D8's tau_x (the eq. (4) design model keeps
+#: its separate tau_x = 0.01 s and tau_y = 0.02 s; the plant has one force per wheel).
+TAU_NOMINAL = 0.01
+
+
+def default_chassis(*, h_cg: float = 0.0) -> Chassis:
+    """A 50 kg mecanum platform (an assumption, docs/vehicle_model.md).
+
+    The class of small industrial and research mecanum carriers (e.g. a KUKA youBot-size base
+    scaled to SPEC D8's 50 kg): m = 50 kg, r = 0.05 m and I_w = 0.005 kg m^2 from D8;
+    wheelbase 0.5 m and track 0.4 m (l_x = 0.25, l_y = 0.20); I_z of a uniform 0.5 x 0.4 m plate,
+    m (0.5^2 + 0.4^2) / 12 = 1.708 kg m^2; v_eps = 0.05 m/s. ``h_cg > 0`` turns on load transfer
+    (0.15 m is typical for this class).
+    """
+    m, l_x, l_y = 50.0, 0.25, 0.20
+    return Chassis(
+        m=m, I_z=m * ((2 * l_x) ** 2 + (2 * l_y) ** 2) / 12.0, r=0.05, I_w=0.005,
+        alpha=float(np.pi / 4), l_x=l_x, l_y=l_y, h_cg=float(h_cg), v_eps=0.05,
+    )
+
+
+def road_from_scenario(scenario: friction.Scenario, tau: float = TAU_NOMINAL) -> Road:
+    """The road of a friction scenario: its per-wheel curves and loads, ``tau * tau_scale``.
+    (The scenario's operating slip ``lam0`` is a design quantity; the plant does not use it.)"""
+    return Road(
+        coeffs=friction.Burckhardt(*(jnp.asarray(c, dtype=float) for c in scenario.coeffs)),
+        F_N=jnp.asarray(scenario.F_N, dtype=float),
+        tau=tau * jnp.asarray(scenario.tau_scale, dtype=float),
+    )
+
+
+def uniform_road(surfaces="dry_concrete", chassis: Chassis | None = None,
+                 tau: float = TAU_NOMINAL) -> Road:
+    """A road from one surface name (all wheels) or one name per wheel, static loads m g / 4.
+    An unknown surface raises ``ValueError`` naming it."""
+    chassis = default_chassis() if chassis is None else chassis
+    F_N = float(chassis.m) * GRAVITY / 4.0
+    return road_from_scenario(friction.scenario(surfaces, F_N=F_N), tau=tau)
+
+
+# ----------------------------------------------------------------------------------------------
+# Validation (Python, before tracing; STYLE 7)
+
+
+def _finite_positive(name: str, value, *, allow_zero: bool = False) -> None:
+    arr = np.asarray(value, dtype=float)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr}")
+    ok = arr >= 0 if allow_zero else arr > 0
+    if not np.all(ok):
+        where = "" if arr.ndim == 0 else f" (wheel {int(np.argwhere(~ok)[0, 0]) + 1})"
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be {bound}{where}, got {arr}")
+
+
+def check_chassis(chassis: Chassis) -> None:
+    """Every constant scalar and finite; masses, lengths, inertias positive (``h_cg >= 0``)."""
+    for field in Chassis._fields:
+        if np.ndim(getattr(chassis, field)) != 0:
+            raise ValueError(f"chassis.{field} must be a scalar")
+    if not is_concrete(chassis):
+        return
+    for field in ("m", "I_z", "r", "I_w", "l_x", "l_y", "v_eps"):
+        _finite_positive(f"chassis.{field}", getattr(chassis, field))
+    _finite_positive("chassis.h_cg", chassis.h_cg, allow_zero=True)
+    a = float(chassis.alpha)
+    if not (0.0 < a < np.pi / 2):
+        raise ValueError(f"chassis.alpha (roller angle) must be in (0, pi/2), got {a}")
+
+
+def check_road(road: Road, num_wheels: int = 4) -> None:
+    """Shapes ``[N]``; friction coefficients finite with ``c1, c2 > 0``, ``c3 >= 0``; normal
+    loads ``>= 0`` (a lifted wheel, ``F_N = 0``, is allowed: it transmits no force); ``tau > 0``."""
+    for name, value in (("road.F_N", road.F_N), ("road.tau", road.tau),
+                        *((f"road.coeffs.{k}", v) for k, v in zip(
+                            friction.Burckhardt._fields, road.coeffs, strict=True))):
+        if tuple(np.shape(value)) != (num_wheels,):
+            raise ValueError(f"{name} must have shape ({num_wheels},), got {np.shape(value)}")
+    if not is_concrete(road):
+        return
+    _finite_positive("road.F_N (normal load)", road.F_N, allow_zero=True)
+    _finite_positive("road.tau (tire relaxation time)", road.tau)
+    _finite_positive("road.coeffs.c1", road.coeffs.c1)
+    _finite_positive("road.coeffs.c2", road.coeffs.c2)
+    _finite_positive("road.coeffs.c3", road.coeffs.c3, allow_zero=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# State packing
+
+
+def state_size(num_wheels: int = 4) -> int:
+    """``6 + 2 N``."""
+    return 6 + 2 * num_wheels
+
+
+def pack(state: VehicleState) -> Array:
+    """``VehicleState -> [6 + 2N]``."""
+    return jnp.concatenate([jnp.asarray(state.pose), jnp.asarray(state.twist),
+                            jnp.asarray(state.omega), jnp.asarray(state.F)])
+
+
+def unpack(x: Array) -> VehicleState:
+    """``[6 + 2N] -> VehicleState``."""
+    N = (x.shape[-1] - 6) // 2
+    return VehicleState(pose=x[..., 0:3], twist=x[..., 3:6], omega=x[..., 6:6 + N],
+                        F=x[..., 6 + N:6 + 2 * N])
+
+
+def rest_state(pose=(0.0, 0.0, 0.0), num_wheels: int = 4) -> Array:
+    """At rest at ``pose``: zero velocity, wheel spin and tire force."""
+    z = jnp.zeros((num_wheels,))
+    return pack(VehicleState(jnp.asarray(pose, dtype=float), jnp.zeros(3), z, z))
+
+
+def rolling_state(chassis: Chassis, pose, twist, num_wheels: int = 4) -> Array:
+    """Moving with world ``twist`` at ``pose``, every wheel rolling without slip (zero force)."""
+    pose = jnp.asarray(pose, dtype=float)
+    twist = jnp.asarray(twist, dtype=float)
+    body = rotation(pose[2]).T @ twist[:2]
+    omega = inverse_kinematics(chassis, jnp.concatenate([body, twist[2:3]]))
+    return pack(VehicleState(pose, twist, omega, jnp.zeros((num_wheels,))))
+
+
+# ----------------------------------------------------------------------------------------------
+# Geometry
+
+
+def rotation(phi: Array) -> Array:
+    """``R(phi) [2, 2]``: body to world."""
+    c, s = jnp.cos(phi), jnp.sin(phi)
+    return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
+
+
+def wheel_positions(chassis: Chassis) -> Array:
+    """``[N, 2]`` wheel contact points in the body frame (numbering of
+    :data:`jglocal.friction.WHEEL_POSITIONS`)."""
+    P = jnp.asarray(friction.WHEEL_POSITIONS)
+    return P * jnp.stack([jnp.asarray(chassis.l_x), jnp.asarray(chassis.l_y)])
+
+
+def force_directions(chassis: Chassis) -> Array:
+    """``[N, 2]`` body-frame unit vectors ``e_i = (sin alpha, s_i cos alpha)`` along which wheel
+    i transmits force (perpendicular to its roller axes)."""
+    s = jnp.asarray(wheel_signs(len(friction.WHEEL_POSITIONS)))
+    a = jnp.asarray(chassis.alpha)
+    return jnp.stack([jnp.full_like(s, 1.0) * jnp.sin(a), s * jnp.cos(a)], axis=-1)
+
+
+def force_map(chassis: Chassis) -> Array:
+    """``M [3, N]``: body wrench ``(F_x, F_y, M_z) = M F`` of tire forces ``F [N]``."""
+    e = force_directions(chassis)
+    p = wheel_positions(chassis)
+    moment = p[:, 0] * e[:, 1] - p[:, 1] * e[:, 0]
+    return jnp.stack([e[:, 0], e[:, 1], moment])
+
+
+def contact_speeds(chassis: Chassis, state: VehicleState) -> tuple[Array, Array]:
+    """``(v_w [N], v_t [N])``: the wheels' circumferential speeds and the ground speeds of their
+    contact points, both along the force directions ``e_i`` (m/s)."""
+    phi, phi_dot = state.pose[2], state.twist[2]
+    v_body = rotation(phi).T @ state.twist[:2]
+    # v_t = e . (v_body + phi_dot z x p) = e . v_body + phi_dot (p x e), the wrench map's rows.
+    v_t = force_map(chassis).T @ jnp.concatenate([v_body, phi_dot[None]])
+    v_w = chassis.r * state.omega * jnp.sin(chassis.alpha)
+    return v_w, v_t
+
+
+def slip_ratio(v_w: Array, v_t: Array, v_eps) -> Array:
+    """Sign-aware slip ``(v_w - v_t) / sqrt(max(v_w^2, v_t^2) + v_eps^2)`` in [-1, 1].
+
+    Zero at pure rolling and at standstill; positive when the wheel drives (spins faster than
+    the ground moves), negative when it brakes. The kink of ``max`` sits where ``v_w^2 = v_t^2``:
+    at ``v_w = v_t`` it multiplies a zero numerator, so the slip stays differentiable there.
+    """
+    den = jnp.sqrt(jnp.maximum(v_w * v_w, v_t * v_t) + v_eps * v_eps)
+    return (v_w - v_t) / den
+
+
+def normal_loads(chassis: Chassis, road: Road, F: Array) -> Array:
+    """``[N]`` normal loads: static ``road.F_N``, moved by the body acceleration when
+    ``h_cg > 0``: wheel i carries ``F_N,i (1 - h a_x p_x,i / (g l_x) - h a_y p_y,i / (g l_y))``
+    (p: front/left signs), clipped at 0 (a wheel lifts rather than pulls down). The
+    acceleration is the tire forces' (states) over the mass, so nothing is implicit."""
+    a_body = (force_map(chassis)[:2] @ F) / chassis.m
+    P = jnp.asarray(friction.WHEEL_POSITIONS)
+    h = chassis.h_cg
+    factor = 1.0 - h * a_body[0] * P[:, 0] / (GRAVITY * chassis.l_x) \
+        - h * a_body[1] * P[:, 1] / (GRAVITY * chassis.l_y)
+    return jnp.maximum(road.F_N * factor, 0.0)
+
+
+class PlantOutputs(NamedTuple):
+    """Quantities derived from a state (each ``[N]`` unless noted): slip ratio, normal load,
+    steady-state force ``F_N mu(lambda)``, speeds ``v_w, v_t``, and the body-frame wrench
+    ``[3]`` of the tire forces."""
+
+    slip: Array
+    F_N: Array
+    F_ss: Array
+    v_w: Array
+    v_t: Array
+    wrench: Array
+
+
+def outputs(x: Array, chassis: Chassis, road: Road) -> PlantOutputs:
+    """Slip, loads, steady-state tire forces and the body wrench at state ``x [6 + 2N]``."""
+    state = unpack(x)
+    v_w, v_t = contact_speeds(chassis, state)
+    lam = slip_ratio(v_w, v_t, chassis.v_eps)
+    F_N = normal_loads(chassis, road, state.F)
+    F_ss = F_N * friction.mu(road.coeffs, lam)
+    return PlantOutputs(slip=lam, F_N=F_N, F_ss=F_ss, v_w=v_w, v_t=v_t,
+                        wrench=force_map(chassis) @ state.F)
+
+
+def vehicle_field(x: Array, T: Array, chassis: Chassis, road: Road) -> Array:
+    """``dx/dt`` of the plant at state ``x [6 + 2N]`` under wheel torques ``T [N]`` (N m)."""
+    state = unpack(x)
+    out = outputs(x, chassis, road)
+    F_dot = (out.F_ss - state.F) / road.tau  # eq. (3), nonlinear F_bar (SPEC section 7)
+    omega_dot = (T - chassis.r * jnp.sin(chassis.alpha) * state.F) / chassis.I_w  # eq. (1)
+    acc_world = rotation(state.pose[2]) @ out.wrench[:2] / chassis.m
+    yaw_acc = out.wrench[2] / chassis.I_z
+    return jnp.concatenate([state.twist, acc_world, yaw_acc[None], omega_dot, F_dot])
+
+
+# ----------------------------------------------------------------------------------------------
+# Kinematics and energy
+
+
+def inverse_kinematics(chassis: Chassis, body_twist: Array) -> Array:
+    """Wheel speeds ``omega [N]`` that roll without slip at body twist ``(v_x, v_y, phi_dot)``:
+    ``r omega_i sin(alpha) = v_t,i`` (for alpha = 45 degrees the textbook
+    ``omega_i = (v_x + s_i v_y + phi_dot (s_i x_i - y_i)) / r``)."""
+    return force_map(chassis).T @ body_twist / (chassis.r * jnp.sin(chassis.alpha))
+
+
+def forward_kinematics(chassis: Chassis, omega: Array) -> Array:
+    """Least-squares body twist ``(v_x, v_y, phi_dot)`` of wheel speeds ``omega [N]`` (the
+    pseudo-inverse of :func:`inverse_kinematics`)."""
+    J = force_map(chassis).T / (chassis.r * jnp.sin(chassis.alpha))  # [N, 3]
+    return jnp.linalg.solve(J.T @ J, J.T @ omega)
+
+
+def kinetic_energy(x: Array, chassis: Chassis) -> Array:
+    """Translational, yaw and wheel-spin kinetic energy [J]."""
+    state = unpack(x)
+    return 0.5 * (chassis.m * jnp.sum(state.twist[:2] ** 2) + chassis.I_z * state.twist[2] ** 2
+                  + chassis.I_w * jnp.sum(state.omega ** 2))
