@@ -12,6 +12,7 @@ import io
 import json
 from pathlib import Path
 
+import jax.numpy as jnp
 import numpy as np
 
 from jglocal import section5 as s5
@@ -21,13 +22,32 @@ from tuning.config import config_to_dict, dumps_toml
 from tuning.evaluate import METRICS, ScenarioMetrics
 from tuning.train import FitResult, atomic_write_text, versions
 
-__all__ = ["weights_to_json", "design_to_json", "write_gains", "plot_loss", "plot_responses",
-           "plot_distributions", "write_figure"]
+__all__ = ["weights_to_json", "weights_from_json", "load_weights", "design_to_json",
+           "write_gains", "plot_loss", "plot_responses", "plot_distributions", "write_figure"]
 
 
 def weights_to_json(w: Weights) -> dict:
     return {"Q": np.asarray(w.Q).tolist(), "R": np.asarray(w.R).tolist(),
             **{k: float(getattr(w, k)) for k in ("r_g1", "r_g2", "r_pg1", "r_pg2")}}
+
+
+def weights_from_json(data: dict) -> Weights:
+    """Inverse of :func:`weights_to_json`."""
+    return Weights(Q=jnp.asarray(data["Q"], dtype=float), R=jnp.asarray(data["R"], dtype=float),
+                   **{k: float(data[k]) for k in ("r_g1", "r_g2", "r_pg1", "r_pg2")})
+
+
+def load_weights(path: str | Path, which: str = "tuned") -> Weights:
+    """The ``which`` (``"tuned"`` or ``"initial"``) weights of a ``gains.json`` written by
+    ``tune-gains``; ``ValueError`` names a missing file or key."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"gains file {path} does not exist")
+    data = json.loads(path.read_text())
+    key = f"{which}_weights"
+    if key not in data:
+        raise ValueError(f"{path} has no {key!r} entry (keys: {', '.join(sorted(data))})")
+    return weights_from_json(data[key])
 
 
 def design_to_json(plant, w: Weights) -> dict:
