@@ -200,32 +200,33 @@ def simulate_core(x0, traj, chassis, road, ctrl, dt, num_blocks: int, block_len:
         slip = outputs(x, chassis, road).slip
         return cmd, (x, t, ref.pose, T, slip, cmd.F_ref, cmd.slip_ref)
 
-    def step(carry, _, gain, phi_s):
-        z, status = carry
+    # Status flags are recorded per step and reduced after the scans, not carried: an integer
+    # bit set in the scan carry made XLA's CPU compiler crash (segfault) under reverse-mode
+    # differentiation (jax 0.10.2).
+    def step(z, _, gain, phi_s):
         cmd, rec = sample(z, gain, phi_s)
         field = partial(closed_loop_field, cmd=cmd, chassis=chassis, road=road, ctrl=ctrl,
                         gain=gain, phi_s=phi_s)
         x_next = rosenbrock2_step(field, z[:-1], dt)
         ok = jnp.all(jnp.isfinite(x_next))
         z_next = jnp.concatenate([jnp.where(ok, x_next, z[:-1]), z[-1:] + dt])
-        status = status | jnp.where(ok, 0, NONFINITE).astype(jnp.int32)
-        return (z_next, status), rec
+        return z_next, (rec, ok)
 
     def block(carry, _):
-        z, status, gain_prev, phi_prev = carry
+        z, gain_prev, phi_prev = carry
         gain, phi_s, dstatus = gains_at(z[:-1])
         failed = (dstatus != 0) | ~jnp.all(jnp.isfinite(gain))
         gain = jnp.where(failed, gain_prev, gain)
         phi_s = jnp.where(failed, phi_prev, phi_s)
-        status = status | jnp.where(failed, DESIGN_FAILED, 0).astype(jnp.int32)
-        (z, status), recs = jax.lax.scan(partial(step, gain=gain, phi_s=phi_s), (z, status),
-                                         None, length=block_len)
-        return (z, status, gain, phi_s), (recs, gain)
+        z, (recs, ok) = jax.lax.scan(partial(step, gain=gain, phi_s=phi_s), z, None,
+                                     length=block_len)
+        return (z, gain, phi_s), (recs, ok, failed)
 
-    init = (z0, jnp.zeros((), jnp.int32), jnp.asarray(ctrl.gain, dt.dtype),
-            jnp.zeros((), dt.dtype))
-    (z_end, status, gain_end, phi_end), (recs, _) = jax.lax.scan(block, init, None,
-                                                                 length=num_blocks)
+    init = (z0, jnp.asarray(ctrl.gain, dt.dtype), jnp.zeros((), dt.dtype))
+    (z_end, gain_end, phi_end), (recs, ok, failed) = jax.lax.scan(block, init, None,
+                                                                  length=num_blocks)
+    status = (jnp.where(jnp.all(ok), 0, NONFINITE)
+              + jnp.where(jnp.any(failed), DESIGN_FAILED, 0)).astype(jnp.int32)
     recs = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), recs)
     _, last = sample(z_end, gain_end, phi_end)
     x, t, ref, T, slip, F_ref, slip_ref = (

@@ -8,8 +8,11 @@ plant in the design model's coordinates (docs/vehicle_model.md, "Coordinates")::
     x_i = [F_i cos theta_i, F_i sin theta_i, lambda_i cos theta_i, lambda_i sin theta_i],
     theta_i = alpha + s_i phi_s
 
-where ``phi_s`` is the heading the gains were designed for (0 for the fixed design, so the
-components are body-frame ones), and applies eq. (9) in error coordinates (SPEC D7) with a
+where ``phi_s`` is the heading the gains were designed for (0 for the fixed design). The map
+is a per-wheel scaling of the plant's scalar force and slip onto eq. (4)'s two components
+(at phi_s = 0 both get 1/sqrt(2)); it is not a body- or world-frame decomposition, because eq.
+(4)'s components are not those of the physical force either (docs/vehicle_model.md,
+"Coordinates"). The controller applies eq. (9) in error coordinates (SPEC D7) with a
 steady-state feed-forward from eq. (1)::
 
     T = sat(T_ff + F (x - x*)),   T_ff,i = r sin(alpha) F*_i,   |T_i| <= T_max

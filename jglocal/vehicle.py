@@ -27,7 +27,8 @@ Equations (docs/vehicle_model.md derives them)::
     I_z d phi_dot/dt = sum_i F_i (p_i x e_i)
 
 The slip ratio is the usual ``(v_w - v_t) / max(|v_w|, |v_t|)`` with the denominator kept above
-``v_eps``: it lies in [-1, 1], is 0 at pure rolling and is well defined at standstill
+``v_eps``: it lies in [-1, 1] unless a wheel spins against the motion (then up to +/-2), is 0
+at pure rolling and is well defined at standstill
 (``lambda = 0`` there, no division by zero). Normal loads are static (``m g / N`` unless a
 road sets them) with optional load transfer from the body acceleration when ``h_cg > 0``.
 
@@ -257,7 +258,7 @@ def wheel_positions(chassis: Chassis) -> Array:
 
 def force_directions(chassis: Chassis) -> Array:
     """``[N, 2]`` body-frame unit vectors ``e_i = (sin alpha, s_i cos alpha)`` along which wheel
-    i transmits force (perpendicular to its roller axes)."""
+    i transmits force: the axis of the roller in contact (it rolls freely across that axis)."""
     s = jnp.asarray(wheel_signs(len(friction.WHEEL_POSITIONS)))
     a = jnp.asarray(chassis.alpha)
     return jnp.stack([jnp.full_like(s, 1.0) * jnp.sin(a), s * jnp.cos(a)], axis=-1)
@@ -283,10 +284,12 @@ def contact_speeds(chassis: Chassis, state: VehicleState) -> tuple[Array, Array]
 
 
 def slip_ratio(v_w: Array, v_t: Array, v_eps) -> Array:
-    """Sign-aware slip ``(v_w - v_t) / sqrt(max(v_w^2, v_t^2) + v_eps^2)`` in [-1, 1].
+    """Sign-aware slip ``(v_w - v_t) / sqrt(max(v_w^2, v_t^2) + v_eps^2)``.
 
     Zero at pure rolling and at standstill; positive when the wheel drives (spins faster than
-    the ground moves), negative when it brakes. The kink of ``max`` sits where ``v_w^2 = v_t^2``:
+    the ground moves), negative when it brakes; in [-1, 1] while wheel and ground move the same
+    way, up to +/-2 when a wheel spins against the motion (the friction curve is then
+    extrapolated, mu(2) > 0 on every surface). The kink of ``max`` sits where ``v_w^2 = v_t^2``:
     at ``v_w = v_t`` it multiplies a zero numerator, so the slip stays differentiable there.
     """
     den = jnp.sqrt(jnp.maximum(v_w * v_w, v_t * v_t) + v_eps * v_eps)
