@@ -3,15 +3,16 @@
 One scenario, one maneuver; batch with ``jax.vmap`` (over roads, controllers or
 trajectories); jitted at this boundary. Time stepping is ``lax.scan`` with the L-stable
 Rosenbrock method :func:`jglocal.rollout.rosenbrock2_step` at a fixed step ``dt`` (default
-:data:`DEFAULT_DT` = 2 ms; tests/test_vehicle.py shows that halving it changes the path by far
-less than the tracking error). The lower layer (the hierarchical LQR torque loop, where the
+:data:`DEFAULT_DT` = 2 ms; tests/test_vehicle.py shows that halving it changes the path by
+less than 10 % of the tracking error). The lower layer (the hierarchical LQR torque loop, where the
 stiffness is) acts continuously inside the integrated field; the upper layer is a sampled
 controller that runs once per step (``1 / dt`` = 500 Hz by default, zero-order hold), as upper
 layers do on real vehicles. The scheduled variant holds its lower-layer gains for
 ``schedule_every`` steps between redesigns.
 
-Outputs are plain arrays, time axis first. A step that produced a non-finite state is not
-taken: the state freezes and ``status`` carries :data:`NONFINITE` (never NaN in the state).
+Outputs are plain arrays, time axis first. A step that would produce a non-finite state is
+not taken (the state keeps its last finite value, time moves on) and ``status`` carries
+:data:`NONFINITE`: never NaN in the state.
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ __all__ = [
 
 DEFAULT_DT = 2e-3  # s; see the module docstring and tests/test_vehicle.py (step halving)
 
-NONFINITE = 1  # a step produced a non-finite state; the state froze there
+NONFINITE = 1  # a step would have produced a non-finite state; it was not taken
 DESIGN_FAILED = 2  # a scheduled redesign failed; the previous gains were kept
 
 
@@ -119,12 +120,20 @@ def num_steps_for(traj: Trajectory, dt: float = DEFAULT_DT) -> int:
     return int(np.ceil(float(np.asarray(traj.t)[-1]) / dt - 1e-9))
 
 
+def _check_time(traj, dt) -> None:
+    check_trajectory(traj)
+    if is_concrete(dt) and not (np.isfinite(float(dt)) and float(dt) > 0):
+        raise ValueError(f"dt must be finite and > 0, got {float(dt)}")
+
+
 def _check(x0, traj, chassis, road, ctrl, dt, num_steps, schedule_every) -> None:
     check_chassis(chassis)
     N = np.shape(road.F_N)[0] if np.ndim(road.F_N) == 1 else -1
+    if N < 1:
+        raise ValueError(f"road.F_N must be a 1-D [N] array, got shape {np.shape(road.F_N)}")
     check_road(road, N)
-    check_road(ctrl.belief, N)
-    check_trajectory(traj)
+    check_road(ctrl.belief, N, name="controller.belief")
+    _check_time(traj, dt)
     check_plant(ctrl.design_plant)
     check_weights(ctrl.weights, N)
     if tuple(np.shape(x0)) != (6 + 2 * N,):
@@ -139,8 +148,6 @@ def _check(x0, traj, chassis, road, ctrl, dt, num_steps, schedule_every) -> None
     if is_concrete(x0, ctrl, dt):
         if not np.all(np.isfinite(np.asarray(x0))):
             raise ValueError("x0 contains non-finite values")
-        if not (np.isfinite(float(dt)) and float(dt) > 0):
-            raise ValueError(f"dt must be finite and > 0, got {float(dt)}")
         T_max = np.asarray(ctrl.torque_limit, dtype=float)
         if not (np.all(np.isfinite(T_max)) and np.all(T_max >= 0)):
             raise ValueError(f"controller.torque_limit must be finite and >= 0, got {T_max}")
@@ -162,6 +169,7 @@ def simulate(x0: Array, traj: Trajectory, chassis: Chassis, road: Road, ctrl: Co
     throughout. Inputs are validated in Python (errors name the quantity); vmap over scenarios
     by calling :func:`simulate_batch` or ``jax.vmap`` of the jitted core.
     """
+    _check_time(traj, dt)
     if num_steps is None:
         num_steps = num_steps_for(traj, dt)
     _check(x0, traj, chassis, road, ctrl, dt, num_steps, schedule_every)
@@ -207,7 +215,12 @@ def simulate_core(x0, traj, chassis, road, ctrl, dt, num_blocks: int, block_len:
         cmd, rec = sample(z, gain, phi_s)
         field = partial(closed_loop_field, cmd=cmd, chassis=chassis, road=road, ctrl=ctrl,
                         gain=gain, phi_s=phi_s)
-        x_next = rosenbrock2_step(field, z[:-1], dt)
+        # W uses the Jacobian of the loop without the torque limit: where the limit is active
+        # the exact Jacobian has no feedback and the step turns explicit on the stiff slip
+        # mode (chatter between +/-T_max). ROS2 is second order for any W (a W-method).
+        unlimited = partial(closed_loop_field, cmd=cmd, chassis=chassis, road=road,
+                            ctrl=ctrl._replace(torque_limit=jnp.inf), gain=gain, phi_s=phi_s)
+        x_next = rosenbrock2_step(field, z[:-1], dt, J=jax.jacfwd(unlimited)(z[:-1]))
         ok = jnp.all(jnp.isfinite(x_next))
         z_next = jnp.concatenate([jnp.where(ok, x_next, z[:-1]), z[-1:] + dt])
         return z_next, (rec, ok)
@@ -294,10 +307,12 @@ def stack_roads(roads) -> Road:
     return jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(v) for v in a]), *roads)
 
 
-@partial(jax.jit, static_argnums=(6, 7, 8, 9))
-def _many(x0, traj, chassis, roads, ctrl, dt, num_blocks, block_len, scheduled, limits):
+@partial(jax.jit, static_argnums=(6, 7, 8, 9, 10))
+def _many(x0, traj, chassis, roads, ctrl, dt, num_blocks, block_len, scheduled, limits,
+          belief_is_road):
     def one(road):
-        run = simulate_core(x0, traj, chassis, road, ctrl, dt, num_blocks, block_len, scheduled,
+        c = ctrl._replace(belief=road) if belief_is_road else ctrl
+        run = simulate_core(x0, traj, chassis, road, c, dt, num_blocks, block_len, scheduled,
                             limits)
         return run_metrics(run), run.status
     return jax.vmap(one)(roads)
@@ -307,8 +322,12 @@ def simulate_many(x0: Array, traj: Trajectory, chassis: Chassis, roads: Road, ct
                   *, dt: float = DEFAULT_DT, num_steps: int | None = None,
                   scheduled: bool = False, schedule_every: int = 20,
                   limits: ScheduleLimits = DEFAULT_LIMITS, chunk_size: int = 1024,
-                  progress=None) -> tuple[RunMetrics, np.ndarray]:
+                  belief_is_road: bool = False, progress=None) -> tuple[RunMetrics, np.ndarray]:
     """Metrics of one maneuver on a batch of roads (every leaf of ``roads`` is ``[B, N]``).
+
+    ``belief_is_road``: the controller knows each scenario's road (its allocation limits and
+    slip references use it; a friction estimator is assumed); otherwise it keeps
+    ``ctrl.belief`` for every scenario.
 
     One vmapped, jitted simulation per chunk of ``chunk_size`` roads (the last chunk is padded,
     so one compilation serves all); only :class:`RunMetrics` and the status come back, so
@@ -319,6 +338,7 @@ def simulate_many(x0: Array, traj: Trajectory, chassis: Chassis, roads: Road, ct
     if B < 1:
         raise ValueError(f"roads.F_N must be [B, N] (a batch of roads), got {np.shape(roads.F_N)}")
     first = jax.tree_util.tree_map(lambda a: a[0], roads)
+    _check_time(traj, dt)
     if num_steps is None:
         num_steps = num_steps_for(traj, dt)
     _check(x0, traj, chassis, first, ctrl, dt, num_steps, schedule_every)
@@ -341,7 +361,7 @@ def simulate_many(x0: Array, traj: Trajectory, chassis: Chassis, roads: Road, ct
                 lambda a, n=n: np.concatenate([a, np.repeat(a[:1], chunk - n, axis=0)]), part)
         m, st = _many(jnp.asarray(x0, dtype=float), traj, chassis, part, ctrl,
                       jnp.asarray(dt, dtype=float), num_blocks, schedule_every, scheduled,
-                      limits)
+                      limits, bool(belief_is_road))
         metrics.append(jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[:n], m))
         status.append(np.asarray(st)[:n])
         if progress is not None:

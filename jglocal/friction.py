@@ -77,10 +77,19 @@ def surface(name: str) -> Burckhardt:
 
 
 def mu(coeffs: Burckhardt, lam: Array | float) -> Array:
-    """Friction coefficient ``mu(lambda)``, odd in lambda (sign-aware, SPEC section 7)."""
+    """Friction coefficient ``mu(lambda)``, odd in lambda (sign-aware, SPEC section 7).
+
+    Written with ``where`` rather than ``sign(lambda) * f(|lambda|)``: both are the same
+    function, but autodiff of the latter gives slope 0 at lambda = 0 (``sign'`` and ``|.|'``
+    vanish there), while the true slope is ``c1 c2 - c3``. A Rosenbrock step of the vehicle
+    plant at standstill or pure rolling (slip exactly 0) needs the true Jacobian.
+    """
     c1, c2, c3 = (jnp.asarray(c) for c in coeffs)
-    a = jnp.abs(lam)
-    return jnp.sign(lam) * (c1 * (1.0 - jnp.exp(-c2 * a)) - c3 * a)
+    lam = jnp.asarray(lam)
+    positive = lam >= 0
+    a = jnp.where(positive, lam, -lam)
+    value = c1 * (1.0 - jnp.exp(-c2 * a)) - c3 * a
+    return jnp.where(positive, value, -value)
 
 
 def dmu(coeffs: Burckhardt, lam: Array | float) -> Array:

@@ -15,6 +15,7 @@ Batch with ``jax.vmap`` over scenarios; jit at the caller's boundary.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import jax
@@ -123,7 +124,7 @@ def simulate_network(
 
 
 #: ROS2's parameter ``gamma = 1 + 1/sqrt(2)``: L-stable, second order.
-ROS2_GAMMA = 1.0 + 1.0 / jnp.sqrt(2.0)
+ROS2_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)  # a Python float: exact in float64
 
 
 def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
@@ -134,8 +135,9 @@ def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
     ``x+ = x + dt (3 k1 + k2) / 2`` with ``gamma = 1 + 1/sqrt(2)`` (Verwer, Spee, Blom and
     Hundsdorfer, SIAM J. Sci. Comput. 20, 1999). It is L-stable, so modes far faster than
     ``1/dt`` (tire-slip loops under high-gain control) are damped rather than amplified, and it
-    is second order for any ``J`` (a W-method); ``J`` defaults to the exact Jacobian
-    ``jacfwd(field)(x)``. One LU factorization and two solves per step, no Newton iteration:
+    is second order for any ``J`` (a W-method: expanding the two stages, the ``J`` terms cancel
+    to ``O(dt^3)`` in ``x+``); ``J`` defaults to the exact Jacobian ``jacfwd(field)(x)``.
+    One LU factorization and two solves per step, no Newton iteration:
     cost is fixed, so it scans and vmaps. Time-varying inputs are held over the step by the
     caller (zero-order hold).
     """

@@ -185,21 +185,23 @@ def check_chassis(chassis: Chassis) -> None:
         raise ValueError(f"chassis.alpha (roller angle) must be in (0, pi/2), got {a}")
 
 
-def check_road(road: Road, num_wheels: int = 4) -> None:
+def check_road(road: Road, num_wheels: int = 4, name: str = "road") -> None:
     """Shapes ``[N]``; friction coefficients finite with ``c1, c2 > 0``, ``c3 >= 0``; normal
-    loads ``>= 0`` (a lifted wheel, ``F_N = 0``, is allowed: it transmits no force); ``tau > 0``."""
-    for name, value in (("road.F_N", road.F_N), ("road.tau", road.tau),
-                        *((f"road.coeffs.{k}", v) for k, v in zip(
-                            friction.Burckhardt._fields, road.coeffs, strict=True))):
+    loads ``>= 0`` (a lifted wheel, ``F_N = 0``, is allowed: it transmits no force); ``tau > 0``.
+    ``name`` prefixes the errors (``"controller.belief"`` for the controller's road)."""
+    for field, value in (("F_N", road.F_N), ("tau", road.tau),
+                         *((f"coeffs.{k}", v) for k, v in zip(
+                             friction.Burckhardt._fields, road.coeffs, strict=True))):
         if tuple(np.shape(value)) != (num_wheels,):
-            raise ValueError(f"{name} must have shape ({num_wheels},), got {np.shape(value)}")
+            raise ValueError(f"{name}.{field} must have shape ({num_wheels},), got "
+                             f"{np.shape(value)}")
     if not is_concrete(road):
         return
-    _finite_positive("road.F_N (normal load)", road.F_N, allow_zero=True)
-    _finite_positive("road.tau (tire relaxation time)", road.tau)
-    _finite_positive("road.coeffs.c1", road.coeffs.c1)
-    _finite_positive("road.coeffs.c2", road.coeffs.c2)
-    _finite_positive("road.coeffs.c3", road.coeffs.c3, allow_zero=True)
+    _finite_positive(f"{name}.F_N (normal load)", road.F_N, allow_zero=True)
+    _finite_positive(f"{name}.tau (tire relaxation time)", road.tau)
+    _finite_positive(f"{name}.coeffs.c1", road.coeffs.c1)
+    _finite_positive(f"{name}.coeffs.c2", road.coeffs.c2)
+    _finite_positive(f"{name}.coeffs.c3", road.coeffs.c3, allow_zero=True)
 
 
 # ----------------------------------------------------------------------------------------------
