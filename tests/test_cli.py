@@ -32,6 +32,7 @@ from tuning.config import (
     TunerConfig,
     config_to_dict,
     dumps_toml,
+    initial_weights,
     load_config,
 )
 from tuning.parametrize import TunableParams, WeightSpec, init_params, to_weights
@@ -340,7 +341,7 @@ def test_sigint_writes_a_checkpoint_and_says_how_to_resume(interrupted_process):
     # optimizer steps taken (otherwise a resumed run would lose a row).
     assert train.read_checkpoint_config(run.out) == run.cfg
     spec = WeightSpec(run.cfg.weights.sharing, run.cfg.weights.q_form)
-    params0 = init_params(jglocal.paper_weights(run.cfg.weights.init), spec)
+    params0 = init_params(initial_weights(run.cfg), spec)
     optimizer = train.make_optimizer(run.cfg.optimizer, run.cfg.steps)
     state, best, meta = train.load_checkpoint(run.out, train.init_state(params0, optimizer),
                                               params0)

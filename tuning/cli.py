@@ -36,7 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenarios", type=int, help="training scenarios (overrides the config)")
     p.add_argument("--heldout", type=int, help="held-out evaluation scenarios")
     p.add_argument("--seed", type=int, help="seed of the training scenarios")
-    p.add_argument("--objective", choices=["section5"], help="objective kind")
+    p.add_argument("--objective", choices=["section5", "vehicle"],
+                   help="objective kind: section5 (the paper's wheel responses, default) or "
+                   "vehicle (a closed-loop maneuver of the whole vehicle, section [vehicle])")
     p.add_argument("--out", type=Path, help=f"output directory (default {DEFAULT_OUT})")
     p.add_argument("--resume", type=Path, metavar="DIR",
                    help="continue the run whose checkpoint is in DIR (its config is used; "
@@ -137,6 +139,9 @@ def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=N
         + (", stopped early on a plateau" if result.stopped_early else "")
         + (f", {result.skipped} non-finite steps skipped" if result.skipped else ""))
 
+    if cfg.objective_kind == "vehicle":
+        return _finish_vehicle(cfg, out, result, say, quiet, t0, t_fit)
+
     plant = jglocal.default_plant()
     weights = {
         "fig4": jglocal.paper_weights("fig4"),
@@ -171,6 +176,51 @@ def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=N
     say(f"tune-gains: wrote gains.json, history.csv, heldout_table.txt, loss.png, "
         f"responses.png, heldout_distributions.png to {out} "
         f"({time.perf_counter() - t0:.1f} s in all)")
+    return 0
+
+
+def _finish_vehicle(cfg, out: Path, result, say, quiet: bool, t0: float, t_fit: float) -> int:
+    """Held-out evaluation and outputs of a vehicle-objective run."""
+    import jglocal
+    from tuning import report
+    from tuning import vehicle_report as vr
+    from tuning.parametrize import to_weights
+    from tuning.scenarios import heldout_scenarios, static_load
+    from tuning.train import atomic_write_text
+
+    plant = jglocal.default_plant()
+    weights = {
+        "initial": to_weights(result.initial_params, result.spec),
+        "fig4": jglocal.paper_weights("fig4"),
+        "tuned": to_weights(result.best_params, result.spec),
+    }
+    t1 = time.perf_counter()
+    heldout = heldout_scenarios(cfg.scenarios, cfg.seed, static_load(plant))
+    results = {}
+    for name, w in weights.items():
+        say(f"tune-gains: held-out {name} ({cfg.scenarios.heldout} scenarios)")
+        results[name] = vr.evaluate_vehicle(w, heldout, cfg)
+    rows = vr.vehicle_summary(results)
+    table = vr.format_vehicle_table(rows)
+    say(f"tune-gains: held-out evaluation ({cfg.scenarios.heldout} scenarios, seed "
+        f"{cfg.seed + cfg.scenarios.heldout_seed_offset}, exact metrics, maneuver "
+        f"{cfg.vehicle.maneuver}) in {time.perf_counter() - t1:.1f} s")
+    maneuver_metrics = vr.plot_vehicle_paths(
+        {k: weights[k] for k in ("initial", "tuned")}, cfg, out / "paths.png")
+    vr.write_vehicle_gains(
+        out / "gains.json", result, plant, weights, maneuver_metrics, rows,
+        extra={"heldout_seed": cfg.seed + cfg.scenarios.heldout_seed_offset,
+               "wall_time_s": {"fit": t_fit, "compile": result.compile_s,
+                               "evaluate": time.perf_counter() - t1}},
+    )
+    atomic_write_text(out / "heldout_table.txt", table + "\n")
+    atomic_write_text(out / "heldout_summary.json", json.dumps(rows, indent=2))
+    report.plot_loss(result.history, out / "loss.png")
+    vr.plot_vehicle_distributions(results, out / "heldout_distributions.png")
+    if not quiet:
+        print(table)
+    say(f"tune-gains: wrote gains.json, history.csv, heldout_table.txt, loss.png, paths.png, "
+        f"heldout_distributions.png to {out} ({time.perf_counter() - t0:.1f} s in all)")
     return 0
 
 

@@ -16,6 +16,8 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "VehicleConfig",
+    "initial_weights",
     "ConfigError",
     "WeightsConfig",
     "ScenarioConfig",
@@ -37,12 +39,14 @@ class ConfigError(ValueError):
 class WeightsConfig:
     """What is tuned and from where.
 
-    init: starting weights, ``"fig4"`` or ``"fig5"`` (the paper's, SPEC D7);
+    init: starting weights, ``"fig4"`` or ``"fig5"`` (the paper's, SPEC D7), ``"vehicle"``
+    (:func:`jglocal.params.vehicle_weights`) or ``"auto"`` (fig5 for the section5 objective,
+    vehicle for the vehicle objective);
     sharing: ``"paper"`` (odd and even wheels share Q and R, as in Sec. V) or ``"per_wheel"``;
     q_form: ``"diag"`` (log-diagonal Q) or ``"cholesky"`` (full Q = L L^T, log-diagonal L).
     """
 
-    init: str = "fig5"
+    init: str = "auto"
     sharing: str = "paper"
     q_form: str = "diag"
 
@@ -111,6 +115,32 @@ class ObjectiveConfig:
 
 
 @dataclass(frozen=True)
+class VehicleConfig:
+    """The closed-loop vehicle objective (``objective_kind = "vehicle"``,
+    :mod:`tuning.vehicle_objective`): a maneuver of :mod:`jglocal.trajectory` simulated with
+    step ``dt`` (s) on each scenario's road; the controller's friction ``belief`` is the
+    scenario's ``"true"`` road or the ``"nominal"`` dry one; ``torque_limit`` (N m).
+    Soft terms: RMS path error / ``path_scale_m``, RMS heading error / ``heading_scale_rad``,
+    RMS torque / ``torque_scale``, each with its weight; hard term: soft peak of slip over the
+    friction peak slip (temperature ``slip_temperature``) above ``slip_limit``, times
+    ``slip_weight``. Aggregation over scenarios is ``[objective]``'s."""
+
+    maneuver: str = "diagonal"
+    dt: float = 0.002
+    belief: str = "true"
+    torque_limit: float = 6.0
+    path_weight: float = 1.0
+    path_scale_m: float = 0.01
+    heading_weight: float = 0.5
+    heading_scale_rad: float = 0.01
+    torque_weight: float = 0.1
+    torque_scale: float = 1.0
+    slip_weight: float = 1.0
+    slip_limit: float = 0.8
+    slip_temperature: float = 0.05
+
+
+@dataclass(frozen=True)
 class OptimizerConfig:
     """optax optimizer: ``name`` in adam/adamw/sgd, peak ``learning_rate`` (on log-weights),
     ``schedule`` constant/cosine/warmup_cosine, global-norm ``clip_norm``; early stop after
@@ -128,7 +158,8 @@ class OptimizerConfig:
 @dataclass(frozen=True)
 class TunerConfig:
     """Everything a tuning run needs. ``steps``: optimizer steps; ``checkpoint_every``: steps
-    between checkpoints; ``objective_kind``: ``"section5"`` (the paper's wheel-level experiment)."""
+    between checkpoints; ``objective_kind``: ``"section5"`` (the paper's wheel-level experiment) or
+    ``"vehicle"`` (a closed-loop maneuver of the whole vehicle, section ``[vehicle]``)."""
 
     seed: int = 0
     steps: int = 150
@@ -137,6 +168,7 @@ class TunerConfig:
     weights: WeightsConfig = field(default_factory=WeightsConfig)
     scenarios: ScenarioConfig = field(default_factory=ScenarioConfig)
     objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
 
     def replace(self, **changes) -> TunerConfig:
@@ -147,18 +179,21 @@ _SECTIONS = {
     "weights": WeightsConfig,
     "scenarios": ScenarioConfig,
     "objective": ObjectiveConfig,
+    "vehicle": VehicleConfig,
     "optimizer": OptimizerConfig,
 }
 
 _CHOICES = {
-    "weights.init": ("fig4", "fig5"),
+    "weights.init": ("auto", "fig4", "fig5", "vehicle"),
     "weights.sharing": ("paper", "per_wheel"),
     "weights.q_form": ("diag", "cholesky"),
     "objective.aggregate": ("mean", "worst", "cvar"),
     "objective.grid": ("coarse", "quick", "default"),
     "optimizer.name": ("adam", "adamw", "sgd"),
     "optimizer.schedule": ("constant", "cosine", "warmup_cosine"),
-    "objective_kind": ("section5",),
+    "objective_kind": ("section5", "vehicle"),
+    "vehicle.maneuver": ("straight", "diagonal", "rotate", "square"),
+    "vehicle.belief": ("true", "nominal"),
 }
 
 _POSITIVE = {
@@ -168,12 +203,16 @@ _POSITIVE = {
     "objective.settling_temperature",
     "objective.overshoot_cap_pct", "optimizer.learning_rate", "optimizer.clip_norm",
     "optimizer.patience",
+    "vehicle.dt", "vehicle.path_scale_m", "vehicle.heading_scale_rad", "vehicle.torque_scale",
+    "vehicle.slip_limit", "vehicle.slip_temperature",
 }
 _NON_NEGATIVE = {
     "seed", "scenarios.load_transfer", "scenarios.named_fraction", "scenarios.heldout_seed_offset",
     "objective.rise_weight", "objective.overshoot_weight", "objective.settling_weight",
     "objective.torque_weight", "objective.margin", "objective.penalty_weight",
     "optimizer.warmup_steps", "optimizer.min_delta",
+    "vehicle.torque_limit", "vehicle.path_weight", "vehicle.heading_weight",
+    "vehicle.torque_weight", "vehicle.slip_weight",
 }
 
 
@@ -332,3 +371,16 @@ def dumps_toml(cfg: TunerConfig) -> str:
             lines.append(f"[{k}]")
             lines.extend(f"{sk} = {_toml_value(sv)}" for sk, sv in v.items())
     return "\n".join(lines) + "\n"
+
+
+def initial_weights(cfg: TunerConfig):
+    """The starting :class:`jglocal.params.Weights` of ``cfg.weights.init`` (``"auto"``: the
+    paper's Fig. 5 weights for the section5 objective, vehicle weights for the vehicle one)."""
+    import jglocal
+
+    init = cfg.weights.init
+    if init == "auto":
+        init = "vehicle" if cfg.objective_kind == "vehicle" else "fig5"
+    if init == "vehicle":
+        return jglocal.vehicle_weights()
+    return jglocal.paper_weights(init)

@@ -118,10 +118,19 @@ def plot_loss(history: list[dict], path: Path) -> None:
     axes[0].set_ylabel("aggregated loss (training scenarios)")
     axes[0].legend()
     axes[0].grid(alpha=0.3)
-    axes[1].plot(steps, [r["rise_ms"] for r in history], label="mean soft rise time [ms]")
-    axes[1].plot(steps, [r["overshoot_pct"] / 10 for r in history],
-                 label="mean soft overshoot [10 %]")
-    axes[1].plot(steps, [r["margin"] / 10 for r in history], label="stability margin [10/s]")
+    if history and "path_mm" in history[0]:  # vehicle objective
+        axes[1].plot(steps, [r["path_mm"] for r in history], label="mean RMS path error [mm]")
+        axes[1].plot(steps, [r["heading_mrad"] for r in history],
+                     label="mean RMS heading error [mrad]")
+        axes[1].plot(steps, [r["slip_ratio"] for r in history],
+                     label="soft peak slip / friction-peak slip")
+        axes[1].plot(steps, [r["rms_torque"] for r in history], label="mean RMS torque [N m]")
+    else:
+        axes[1].plot(steps, [r["rise_ms"] for r in history], label="mean soft rise time [ms]")
+        axes[1].plot(steps, [r["overshoot_pct"] / 10 for r in history],
+                     label="mean soft overshoot [10 %]")
+        axes[1].plot(steps, [r["margin"] / 10 for r in history],
+                     label="stability margin [10/s]")
     axes[1].set_xlabel("step")
     axes[1].legend()
     axes[1].grid(alpha=0.3)

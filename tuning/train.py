@@ -34,7 +34,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 import jglocal
 from jglocal.friction import Scenario
 from jglocal.params import Plant
-from tuning.config import OptimizerConfig, TunerConfig, config_from_dict, dumps_toml
+from tuning.config import (
+    OptimizerConfig,
+    TunerConfig,
+    config_from_dict,
+    dumps_toml,
+    initial_weights,
+)
 from tuning.objective import ObjectiveAux, objective
 from tuning.parametrize import TunableParams, WeightSpec, init_params, to_weights
 from tuning.scenarios import static_load, training_scenarios
@@ -66,7 +72,9 @@ class TrainState(NamedTuple):
 
 
 class StepMetrics(NamedTuple):
-    """Aux outputs of one step: loss, objective summaries, gradient norm, finiteness."""
+    """Aux outputs of one step: loss, objective summaries (:class:`ObjectiveAux`, or
+    :class:`tuning.vehicle_objective.VehicleAux` for the vehicle objective), gradient norm,
+    finiteness."""
 
     loss: jax.Array
     aux: ObjectiveAux
@@ -109,9 +117,16 @@ def make_step(nominal: Plant, spec: WeightSpec, cfg: TunerConfig,
     """The jitted ``step(state, scenarios) -> (state, StepMetrics)``. It compiles once per
     scenario-batch shape."""
     ocfg = cfg.objective
+    if cfg.objective_kind == "vehicle":
+        from tuning.vehicle_objective import vehicle_objective, vehicle_setup
 
-    def loss_fn(params, scenarios):
-        return objective(params, scenarios, nominal, spec, ocfg)
+        vsetup = vehicle_setup(cfg)
+
+        def loss_fn(params, scenarios):
+            return vehicle_objective(params, scenarios, nominal, spec, cfg, vsetup)
+    else:
+        def loss_fn(params, scenarios):
+            return objective(params, scenarios, nominal, spec, ocfg)
 
     def step(state: TrainState, scenarios: Scenario):
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, scenarios)
@@ -144,6 +159,7 @@ def shard_scenarios(scenarios: Scenario, devices=None) -> Scenario:
     return jax.device_put(scenarios, sharding)
 
 
+#: history.csv columns of the section5 objective (the vehicle objective has its own aux fields).
 HISTORY_FIELDS = ("step", "loss", "best_loss", "rise_ms", "overshoot_pct", "worst_overshoot_pct",
                   "settling_ms", "peak_torque", "margin", "hard", "failed", "grad_norm",
                   "finite", "elapsed_s")
@@ -254,10 +270,15 @@ class Progress:
         self.last = now
         left = self.total - row["step"]
         eta = left / rate if rate > 0 else float("nan")
+        if "rise_ms" in row:
+            summary = (f"rise {row['rise_ms']:.2f} ms OS {row['overshoot_pct']:.1f}% (worst "
+                       f"{row['worst_overshoot_pct']:.0f}%) margin {row['margin']:.1f}/s")
+        else:
+            summary = (f"path {row['path_mm']:.1f} mm (worst {row['worst_path_mm']:.0f}) "
+                       f"heading {row['heading_mrad']:.1f} mrad slip/peak "
+                       f"{row['slip_ratio']:.2f} T {row['rms_torque']:.2f} N m")
         line = (f"step {row['step']:5d}/{self.total} loss {row['loss']:.4g} best "
-                f"{row['best_loss']:.4g} | rise {row['rise_ms']:.2f} ms OS "
-                f"{row['overshoot_pct']:.1f}% (worst {row['worst_overshoot_pct']:.0f}%) margin "
-                f"{row['margin']:.1f}/s | {rate:.2f} step/s ETA {eta:4.0f} s")
+                f"{row['best_loss']:.4g} | {summary} | {rate:.2f} step/s ETA {eta:4.0f} s")
         if self.tty:
             self.stream.write("\r" + line.ljust(120))
         else:
@@ -271,13 +292,11 @@ class Progress:
 
 
 def _row(step: int, metrics: StepMetrics, best: float, elapsed: float) -> dict:
-    aux = metrics.aux
+    """One history row: step, losses, every aux field (in its order), gradient norm,
+    finiteness and elapsed time (the keys are the history.csv columns)."""
+    aux = {k: (int(v) if k == "failed" else float(v)) for k, v in metrics.aux._asdict().items()}
     return {
-        "step": step, "loss": float(metrics.loss), "best_loss": best,
-        "rise_ms": float(aux.rise_ms), "overshoot_pct": float(aux.overshoot_pct),
-        "worst_overshoot_pct": float(aux.worst_overshoot_pct),
-        "settling_ms": float(aux.settling_ms), "peak_torque": float(aux.peak_torque),
-        "margin": float(aux.margin), "hard": float(aux.hard), "failed": int(aux.failed),
+        "step": step, "loss": float(metrics.loss), "best_loss": best, **aux,
         "grad_norm": float(metrics.grad_norm), "finite": bool(metrics.finite),
         "elapsed_s": elapsed,
     }
@@ -289,7 +308,7 @@ def setup(cfg: TunerConfig, nominal: Plant | None = None):
     nominal = jglocal.default_plant() if nominal is None else nominal
     spec = WeightSpec(sharing=cfg.weights.sharing, q_form=cfg.weights.q_form,
                       num_wheels=nominal.num_wheels)
-    params0 = init_params(jglocal.paper_weights(cfg.weights.init), spec)
+    params0 = init_params(initial_weights(cfg), spec)
     scenarios = shard_scenarios(training_scenarios(cfg.scenarios, cfg.seed, static_load(nominal)))
     optimizer = make_optimizer(cfg.optimizer, cfg.steps)
     return nominal, spec, params0, scenarios, optimizer
@@ -388,9 +407,10 @@ def _result(cfg, spec, params0, state, best_params, best_loss, history, stopped_
 
 def write_history(path: Path, history: list[dict]) -> None:
     """``history.csv``, written atomically."""
-    lines = [",".join(HISTORY_FIELDS)]
+    fields = list(history[0]) if history else list(HISTORY_FIELDS)
+    lines = [",".join(fields)]
     for row in history:
-        lines.append(",".join(str(row[f]) for f in HISTORY_FIELDS))
+        lines.append(",".join(str(row[f]) for f in fields))
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 

@@ -1,0 +1,194 @@
+"""Tests of the closed-loop vehicle objective (``tune-gains --objective vehicle``): config
+validation, the objective's gradient against finite differences, a training step that compiles
+once and lowers the loss, the friction belief, and (slow) the CLI end to end.
+
+The objective runs a whole closed-loop maneuver per scenario, so the tests use a short maneuver
+(a 0.2 m straight in 0.3 s plus a 0.1 s hold, 200 steps) and two scenarios.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jglocal
+from jglocal import closed_loop, trajectory
+from tuning import cli, train
+from tuning.config import ConfigError, config_from_dict, initial_weights
+from tuning.parametrize import WeightSpec, init_params
+from tuning.scenarios import static_load, training_scenarios
+from tuning.vehicle_objective import vehicle_objective, vehicle_setup
+
+
+def make_cfg(**over):
+    data = {"objective_kind": "vehicle", "steps": 3, "scenarios": {"count": 2, "heldout": 4},
+            "optimizer": {"learning_rate": 0.2, "schedule": "constant"}}
+    for key, value in over.items():
+        if isinstance(value, dict):
+            data.setdefault(key, {}).update(value)
+        else:
+            data[key] = value
+    return config_from_dict(data)
+
+
+@pytest.fixture(scope="module")
+def problem():
+    cfg = make_cfg()
+    nominal = jglocal.default_plant()
+    spec = WeightSpec(sharing=cfg.weights.sharing, q_form=cfg.weights.q_form, num_wheels=4)
+    params0 = init_params(initial_weights(cfg), spec)
+    scenarios = training_scenarios(cfg.scenarios, cfg.seed, static_load(nominal))
+    setup = vehicle_setup(cfg)._replace(
+        traj=trajectory.straight(distance=0.2, duration=0.3, hold=0.1), num_steps=200)
+    return cfg, nominal, spec, params0, scenarios, setup
+
+
+# ------------------------------------------------------------------------------------- config
+def test_vehicle_config_defaults_and_auto_init():
+    cfg = make_cfg()
+    assert cfg.objective_kind == "vehicle" and cfg.vehicle.maneuver == "diagonal"
+    w = initial_weights(cfg)  # "auto" means the vehicle weights for this objective
+    np.testing.assert_allclose(np.asarray(w.Q), np.asarray(jglocal.vehicle_weights().Q))
+    section5 = initial_weights(config_from_dict({}))
+    np.testing.assert_allclose(np.asarray(section5.Q),
+                               np.asarray(jglocal.paper_weights("fig5").Q))
+
+
+@pytest.mark.parametrize(("section", "key", "value", "named"), [
+    ("vehicle", "maneuver", "figure_eight", "vehicle.maneuver"),
+    ("vehicle", "belief", "psychic", "vehicle.belief"),
+    ("vehicle", "dt", -1e-3, "vehicle.dt"),
+    ("vehicle", "torque_limit", -1.0, "vehicle.torque_limit"),
+    ("vehicle", "path_scale_m", 0.0, "vehicle.path_scale_m"),
+    ("vehicle", "wheels", 3, "vehicle.wheels"),
+    ("weights", "init", "fig6", "weights.init"),
+])
+def test_bad_vehicle_config_names_the_key(section, key, value, named):
+    with pytest.raises(ConfigError, match=named.replace(".", r"\.")):
+        make_cfg(**{section: {key: value}})
+
+
+def test_bad_objective_flag_is_rejected_before_anything_runs(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["--objective", "figure_eight", "--out", str(tmp_path / "x")])
+    assert not (tmp_path / "x").exists()
+
+
+# ---------------------------------------------------------------------------------- objective
+@pytest.fixture(scope="module")
+def value_and_grad(problem):
+    cfg, nominal, spec, params0, scenarios, setup = problem
+
+    def f(p):
+        return vehicle_objective(p, scenarios, nominal, spec, cfg, setup)
+
+    return jax.jit(jax.value_and_grad(f, has_aux=True)), jax.jit(lambda p: f(p)[0])
+
+
+def test_objective_is_finite_and_its_summaries_are_consistent(problem, value_and_grad):
+    cfg, nominal, spec, params0, scenarios, setup = problem
+    (loss, aux), grads = value_and_grad[0](params0)
+    assert np.isfinite(float(loss)) and float(loss) > 0
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree_util.tree_leaves(grads))
+    assert int(aux.failed) == 0
+    assert 0 < float(aux.path_mm) <= float(aux.worst_path_mm)
+    # With two scenarios the aux mean and max give both RMS path errors; scenario 0's direct
+    # simulation must be one of them (1e-6 relative: the objective adds 1e-12 under its sqrt).
+    w = initial_weights(cfg)
+    road = jax.tree_util.tree_map(lambda a: a[0], jax.vmap(jglocal.vehicle.road_from_scenario)(
+        scenarios))
+    ctrl = closed_loop.make_controller(w, road, torque_limit=cfg.vehicle.torque_limit)
+    run = closed_loop.simulate(setup.x0, setup.traj, setup.chassis, road, ctrl,
+                               num_steps=setup.num_steps)
+    e = np.linalg.norm(np.asarray(run.x[:, :2] - run.ref[:, :2]), axis=1)
+    rms0 = 1e3 * np.sqrt(np.mean(e ** 2))
+    worst, best = float(aux.worst_path_mm), 2 * float(aux.path_mm) - float(aux.worst_path_mm)
+    assert min(abs(rms0 - worst), abs(rms0 - best)) <= 1e-6 * rms0
+
+
+def test_objective_gradient_matches_finite_differences(problem, value_and_grad):
+    """Directional derivative along a random direction in parameter space vs a 5-point central
+    difference (h = 1e-2 on log-weights: the forward solve's ~1e-9 relative noise, SPEC sec. 8,
+    swamps narrower steps). Tolerance 2 %: the stencil's O(h^4) error and the saturating clip."""
+    cfg, nominal, spec, params0, scenarios, setup = problem
+    vg, value = value_and_grad
+    flat0, unravel = jax.flatten_util.ravel_pytree(params0)
+    direction = jax.random.normal(jax.random.PRNGKey(3), flat0.shape)
+    direction = direction / jnp.linalg.norm(direction)
+    (_, _), grads = vg(params0)
+    analytic = float(jnp.dot(jax.flatten_util.ravel_pytree(grads)[0], direction))
+    h = 1e-2
+
+    def at(s):
+        return float(value(unravel(flat0 + s * direction)))
+
+    fd = (-at(2 * h) + 8 * at(h) - 8 * at(-h) + at(-2 * h)) / (12 * h)
+    assert abs(analytic) > 1e-6  # the weights move the loss at all
+    assert analytic == pytest.approx(fd, rel=2e-2, abs=1e-8)
+
+
+def test_training_step_compiles_once_and_lowers_the_loss(problem):
+    cfg, nominal, spec, params0, scenarios, setup = problem
+    optimizer = train.make_optimizer(cfg.optimizer, 4)
+    traces = []
+
+    def loss_fn(p, s):
+        traces.append(1)
+        return vehicle_objective(p, s, nominal, spec, cfg, setup)
+
+    @jax.jit
+    def step(state, s):
+        (loss, aux), g = jax.value_and_grad(loss_fn, has_aux=True)(state.params, s)
+        updates, opt_state = optimizer.update(g, state.opt_state, state.params)
+        return state._replace(params=jax.tree_util.tree_map(jnp.add, state.params, updates),
+                              opt_state=opt_state, step=state.step + 1), loss
+
+    state = train.init_state(params0, optimizer)
+    losses = []
+    for _ in range(4):
+        state, loss = step(state, scenarios)
+        losses.append(float(loss))
+    assert len(traces) == 1
+    assert losses[-1] < losses[0]
+
+
+def test_belief_matters_on_ice(problem):
+    """A controller that believes the road is dry concrete asks ice for forces it cannot
+    give: its slip peaks relative to the ice's friction peak exceed the informed one's."""
+    cfg, nominal, spec, params0, scenarios, setup = problem
+    ice = jglocal.friction.scenario("ice", F_N=static_load(nominal))
+    batch = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), ice)
+    out = {}
+    for belief in ("true", "nominal"):
+        c = make_cfg(vehicle={"belief": belief})
+        _, aux = vehicle_objective(params0, batch, nominal, spec, c, setup)
+        out[belief] = float(aux.slip_ratio)
+    assert out["nominal"] > out["true"]
+
+
+# ---------------------------------------------------------------------------------------- CLI
+@pytest.mark.slow
+def test_cli_vehicle_objective_end_to_end(tmp_path):
+    out = tmp_path / "run"
+    code = cli.main(["--objective", "vehicle", "--steps", "2", "--scenarios", "2",
+                     "--heldout", "4", "--out", str(out), "--quiet"])
+    assert code == 0
+    for name in ("gains.json", "history.csv", "config.toml", "heldout_table.txt",
+                 "heldout_summary.json", "loss.png", "paths.png", "heldout_distributions.png"):
+        assert (out / name).stat().st_size > 100, name
+    gains = json.loads((out / "gains.json").read_text())
+    assert gains["objective_kind"] == "vehicle" and gains["maneuver"] == "diagonal"
+    assert {r["weights"] for r in gains["heldout_summary"]} == {"initial", "fig4", "tuned"}
+    rows = list(csv.DictReader((out / "history.csv").open()))
+    assert len(rows) == 2 and "path_mm" in rows[0]
+    assert all(np.isfinite(float(r["loss"])) for r in rows)
+    # The paper's Fig. 4 weights saturate the motors on the vehicle (bang-bang torque).
+    peak = next(r for r in gains["heldout_summary"]
+                if r["weights"] == "fig4" and r["metric"] == "peak |T|")
+    assert peak["median"] == pytest.approx(gains["config"]["vehicle"]["torque_limit"])
+    assert "vehicle" in (out / "config.toml").read_text()
