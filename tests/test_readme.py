@@ -21,6 +21,18 @@ def test_readme_api_example_runs():
     assert np.allclose(namespace["P1"], d.P_local[0], rtol=1e-10)
 
 
+def test_readme_vehicle_example_runs():
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+    assert len(blocks) >= 2, "README has no vehicle example"
+    namespace: dict = {}
+    exec(compile(blocks[0].split("lin = ")[0] + blocks[1], "README.md", "exec"),  # noqa: S102
+         namespace)
+    run, sched, m = namespace["run"], namespace["sched"], namespace["m"]
+    assert int(run.status) == 0 and int(sched.status) == 0
+    assert np.all(np.isfinite(np.asarray(run.x)))
+    assert 0 < float(m.rms_path_error) < 1.0 and float(m.peak_torque) <= 6.0
+
+
 def test_readme_quick_start_has_two_command_lines():
     text = README.read_text()
     quick = text.split("## Quick start", 1)[1].split("##", 1)[0]
