@@ -39,3 +39,13 @@ def test_readme_quick_start_has_two_command_lines():
     commands = re.findall(r"```bash\n(.*?)```", quick, flags=re.S)[0].strip().splitlines()
     assert len(commands) == 2
     assert "tune-gains" in commands[0] and "pytest" in commands[1]
+
+
+def test_readme_config_block_is_the_embedded_default():
+    import tomllib
+
+    from tuning.config import TunerConfig, config_from_dict
+
+    blocks = re.findall(r"```toml\n(.*?)```", README.read_text(), flags=re.S)
+    assert blocks, "README shows no TOML defaults"
+    assert config_from_dict(tomllib.loads(blocks[0])) == TunerConfig()
