@@ -53,6 +53,9 @@ __all__ = [
     "simulate",
     "run_metrics",
     "num_steps_for",
+    "step_ratio",
+    "STEP_TOO_LONG",
+    "MAX_STEP_RATIO",
     "simulate_many",
     "stack_roads",
 ]
@@ -61,6 +64,16 @@ DEFAULT_DT = 2e-3  # s; see the module docstring and tests/test_vehicle.py (step
 
 NONFINITE = 1  # a step would have produced a non-finite state; it was not taken
 DESIGN_FAILED = 2  # a scheduled redesign failed; the previous gains were kept
+STEP_TOO_LONG = 4  # dt * (fastest lower-layer pole) > MAX_STEP_RATIO: results are not trusted
+
+#: Largest ``dt * rho(A_cl)`` (rho: spectral radius of the lower layer's design closed loop)
+#: for which a run is trusted. L-stability keeps a longer step bounded, but a torque loop far
+#: faster than the step runs into its limit every step and the result is the integrator's:
+#: the paper's Fig. 4 weights (rho = 7.2e4 rad/s) leave a 2 m straight ~1 m off at dt = 2 ms
+#: (ratio 143) and track to micrometres at 31 us (ratio 2.2). vehicle_weights: 3.2 at 2 ms,
+#: metrics within 1 % of dt = 0.25 ms; at ratio 6 to 12 the path is within 7-20 % but peak
+#: torques are up to 2x off (experiments/maneuvers.py, maneuvers_dt_check.json).
+MAX_STEP_RATIO = 4.0
 
 
 class Controller(NamedTuple):
@@ -84,7 +97,7 @@ class VehicleRun(NamedTuple):
     """A simulated run (T steps). ``t [T+1]``; ``x [T+1, 6 + 2N]`` plant states;
     ``ref [T+1, 3]`` reference poses; ``torque [T+1, N]``, ``slip [T+1, N]``,
     ``F_ref [T+1, N]``, ``slip_ref [T+1, N]`` evaluated at each sample; ``status`` scalar int
-    (0 = OK, else :data:`NONFINITE` / :data:`DESIGN_FAILED` bits)."""
+    (0 = OK, else :data:`NONFINITE` / :data:`DESIGN_FAILED` / :data:`STEP_TOO_LONG` bits)."""
 
     t: Array
     x: Array
@@ -113,6 +126,38 @@ def closed_loop_field(x: Array, cmd: UpperCommand, chassis: Chassis, road: Road,
     command ``cmd`` (the upper layer is sampled once per step: module docstring)."""
     T = lower_layer_torque(x, cmd, chassis, road, ctrl, gain, phi_s)
     return vehicle_field(x, T, chassis, road)
+
+
+def design_closed_loop(ctrl: Controller) -> Array:
+    """``A_net + B F [4N, 4N]``: the eq. (4) design model under the controller's fixed gain
+    (traced; the spectral radius of this matrix sets how short the step must be)."""
+    from jglocal.linearize import linearize
+
+    lin = linearize(ctrl.design_plant)
+    return lin.A_net + lin.B @ ctrl.gain
+
+
+def step_ratio(ctrl: Controller, dt: float) -> float:
+    """``dt`` times the spectral radius of :func:`design_closed_loop` (eager, numpy); a run
+    with a ratio above :data:`MAX_STEP_RATIO` gets :data:`STEP_TOO_LONG`."""
+    A = np.asarray(design_closed_loop(ctrl))
+    return float(dt) * float(np.max(np.abs(np.linalg.eigvals(A))))
+
+
+def _flag_step(status, ctrl, dt):
+    """Add :data:`STEP_TOO_LONG` (and warn) when the step is too long for the lower layer."""
+    if not is_concrete(ctrl, dt):
+        return status
+    ratio = step_ratio(ctrl, dt)
+    if ratio <= MAX_STEP_RATIO:
+        return status
+    import warnings
+
+    warnings.warn(f"dt = {float(dt):.3g} s is too long for this lower layer: dt * rho(A_cl) = "
+                  f"{ratio:.3g} > {MAX_STEP_RATIO} (its fastest pole is {ratio / float(dt):.3g} "
+                  f"rad/s); use dt <= {MAX_STEP_RATIO * float(dt) / ratio:.2g} s. The run is "
+                  "flagged STEP_TOO_LONG.", stacklevel=3)
+    return status | STEP_TOO_LONG
 
 
 def num_steps_for(traj: Trajectory, dt: float = DEFAULT_DT) -> int:
@@ -176,8 +221,9 @@ def simulate(x0: Array, traj: Trajectory, chassis: Chassis, road: Road, ctrl: Co
     if not scheduled:
         schedule_every = num_steps
     num_blocks = -(-num_steps // schedule_every)
-    return _simulate(x0, traj, chassis, road, ctrl, jnp.asarray(dt), num_blocks,
-                     schedule_every, scheduled, limits)
+    run = _simulate(x0, traj, chassis, road, ctrl, jnp.asarray(dt), num_blocks,
+                    schedule_every, scheduled, limits)
+    return run._replace(status=_flag_step(run.status, ctrl, dt))
 
 
 @partial(jax.jit, static_argnums=(6, 7, 8, 9))
@@ -367,4 +413,4 @@ def simulate_many(x0: Array, traj: Trajectory, chassis: Chassis, roads: Road, ct
         if progress is not None:
             progress(min(start + chunk, B), B)
     merged = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *metrics)
-    return merged, np.concatenate(status)
+    return merged, _flag_step(np.concatenate(status), ctrl, dt)

@@ -276,7 +276,8 @@ class Progress:
         else:
             summary = (f"path {row['path_mm']:.1f} mm (worst {row['worst_path_mm']:.0f}) "
                        f"heading {row['heading_mrad']:.1f} mrad slip/peak "
-                       f"{row['slip_ratio']:.2f} T {row['rms_torque']:.2f} N m")
+                       f"{row['slip_ratio']:.2f} T {row['rms_torque']:.2f} N m dt*rho "
+                       f"{row['step_ratio']:.2f}")
         line = (f"step {row['step']:5d}/{self.total} loss {row['loss']:.4g} best "
                 f"{row['best_loss']:.4g} | {summary} | {rate:.2f} step/s ETA {eta:4.0f} s")
         if self.tty:

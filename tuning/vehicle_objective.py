@@ -46,13 +46,15 @@ __all__ = ["VehicleAux", "VehicleSetup", "vehicle_setup", "vehicle_objective", "
 class VehicleAux(NamedTuple):
     """Summaries next to the loss (means over scenarios unless noted): RMS path error (mm),
     worst scenario's RMS path error (mm), RMS heading error (mrad), soft peak slip relative to
-    the friction peak, RMS torque (N m), scenarios whose run or design failed."""
+    the friction peak, RMS torque (N m), ``dt`` times the (estimated) fastest pole of the
+    lower layer's design closed loop, scenarios whose run or design failed."""
 
     path_mm: Array
     worst_path_mm: Array
     heading_mrad: Array
     slip_ratio: Array
     rms_torque: Array
+    step_ratio: Array
     failed: Array
 
 
@@ -88,6 +90,21 @@ def design_for(weights, nominal: Plant) -> tuple[Array, Array]:
     return d.F, d.diagnostics.status
 
 
+def spectral_radius_estimate(A: Array, power: int = 64) -> Array:
+    """``||A^k||_F^(1/k)`` with ``k = power`` (a power of two, by repeated squaring of the
+    normalized matrix): an upper bound on the spectral radius that tends to it as k grows, and
+    smooth where ``eigvals`` is not (repeated eigenvalues: odd and even wheels pair up)."""
+    scale = jnp.linalg.norm(A)
+    B = A / scale
+    k = 1
+    while k < power:
+        # ||B|| = 1 at the start, so no overflow; rho(B) = rho(A) / ||A||_F is 0.3-0.6 for
+        # these designs, so the 64th power (~1e-34) is far from underflow.
+        B = B @ B
+        k *= 2
+    return scale * jnp.linalg.norm(B) ** (1.0 / power)
+
+
 def controller_for(weights, gain: Array, nominal: Plant, belief: Road,
                    cfg: TunerConfig) -> closed_loop.Controller:
     """The fixed-design controller with lower-layer ``gain`` and the road ``belief``."""
@@ -110,6 +127,12 @@ def vehicle_objective(params: TunableParams, scenarios: Scenario, nominal: Plant
     roads = roads_of(scenarios)
     dt = jnp.asarray(vc.dt, dtype=float)
     gain, dstatus = design_for(weights, nominal)
+    lin = linearize(nominal)
+    ratio_dt = dt * spectral_radius_estimate(lin.A_net + lin.B @ gain)
+    # Hard goal: the step must resolve the lower layer (closed_loop.MAX_STEP_RATIO), or the
+    # optimizer could exploit the integrator instead of the vehicle.
+    step_penalty = cfg.objective.penalty_weight * jax.nn.softplus(
+        (ratio_dt - closed_loop.MAX_STEP_RATIO) / 0.3)
 
     def one(road: Road):
         belief = road if vc.belief == "true" else setup.nominal_road
@@ -132,8 +155,9 @@ def vehicle_objective(params: TunableParams, scenarios: Scenario, nominal: Plant
 
     losses, (path, heading, slip_peak, rms_torque, failed) = jax.vmap(one)(roads)
     loss = aggregate(losses, cfg.objective.aggregate, alpha=cfg.objective.cvar_alpha,
-                     temperature=cfg.objective.worst_temperature)
+                     temperature=cfg.objective.worst_temperature) + step_penalty
     aux = VehicleAux(path_mm=1e3 * jnp.mean(path), worst_path_mm=1e3 * jnp.max(path),
                      heading_mrad=1e3 * jnp.mean(heading), slip_ratio=jnp.mean(slip_peak),
-                     rms_torque=jnp.mean(rms_torque), failed=jnp.sum(failed))
+                     rms_torque=jnp.mean(rms_torque), step_ratio=ratio_dt,
+                     failed=jnp.sum(failed))
     return loss, aux
