@@ -192,3 +192,30 @@ def test_cli_vehicle_objective_end_to_end(tmp_path):
                 if r["weights"] == "fig4" and r["metric"] == "peak |T|")
     assert peak["median"] == pytest.approx(gains["config"]["vehicle"]["torque_limit"])
     assert "vehicle" in (out / "config.toml").read_text()
+
+
+@pytest.mark.parametrize("name", ["vehicle", "fig4"])
+def test_spectral_radius_estimate_bounds_the_step_ratio(name):
+    """The objective's smooth bound on the design closed loop's spectral radius is an upper
+    bound within 15 % of the eigenvalue radius (power 64), with a finite gradient, so the
+    STEP_TOO_LONG hard goal sees what closed_loop.step_ratio sees."""
+    from tuning.vehicle_objective import spectral_radius_estimate
+
+    w = jglocal.vehicle_weights() if name == "vehicle" else jglocal.paper_weights("fig4")
+    road = jglocal.vehicle.uniform_road("dry_concrete")
+    ctrl = closed_loop.make_controller(w, road)
+    A = closed_loop.design_closed_loop(ctrl)
+    rho = float(np.max(np.abs(np.linalg.eigvals(np.asarray(A)))))
+    est = float(spectral_radius_estimate(A))
+    assert rho <= est <= 1.15 * rho
+    assert closed_loop.step_ratio(ctrl, 2e-3) == pytest.approx(2e-3 * rho)
+    g = jax.grad(spectral_radius_estimate)(A)
+    assert np.all(np.isfinite(np.asarray(g))) and float(jnp.linalg.norm(g)) > 0
+
+
+def test_objective_reports_the_step_ratio(problem, value_and_grad):
+    cfg, nominal, spec, params0, scenarios, setup = problem
+    (_, aux), _ = value_and_grad[0](params0)
+    ctrl = closed_loop.make_controller(initial_weights(cfg), setup.nominal_road)
+    exact = closed_loop.step_ratio(ctrl, cfg.vehicle.dt)
+    assert exact <= float(aux.step_ratio) <= 1.15 * exact

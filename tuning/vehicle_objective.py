@@ -91,18 +91,21 @@ def design_for(weights, nominal: Plant) -> tuple[Array, Array]:
 
 
 def spectral_radius_estimate(A: Array, power: int = 64) -> Array:
-    """``||A^k||_F^(1/k)`` with ``k = power`` (a power of two, by repeated squaring of the
-    normalized matrix): an upper bound on the spectral radius that tends to it as k grows, and
-    smooth where ``eigvals`` is not (repeated eigenvalues: odd and even wheels pair up)."""
-    scale = jnp.linalg.norm(A)
-    B = A / scale
+    """``||A^k||_F^(1/k)`` with ``k = power`` (a power of two): an upper bound on the spectral
+    radius that tends to it as k grows, and smooth where ``eigvals`` is not (repeated
+    eigenvalues: odd and even wheels pair up). Repeated squaring of a matrix renormalized at
+    every step, with the logarithms of the norms carried along: the entries of ``A`` span
+    ``1e-2 .. 1e5`` here, and the plain 64th power underflows."""
+    log_norm = jnp.log(jnp.linalg.norm(A))  # log ||A^(2^j)||, j = 0
+    B = A / jnp.linalg.norm(A)
     k = 1
     while k < power:
-        # ||B|| = 1 at the start, so no overflow; rho(B) = rho(A) / ||A||_F is 0.3-0.6 for
-        # these designs, so the 64th power (~1e-34) is far from underflow.
         B = B @ B
+        nB = jnp.linalg.norm(B)
+        log_norm = 2.0 * log_norm + jnp.log(nB)
+        B = B / nB
         k *= 2
-    return scale * jnp.linalg.norm(B) ** (1.0 / power)
+    return jnp.exp(log_norm / power)
 
 
 def controller_for(weights, gain: Array, nominal: Plant, belief: Road,
