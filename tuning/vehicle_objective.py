@@ -134,8 +134,10 @@ def vehicle_objective(params: TunableParams, scenarios: Scenario, nominal: Plant
     ratio_dt = dt * spectral_radius_estimate(lin.A_net + lin.B @ gain)
     # Hard goal: the step must resolve the lower layer (closed_loop.MAX_STEP_RATIO), or the
     # optimizer could exploit the integrator instead of the vehicle.
+    # A sharp softplus (scale 0.05): negligible below the limit (1e-4 at the vehicle weights'
+    # 3.45), steep above it.
     step_penalty = cfg.objective.penalty_weight * jax.nn.softplus(
-        (ratio_dt - closed_loop.MAX_STEP_RATIO) / 0.3)
+        (ratio_dt - closed_loop.MAX_STEP_RATIO) / 0.05)
 
     def one(road: Road):
         belief = road if vc.belief == "true" else setup.nominal_road
