@@ -91,7 +91,8 @@ def as_arrays(tree):
 
 
 def describe_status(status: int) -> str:
-    names = [n for bit, n in ((cl.NONFINITE, "NONFINITE"), (cl.DESIGN_FAILED, "DESIGN_FAILED"))
+    names = [n for bit, n in ((cl.NONFINITE, "NONFINITE"), (cl.DESIGN_FAILED, "DESIGN_FAILED"),
+                              (cl.STEP_TOO_LONG, "STEP_TOO_LONG"))
              if status & bit]
     return "+".join(names) if names else "OK"
 

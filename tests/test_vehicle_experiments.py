@@ -63,7 +63,8 @@ def test_maneuvers_files_and_table(maneuvers):
     keys = [(r["maneuver"], r["surface"], r["lower_layer"]) for r in vehicle]
     assert sorted(keys) == sorted(product(MANEUVERS, SURFACES, LOWER))  # each exactly once
     for r in records:
-        assert r["status"] == "OK", r
+        # The paper's weights need ~30 us steps: at the default 2 ms simulate flags them.
+        assert r["status"] == ("STEP_TOO_LONG" if r["controller"] == "paper_fig4" else "OK"), r
         for k in (*RUN_METRICS, "saturation_fraction", "torque_reversals_per_s"):
             assert math.isfinite(r[k]) and r[k] >= 0, (k, r)
         assert r["peak_torque"] <= TORQUE_LIMIT + 1e-9  # the lower layer saturates at T_max
@@ -136,14 +137,15 @@ def test_maneuvers_lower_layer_comparison(maneuvers):
 @pytest.fixture(scope="module")
 def split(tmp_path_factory):
     """Quick run with a ``--gains`` file (a stand-in for a tune-gains output: the weights are
-    vehicle_weights(r_global=0.1)), so the tuned row is exercised without a tuning run."""
+    vehicle_weights(r_global=0.02), whose dt * rho(A_cl) = 3.7 is inside the trusted range),
+    so the tuned row is exercised without a tuning run."""
     from jglocal import params
     from tuning.report import weights_to_json
 
     out = tmp_path_factory.mktemp("split")
     gains = out / "gains.json"
     gains.write_text(json.dumps({"tuned_weights":
-                                 weights_to_json(params.vehicle_weights(r_global=0.1))}))
+                                 weights_to_json(params.vehicle_weights(r_global=0.02))}))
     proc = run_script("split_friction.py", "--out", str(out), "--quick", "--gains", str(gains))
     assert proc.returncode == 0, proc.stderr[-3000:]
     records = json.loads((out / "split_friction_metrics.json").read_text())
@@ -162,14 +164,16 @@ def test_split_friction_files_and_table(split):
     scenarios = ("split_left_ice", "split_right_ice", "split_right_ice_reverse")
     keys = sorted((r["scenario"], r["controller"], r["lower_layer"]) for r in records)
     assert keys == sorted(product(scenarios, controllers, LOWER))
+    # dt * rho(A_cl) at 2 ms: paper_fig4 143, glocal_strong (r = 1) 46 -> flagged; the rest <= 4.
+    flagged = {"paper_fig4", "glocal_strong"}
     for r in records:
-        assert r["status"] == "OK"
+        assert r["status"] == ("STEP_TOO_LONG" if r["controller"] in flagged else "OK"), r
         for k in ("max_abs_yaw", "final_yaw", "max_abs_Y", "final_Y", *RUN_METRICS,
                   *(f"peak_slip_w{i}" for i in range(1, 5))):
             assert math.isfinite(r[k]), (k, r)
         assert r["peak_slip"] == pytest.approx(max(r[f"peak_slip_w{i}"] for i in range(1, 5)))
     assert verdict["tuned"] is not None and "--gains" in verdict["tuned"]["source"]
-    assert verdict["tuned"]["weights"]["r_g1"] == pytest.approx(0.1)
+    assert verdict["tuned"]["weights"]["r_g1"] == pytest.approx(0.02)
     assert "verdict:" in proc.stdout
 
 

@@ -76,7 +76,7 @@ def vehicle_summary(results: dict[str, dict], tolerance_m: float = 0.05) -> list
                      "unit": "fraction", "median": float(np.mean(within)),
                      "p90": float("nan"), "worst": float("nan"),
                      "mean": float(np.mean(within))})
-        rows.append({"weights": name, "metric": "failed runs", "unit": "count",
+        rows.append({"weights": name, "metric": "flagged runs", "unit": "count",
                      "median": float(np.sum(np.asarray(res["status"]) != 0)),
                      "p90": float("nan"), "worst": float("nan"), "mean": float("nan")})
     return rows
