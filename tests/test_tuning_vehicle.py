@@ -134,7 +134,9 @@ def test_objective_gradient_matches_finite_differences(problem, value_and_grad):
 
 def test_training_step_compiles_once_and_lowers_the_loss(problem):
     cfg, nominal, spec, params0, scenarios, setup = problem
-    optimizer = train.make_optimizer(cfg.optimizer, 4)
+    # Small Adam steps (0.02 on log-weights): each step follows the gradient's sign, so a
+    # descent direction lowers this non-convex loss only for steps this short.
+    optimizer = train.make_optimizer(make_cfg(optimizer={"learning_rate": 0.02}).optimizer, 4)
     traces = []
 
     def loss_fn(p, s):

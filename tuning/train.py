@@ -15,11 +15,14 @@ reductions, and the result equals the single-device run (up to summation order).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import signal
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -355,36 +358,40 @@ def fit(
             write_history(out / "history.csv", history)
 
     try:
-        for k in range(start_step, cfg.steps):
-            t0 = time.perf_counter()
-            new_state, metrics = step_fn(state, scenarios)
-            metrics = jax.device_get(metrics)  # blocks until the step is done
-            if k == start_step:
-                compile_s = time.perf_counter() - t0
-            loss = float(metrics.loss)
-            improved = bool(metrics.finite) and loss < best_loss - cfg.optimizer.min_delta * abs(
-                best_loss if math.isfinite(best_loss) else loss
-            )
-            # Commit the step in plain assignments (no blocking call in between), so that a
-            # Ctrl-C leaves state, best and history consistent with each other. The step's
-            # loss belongs to the parameters *before* its update.
-            if improved:
-                best_loss, best_params, since_best = loss, state.params, 0
-            else:
-                since_best += 1
-            state = new_state
-            row = _row(k + 1, metrics, best_loss, elapsed0 + time.perf_counter() - t_start)
-            history.append(row)
-            done = k + 1 - start_step
-            rate = done / max(time.perf_counter() - t_start - compile_s, 1e-9) if done > 1 else 0
-            bar.update(row, rate, force=(k + 1 == cfg.steps))
-            if callback is not None:
-                callback(k + 1, state, row)
-            if out is not None and (k + 1) % cfg.checkpoint_every == 0:
-                checkpoint()
-            if since_best >= cfg.optimizer.patience:
-                stopped_early = True
-                break
+        with _deferred_sigint() as sigint:
+            for k in range(start_step, cfg.steps):
+                t0 = time.perf_counter()
+                new_state, metrics = step_fn(state, scenarios)
+                metrics = jax.device_get(metrics)  # blocks until the step is done
+                if k == start_step:
+                    compile_s = time.perf_counter() - t0
+                loss = float(metrics.loss)
+                tolerance = cfg.optimizer.min_delta * abs(
+                    best_loss if math.isfinite(best_loss) else loss)
+                improved = bool(metrics.finite) and loss < best_loss - tolerance
+                # Commit the step in plain assignments (no blocking call in between), so that a
+                # Ctrl-C leaves state, best and history consistent with each other. The step's
+                # loss belongs to the parameters *before* its update.
+                if improved:
+                    best_loss, best_params, since_best = loss, state.params, 0
+                else:
+                    since_best += 1
+                state = new_state
+                row = _row(k + 1, metrics, best_loss, elapsed0 + time.perf_counter() - t_start)
+                history.append(row)
+                done = k + 1 - start_step
+                busy = max(time.perf_counter() - t_start - compile_s, 1e-9)
+                rate = done / busy if done > 1 else 0
+                bar.update(row, rate, force=(k + 1 == cfg.steps))
+                if callback is not None:
+                    callback(k + 1, state, row)
+                if out is not None and (k + 1) % cfg.checkpoint_every == 0:
+                    checkpoint()
+                if since_best >= cfg.optimizer.patience:
+                    stopped_early = True
+                    break
+                if sigint.requested:  # Ctrl-C during the step: stop here, consistently
+                    raise KeyboardInterrupt
     except KeyboardInterrupt:
         bar.close()
         checkpoint()
@@ -394,6 +401,34 @@ def fit(
     checkpoint()
     return _result(cfg, spec, params0, state, best_params, best_loss, history, stopped_early,
                    compile_s, t_start)
+
+
+class _SigintFlag:
+    requested = False
+
+
+@contextlib.contextmanager
+def _deferred_sigint():
+    """Ctrl-C (SIGINT) sets a flag that the loop reads after each step, instead of raising
+    wherever the interpreter happens to be: a KeyboardInterrupt raised inside a finalizer or a
+    library callback can be swallowed ("Exception ignored in ..."), and one raised between the
+    loop's assignments would tear them. A second Ctrl-C raises at once (a step that hangs can
+    still be stopped). Outside the main thread nothing is installed."""
+    flag = _SigintFlag()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+
+    def handler(signum, frame):
+        if flag.requested:
+            raise KeyboardInterrupt
+        flag.requested = True
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _result(cfg, spec, params0, state, best_params, best_loss, history, stopped_early,
