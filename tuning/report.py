@@ -23,7 +23,8 @@ from tuning.evaluate import METRICS, ScenarioMetrics
 from tuning.train import FitResult, atomic_write_text, versions
 
 __all__ = ["weights_to_json", "weights_from_json", "load_weights", "design_to_json",
-           "write_gains", "plot_loss", "plot_responses", "plot_distributions", "write_figure"]
+           "gains_record", "write_gains", "plot_loss", "plot_responses", "plot_distributions",
+           "write_figure"]
 
 
 def weights_to_json(w: Weights) -> dict:
@@ -67,16 +68,15 @@ def design_to_json(plant, w: Weights) -> dict:
     }
 
 
-def write_gains(path: Path, result: FitResult, plant, weights: dict[str, Weights],
-                nominal: dict[str, dict], heldout_rows: list[dict], extra: dict | None = None):
-    """``gains.json``: ``weights[name]`` for initial/tuned (and the paper's), gains and D6
-    diagnostics of the tuned design, metrics before/after, config and versions."""
-    data = {
-        "plant": "SPEC D8 default plant (assumed: the paper gives no values)",
+def gains_record(result: FitResult, plant, weights: dict[str, Weights],
+                 heldout_rows: list[dict]) -> dict:
+    """The part of ``gains.json`` every objective writes: initial and tuned weights, gains and
+    D6 diagnostics of the tuned design, the held-out summary, training facts, config and
+    versions."""
+    return {
         "tuned_weights": weights_to_json(weights["tuned"]),
         "initial_weights": weights_to_json(weights["initial"]),
         "tuned_design": design_to_json(plant, weights["tuned"]),
-        "nominal_metrics": nominal,
         "heldout_summary": heldout_rows,
         "training": {"best_loss": result.best_loss, "steps_done": result.steps_done,
                      "skipped_steps": result.skipped, "stopped_early": result.stopped_early,
@@ -85,6 +85,14 @@ def write_gains(path: Path, result: FitResult, plant, weights: dict[str, Weights
         "config_toml": dumps_toml(result.config),
         "versions": versions(),
     }
+
+
+def write_gains(path: Path, result: FitResult, plant, weights: dict[str, Weights],
+                nominal: dict[str, dict], heldout_rows: list[dict], extra: dict | None = None):
+    """``gains.json`` of a section5 run: :func:`gains_record` plus the exact before/after
+    metrics on the nominal plant."""
+    data = {"plant": "SPEC D8 default plant (assumed: the paper gives no values)",
+            **gains_record(result, plant, weights, heldout_rows), "nominal_metrics": nominal}
     data.update(extra or {})
     atomic_write_text(path, json.dumps(data, indent=2, allow_nan=True))
 

@@ -82,12 +82,12 @@ def roads_of(scenarios: Scenario) -> Road:
     return jax.vmap(road_from_scenario)(scenarios)
 
 
-def design_for(weights, nominal: Plant) -> tuple[Array, Array]:
-    """Fixed lower-layer gain ``[N, 4N]`` of ``weights`` on ``nominal`` and its design status
-    (traced; no validation)."""
+def design_for(weights, nominal: Plant) -> tuple[Array, Array, Array]:
+    """Fixed lower-layer gain ``F [N, 4N]`` of ``weights`` on ``nominal``, its design status,
+    and the design closed loop ``A_cl = A_net + B F`` (traced; no validation)."""
     d = design_from_linear(linearize(nominal), weights, jnp.asarray(nominal.K),
                            jnp.asarray(nominal.Gamma))
-    return d.F, d.diagnostics.status
+    return d.F, d.diagnostics.status, d.A_cl
 
 
 def spectral_radius_estimate(A: Array, power: int = 64) -> Array:
@@ -129,9 +129,8 @@ def vehicle_objective(params: TunableParams, scenarios: Scenario, nominal: Plant
     weights = to_weights(params, spec)
     roads = roads_of(scenarios)
     dt = jnp.asarray(vc.dt, dtype=float)
-    gain, dstatus = design_for(weights, nominal)
-    lin = linearize(nominal)
-    ratio_dt = dt * spectral_radius_estimate(lin.A_net + lin.B @ gain)
+    gain, dstatus, A_cl = design_for(weights, nominal)
+    ratio_dt = dt * spectral_radius_estimate(A_cl)
     # Hard goal: the step must resolve the lower layer (closed_loop.MAX_STEP_RATIO), or the
     # optimizer could exploit the integrator instead of the vehicle.
     # A sharp softplus (scale 0.05): negligible below the limit (1e-4 at the vehicle weights'

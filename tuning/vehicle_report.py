@@ -18,8 +18,8 @@ from jglocal import closed_loop, friction
 from jglocal.params import Weights
 from jglocal.vehicle import road_from_scenario
 from tuning.config import TunerConfig
-from tuning.report import design_to_json, weights_to_json, write_figure
-from tuning.train import FitResult, atomic_write_text, versions
+from tuning.report import gains_record, write_figure
+from tuning.train import FitResult, atomic_write_text
 from tuning.vehicle_objective import vehicle_setup
 
 __all__ = ["VEHICLE_METRICS", "evaluate_vehicle", "vehicle_summary", "format_vehicle_table",
@@ -100,24 +100,13 @@ def write_vehicle_gains(path: Path, result: FitResult, plant, weights: dict[str,
     """``gains.json`` of a vehicle run (same layout as the section5 one): weights, the tuned
     fixed design's gains and D6 diagnostics, the maneuver on the named roads, the held-out
     summary, training facts, config and versions."""
-    from tuning.config import config_to_dict, dumps_toml
-
     data = {
         "objective_kind": "vehicle",
         "plant": "jglocal.vehicle default chassis on friction scenarios; lower layer designed "
                  "on the SPEC D8 plant (assumed: the paper gives no values)",
         "maneuver": result.config.vehicle.maneuver,
-        "tuned_weights": weights_to_json(weights["tuned"]),
-        "initial_weights": weights_to_json(weights["initial"]),
-        "tuned_design": design_to_json(plant, weights["tuned"]),
+        **gains_record(result, plant, weights, rows),
         "maneuver_metrics": maneuver_metrics,
-        "heldout_summary": rows,
-        "training": {"best_loss": result.best_loss, "steps_done": result.steps_done,
-                     "skipped_steps": result.skipped, "stopped_early": result.stopped_early,
-                     "compile_s": result.compile_s, "run_s": result.run_s},
-        "config": config_to_dict(result.config),
-        "config_toml": dumps_toml(result.config),
-        "versions": versions(),
     }
     data.update(extra or {})
     atomic_write_text(path, json.dumps(data, indent=2, allow_nan=True))
