@@ -11,12 +11,12 @@ the same run (machines are noisy):
    the hierarchical gain ``F = -(R_l^{-1} + R_g + R_pg) B^T P_l`` (eq. 9, SPEC D5) with
    numpy, simulates the Sec. V error-coordinate regulation (D7) with ``scipy.linalg.expm`` on
    the objective's own scoring grid (``grid_of(cfg)``), runs ``control.step_info`` on each of
-   the eight force signals and forms the same loss as :mod:`tuning.objective` with exact
+   the eight force signals and forms the same loss as :mod:`tuning.objectives.section5` with exact
    metrics in place of the surrogates (rise / 1 ms + overshoot / 10 % + 0.2 settling / 10 ms
    + the hard penalties). The linearized matrices come from ``linearize(with_scenario(...))``,
    computed once per scenario outside the timed region. It is timed on a handful of scenarios
    (4, or 8 without ``--quick``); its rate is scenario-gradients per second.
-2. **Ours**: one ``jax.jit(jax.value_and_grad(tuning.objective.objective, has_aux=True))``
+2. **Ours**: one ``jax.jit(jax.value_and_grad(loss, has_aux=True))`` (the section5 loss)
    over S training scenarios (the tuner's own batch of that size: :mod:`tuning.scenarios`,
    seed 0, a quarter of them the named scenarios) with the
    default :class:`~tuning.config.ObjectiveConfig` (its coarse grid); S = 64, 1024, 8192
@@ -65,11 +65,12 @@ from jax.flatten_util import ravel_pytree  # noqa: E402
 import jglocal  # noqa: E402
 from jglocal import section5 as s5  # noqa: E402
 from jglocal.linearize import linearize  # noqa: E402
-from jglocal.params import with_scenario  # noqa: E402
+from jglocal.params import static_normal_load, with_scenario  # noqa: E402
+from tuning import objectives  # noqa: E402
 from tuning.config import ObjectiveConfig, ScenarioConfig, TunerConfig  # noqa: E402
-from tuning.objective import grid_of, objective  # noqa: E402
+from tuning.objectives.section5 import grid_of  # noqa: E402
 from tuning.parametrize import WeightSpec, group_of_wheel, init_params  # noqa: E402
-from tuning.scenarios import static_load, training_scenarios  # noqa: E402
+from tuning.scenarios import training_scenarios  # noqa: E402
 
 
 def median_time(fn, repeats: int) -> float:
@@ -123,7 +124,7 @@ def baseline_design(sc: NumpyScenario, theta: np.ndarray, groups: np.ndarray):
 
 def baseline_loss(sc: NumpyScenario, theta: np.ndarray, groups: np.ndarray, segments,
                   t: np.ndarray, cfg: ObjectiveConfig) -> float:
-    """One scenario's tuning loss, the :mod:`tuning.objective` terms with exact
+    """One scenario's tuning loss, the :mod:`tuning.objectives.section5` terms with exact
     ``control.step_info`` metrics in place of the surrogates (torque weight 0 by default)."""
     import control
     import scipy.linalg as sl
@@ -228,7 +229,8 @@ def mean_of(outs: list):
 
 def bench_jglocal(nominal, batch, sizes, params0, spec: WeightSpec, cfg: ObjectiveConfig,
                   repeats: int, baseline_rate: float, chunk: int):
-    value_and_grad = jax.jit(jax.value_and_grad(objective, has_aux=True), static_argnums=(3, 4))
+    loss = objectives.build(TunerConfig(objective=cfg), nominal).loss
+    value_and_grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
     if max(sizes) > chunk and cfg.aggregate != "mean":
         raise ValueError("chunked batches need aggregate = 'mean' (the mean of chunk means)")
     rows = []
@@ -239,7 +241,7 @@ def bench_jglocal(nominal, batch, sizes, params0, spec: WeightSpec, cfg: Objecti
         parts = chunks(batch(S), size)
 
         def call(parts=parts):
-            return mean_of([value_and_grad(params0, part, nominal, spec, cfg) for part in parts])
+            return mean_of([value_and_grad(params0, part) for part in parts])
 
         start = time.perf_counter()
         (loss, aux), grads = jax.block_until_ready(call())
@@ -314,7 +316,8 @@ def main(argv=None) -> int:
     params0 = init_params(jglocal.paper_weights("fig5"), spec)
     theta, _ = ravel_pytree(params0)
     def batch(count: int):  # the tuner's own training batch of that size (seed 0)
-        return training_scenarios(ScenarioConfig(count=count), 0, static_load(nominal))
+        F_N = static_normal_load(nominal.vehicle.m)
+        return training_scenarios(ScenarioConfig(count=count), 0, F_N)
 
     steps = sum(n for _, n in grid_of(cfg))
     print(f"objective: default ObjectiveConfig ({cfg.grid} grid, {steps} time steps), "

@@ -56,7 +56,7 @@ import numpy as np  # noqa: E402
 import jglocal  # noqa: E402
 from jglocal import section5 as s5  # noqa: E402
 from jglocal.hlqr import DesignStatus  # noqa: E402
-from tuning import evaluate as ev  # noqa: E402
+from jglocal.params import static_normal_load  # noqa: E402
 from tuning import report  # noqa: E402
 from tuning.config import (  # noqa: E402
     ConfigError,
@@ -66,8 +66,10 @@ from tuning.config import (  # noqa: E402
     config_to_dict,
     dumps_toml,
 )
-from tuning.scenarios import heldout_scenarios, static_load  # noqa: E402
-from tuning.train import fit, tuned_weights, versions, write_history  # noqa: E402
+from tuning.io import versions, write_history  # noqa: E402
+from tuning.objectives import section5 as ev  # noqa: E402
+from tuning.scenarios import heldout_scenarios  # noqa: E402
+from tuning.train import fit, tuned_weights  # noqa: E402
 
 PLANT_NOTE = "SPEC D8 plant (assumed: m = 50 kg, r = 0.05 m, omega = 20 rad/s)"
 WHEELS = {"odd": [0, 2], "even": [1, 3]}  # 0-based wheel rows of each class
@@ -334,8 +336,8 @@ def main(argv=None) -> int:
     weights = {n: as_arrays(w) for n, w in weights.items()}
 
     t0 = time.perf_counter()
-    heldout = heldout_scenarios(cfg.scenarios, cfg.seed, static_load(plant))
-    results = {n: ev.evaluate(w, heldout, plant) for n, w in weights.items()}
+    heldout = heldout_scenarios(cfg.scenarios, cfg.seed, static_normal_load(plant.vehicle.m))
+    results = {n: ev.evaluate_weights(w, heldout, plant) for n, w in weights.items()}
     timings["evaluate_s"] = time.perf_counter() - t0
     rows = ev.summary_table(results)
     names = list(weights)

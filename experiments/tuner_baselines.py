@@ -56,9 +56,9 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
 
+from tuning import objectives  # noqa: E402
 from tuning.config import ConfigError, TunerConfig, config_from_dict, config_to_dict  # noqa: E402
-from tuning.objective import objective  # noqa: E402
-from tuning.train import init_state, make_optimizer, make_step, setup  # noqa: E402
+from tuning.train import init_state, make_optimizer, make_step  # noqa: E402
 
 PLANT_NOTE = "SPEC D8 plant (assumed: m = 50 kg, r = 0.05 m, omega = 20 rad/s)"
 METHODS = ("adam", "random_search", "fd_descent")
@@ -208,16 +208,17 @@ def main(argv=None) -> int:
     except ConfigError as err:
         parser.error(str(err))
     opt_cfg = cfg.optimizer
-    nominal, spec, params0, scenarios, _ = setup(cfg)
+    obj = objectives.build(cfg)
+    params0, scenarios = obj.problem.initial_params, obj.problem.training
     optimizer = make_optimizer(opt_cfg, total_steps=1)
     theta0, unravel = ravel_pytree(params0)
     S, P = count, theta0.shape[0]
 
     def loss_of_theta(theta):
-        return objective(unravel(theta), scenarios, nominal, spec, cfg.objective)[0]
+        return obj.loss(unravel(theta), scenarios)[0]
 
     fwd = jax.jit(loss_of_theta)
-    step = make_step(nominal, spec, cfg, optimizer)
+    step = make_step(obj, optimizer)
     fd_step = make_fd_step(fwd, optimizer, unravel, FD_STEP)
 
     # Warm-up: the first call of each jitted function compiles it; it and the timing calls

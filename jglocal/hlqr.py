@@ -43,7 +43,8 @@ from jglocal.linearize import LinearNetwork, block_diag, linearize
 from jglocal.params import Plant, Weights, check_plant, check_weights, is_concrete
 from jglocal.riccati import STATUS_HINT, CareError, CareStatus, solve_care
 
-__all__ = ["Diagnostics", "HlqrDesign", "design", "design_from_linear", "network_gain"]
+__all__ = ["Diagnostics", "DesignStatus", "HlqrDesign", "design", "design_traced",
+           "design_from_linear", "network_gain"]
 
 
 class Diagnostics(NamedTuple):
@@ -192,14 +193,19 @@ def design_from_linear(lin: LinearNetwork, weights: Weights, K: Array, Gamma: Ar
     )
 
 
-def _design(plant: Plant, weights: Weights) -> HlqrDesign:
-    lin = linearize(plant)
-    return design_from_linear(lin, weights, jnp.asarray(plant.K), jnp.asarray(plant.Gamma))
+def design_traced(plant: Plant, weights: Weights) -> HlqrDesign:
+    """The hierarchical design of ``plant`` with ``weights``, traced: linearize (D2), then
+    :func:`design_from_linear`. No validation and no exception (read
+    ``diagnostics.status``): the entry point to use inside a caller's ``jit``, ``vmap`` or
+    ``grad`` (a tuning objective, a scheduled lower layer). Eager callers want
+    :func:`design`, which validates first."""
+    return design_from_linear(linearize(plant), weights, jnp.asarray(plant.K),
+                              jnp.asarray(plant.Gamma))
 
 
-# The public entry point is a boundary (STYLE 2): compiled once per shape and dtype, inlined
-# when called inside a caller's jit.
-_design_jit = jax.jit(_design)
+# The public entry point is a boundary: compiled once per shape and dtype, inlined when called
+# inside a caller's jit.
+_design_jit = jax.jit(design_traced)
 
 
 def design(plant: Plant, weights: Weights, *, check: bool = True) -> HlqrDesign:

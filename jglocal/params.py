@@ -39,6 +39,8 @@ __all__ = [
     "paper_weights",
     "vehicle_weights",
     "wheel_signs",
+    "WHEEL_CLASSES",
+    "static_normal_load",
     "is_concrete",
     "check_plant",
     "check_weights",
@@ -109,6 +111,17 @@ class Weights(NamedTuple):
 def wheel_signs(num_wheels: int) -> np.ndarray:
     """``s_i = (-1)^i`` for wheels i = 1..N: ``[-1, 1, -1, 1]`` for N = 4 (SPEC section 1)."""
     return np.array([(-1.0) ** i for i in range(1, num_wheels + 1)])
+
+
+#: 0-based rows of each wheel class: odd wheels 1 and 3, even wheels 2 and 4 (D10). The
+#: classes share roller handedness s_i and, in the paper's Sec. V, their weights.
+WHEEL_CLASSES: dict[str, tuple[int, ...]] = {"odd": (0, 2), "even": (1, 3)}
+
+
+def static_normal_load(m, num_wheels: int = 4) -> float:
+    """Static normal load per wheel, ``m g / N`` [N], of a vehicle of mass ``m`` [kg] standing
+    on ``num_wheels`` wheels (D8: 122.6 N for the 50 kg default)."""
+    return float(m) * GRAVITY / num_wheels
 
 
 def information_structure(adjacency) -> Array:
@@ -189,7 +202,7 @@ def default_plant(
     ``K`` defaults to the complete graph, ``Gamma`` to all-ones (D1).
     """
     vehicle = Vehicle(m=50.0, r=0.05, I_w=0.005, alpha=float(np.pi / 4))
-    F_N = vehicle.m * GRAVITY / num_wheels
+    F_N = static_normal_load(vehicle.m, num_wheels)
     coeffs = friction.surface(surface)
     tau_arr = np.broadcast_to(np.asarray(tau, dtype=float), (num_wheels, 2))
     tire = tire_from_friction(coeffs, lam0, F_N, tau_arr)

@@ -26,6 +26,7 @@ import pytest
 
 import jglocal
 from tuning import cli, train
+from tuning import io as tio
 from tuning.config import (
     OptimizerConfig,
     ScenarioConfig,
@@ -70,16 +71,17 @@ def snapshot(directory: Path) -> dict:
 @pytest.fixture(scope="module", autouse=True)
 def shared_steps():
     """``fit`` builds (and compiles, ~10 s) a new jitted step for every run. Runs of the same
-    config here share one: the step is a pure function of the plant, the parametrization, the
-    objective and optimizer configs and the step count (the schedule), and the CLI always uses
-    the default plant, so that key identifies it."""
+    config here share one: the step is a pure function of the objective (its kind, plant,
+    parametrization and objective config), the optimizer config and the step count (the
+    schedule), and the CLI always uses the default plant, so that key identifies it."""
     cache = {}
     make_step = train.make_step
 
-    def cached_make_step(nominal, spec, cfg, optimizer):
-        key = (spec, cfg.objective, cfg.optimizer, cfg.steps)
+    def cached_make_step(objective, optimizer):
+        cfg = objective.problem.config
+        key = (objective.name, objective.problem.spec, cfg.objective, cfg.optimizer, cfg.steps)
         if key not in cache:
-            cache[key] = make_step(nominal, spec, cfg, optimizer)
+            cache[key] = make_step(objective, optimizer)
         return cache[key]
 
     with pytest.MonkeyPatch.context() as mp:
@@ -258,7 +260,7 @@ def test_interrupted_and_resumed_run_equals_uninterrupted_run(uninterrupted_run,
     assert f"interrupted at step {steps_on_disk}" in err and f"--resume {out_b}" in err
     assert (out_b / "checkpoint.npz").is_file() and not (out_b / "gains.json").exists()
     assert len(history(out_b)) == steps_on_disk
-    assert train.read_checkpoint_config(out_b) == RESUMED
+    assert tio.read_checkpoint_config(out_b) == RESUMED
     assert temporaries(out_b) == []
 
     assert cli.main(["--resume", str(out_b), "--quiet"]) == 0
@@ -339,11 +341,11 @@ def test_sigint_writes_a_checkpoint_and_says_how_to_resume(interrupted_process):
     assert not (run.out / "gains.json").exists()
     # The checkpoint loads, with the run's config, and is consistent: as many history rows as
     # optimizer steps taken (otherwise a resumed run would lose a row).
-    assert train.read_checkpoint_config(run.out) == run.cfg
+    assert tio.read_checkpoint_config(run.out) == run.cfg
     spec = WeightSpec(run.cfg.weights.sharing, run.cfg.weights.q_form)
     params0 = init_params(initial_weights(run.cfg), spec)
     optimizer = train.make_optimizer(run.cfg.optimizer, run.cfg.steps)
-    state, best, meta = train.load_checkpoint(run.out, train.init_state(params0, optimizer),
+    state, best, meta = tio.load_checkpoint(run.out, train.init_state(params0, optimizer),
                                               params0)
     steps = int(state.step)
     assert steps >= run.signalled_at
@@ -355,14 +357,14 @@ def test_sigint_writes_a_checkpoint_and_says_how_to_resume(interrupted_process):
 # --------------------------------------------------------------------------- atomic outputs
 def test_a_failed_rename_keeps_the_previous_file(tmp_path, monkeypatch):
     path = tmp_path / "gains.json"
-    train.atomic_write_text(path, "previous")
+    tio.atomic_write_text(path, "previous")
 
     def failing_replace(src, dst):
         raise OSError("simulated crash before the rename")
 
-    monkeypatch.setattr(train.os, "replace", failing_replace)
+    monkeypatch.setattr(tio.os, "replace", failing_replace)
     with pytest.raises(OSError, match="simulated"):
-        train.atomic_write_text(path, "new content")
+        tio.atomic_write_text(path, "new content")
     monkeypatch.undo()
     assert path.read_text() == "previous"
     assert temporaries(tmp_path) == []
@@ -370,7 +372,7 @@ def test_a_failed_rename_keeps_the_previous_file(tmp_path, monkeypatch):
 
 def test_a_write_failing_midway_keeps_the_previous_file(tmp_path, monkeypatch):
     path = tmp_path / "history.csv"
-    train.atomic_write_text(path, "previous")
+    tio.atomic_write_text(path, "previous")
     fdopen = os.fdopen
 
     class HalfWriter:
@@ -390,9 +392,9 @@ def test_a_write_failing_midway_keeps_the_previous_file(tmp_path, monkeypatch):
             self.fh.flush()
             raise OSError("simulated: no space left on device")
 
-    monkeypatch.setattr(train.os, "fdopen", lambda fd, mode: HalfWriter(fdopen(fd, mode)))
+    monkeypatch.setattr(tio.os, "fdopen", lambda fd, mode: HalfWriter(fdopen(fd, mode)))
     with pytest.raises(OSError, match="no space"):
-        train.atomic_write_text(path, "a longer new content that does not fit")
+        tio.atomic_write_text(path, "a longer new content that does not fit")
     monkeypatch.undo()
     assert path.read_text() == "previous"
     assert temporaries(tmp_path) == []
@@ -410,14 +412,14 @@ def test_a_crash_while_checkpointing_keeps_the_previous_checkpoint(tiny_run, tmp
     def failing_replace(src, dst):
         raise OSError("simulated crash before the rename")
 
-    monkeypatch.setattr(train.os, "replace", failing_replace)
+    monkeypatch.setattr(tio.os, "replace", failing_replace)
     with pytest.raises(OSError):
-        train.save_checkpoint(out, state, params0, {"history": []})
+        tio.save_checkpoint(out, state, params0, {"history": []})
     with pytest.raises(OSError):
-        train.write_history(out / "history.csv", [])
+        tio.write_history(out / "history.csv", [])
     monkeypatch.undo()
     assert snapshot(out) == before  # same files, same bytes, untouched
-    assert train.read_checkpoint_config(out) == TINY
+    assert tio.read_checkpoint_config(out) == TINY
 
 
 # ---------------------------------------------------------------------------- resume errors

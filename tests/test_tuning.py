@@ -27,16 +27,16 @@ from jax.flatten_util import ravel_pytree
 import jglocal
 from jglocal import friction, runtime
 from jglocal import section5 as s5
-from jglocal.params import GRAVITY, with_scenario
-from tuning import train
+from jglocal.params import GRAVITY, static_normal_load, with_scenario
+from tuning import objectives, train
 from tuning.config import ObjectiveConfig, OptimizerConfig, ScenarioConfig, TunerConfig
-from tuning.objective import aggregate, objective, scenario_terms
+from tuning.objectives import aggregate
+from tuning.objectives.section5 import scenario_terms, section5_loss
 from tuning.parametrize import TunableParams, WeightSpec, init_params, param_names, to_weights
 from tuning.scenarios import (
     heldout_scenarios,
     named_batch,
     sample_scenarios,
-    static_load,
     training_scenarios,
 )
 
@@ -60,27 +60,37 @@ def nominal():
     return jglocal.default_plant()
 
 
-@pytest.fixture(scope="module")
-def problem():
-    """``(nominal, spec, params0, scenarios, optimizer)`` of :data:`SMALL` (``train.setup``)."""
-    return train.setup(SMALL)
+def static_load(plant) -> float:
+    return static_normal_load(plant.vehicle.m, plant.num_wheels)
 
 
 @pytest.fixture(scope="module")
-def counted_step(problem):
-    """The jitted step of :data:`SMALL` and a list that grows by one per trace of the objective
-    (``make_step`` looks ``objective`` up in ``tuning.train``; the wrapper runs only while JAX
-    traces, so its count is the number of compilations)."""
-    nominal, spec, _, _, optimizer = problem
+def section5_objective():
+    """The section5 :class:`tuning.objectives.Objective` of :data:`SMALL`."""
+    return objectives.build(SMALL)
+
+
+@pytest.fixture(scope="module")
+def problem(section5_objective):
+    """``(nominal, spec, params0, scenarios, optimizer)`` of :data:`SMALL`."""
+    p = section5_objective.problem
+    return (p.nominal, p.spec, p.initial_params, p.training,
+            train.make_optimizer(SMALL.optimizer, SMALL.steps))
+
+
+@pytest.fixture(scope="module")
+def counted_step(problem, section5_objective):
+    """The jitted step of :data:`SMALL` and a list that grows by one per trace of the
+    objective's loss (the wrapper runs only while JAX traces, so its count is the number of
+    compilations)."""
+    optimizer = problem[-1]
     traces = []
 
-    def counting_objective(*args, **kwargs):
+    def counting_loss(params, scenarios):
         traces.append(1)
-        return objective(*args, **kwargs)
+        return section5_objective.loss(params, scenarios)
 
-    with pytest.MonkeyPatch.context() as mp:  # patched while the module's tests trace
-        mp.setattr(train, "objective", counting_objective)
-        yield train.make_step(nominal, spec, SMALL, optimizer), traces
+    yield train.make_step(section5_objective._replace(loss=counting_loss), optimizer), traces
 
 
 # ------------------------------------------------------------------------------ parametrization
@@ -276,14 +286,16 @@ def one_scenario_terms():
 
 
 @pytest.fixture(scope="module")
-def objective_value_and_grad(problem):
+def objective_value_and_grad(section5_objective):
     """``{aggregate: (loss, aux, grad)}`` of the full objective at the initial parameters."""
-    nominal, spec, params0, scenarios, _ = problem
+    base = section5_objective.problem
+    params0, scenarios = base.initial_params, base.training
     out = {}
     for how in AGGREGATES:
         cfg = ObjectiveConfig(grid="quick", aggregate=how, **SMOOTH)
+        problem = base._replace(config=SMALL.replace(objective=cfg))
         fn = jax.jit(jax.value_and_grad(
-            lambda p, s, c=cfg: objective(p, s, nominal, spec, c), has_aux=True))
+            lambda p, s, pr=problem: section5_loss(p, s, pr), has_aux=True))
         (loss, aux), grad = fn(params0, scenarios)
         out[how] = (float(loss), aux, grad)
     return out
@@ -488,11 +500,10 @@ SHARDED_RUN = textwrap.dedent("""
     import jglocal
     from tuning import train
     from tuning.config import ScenarioConfig, TunerConfig
-    from tuning.scenarios import static_load, training_scenarios
+    from tuning.scenarios import shard_scenarios, training_scenarios
 
     cfg = TunerConfig(steps=3, scenarios=ScenarioConfig(count=8, heldout=8))
-    scen = train.shard_scenarios(
-        training_scenarios(cfg.scenarios, cfg.seed, static_load(jglocal.default_plant())))
+    scen = shard_scenarios(training_scenarios(cfg.scenarios, cfg.seed, 50.0 * 9.81 / 4))
     result = train.fit(cfg, progress=False)
     print(json.dumps({
         "devices": len(jax.devices()),

@@ -18,11 +18,11 @@ import pytest
 
 import jglocal
 from jglocal import closed_loop, trajectory
-from tuning import cli, train
-from tuning.config import ConfigError, config_from_dict, initial_weights
-from tuning.parametrize import WeightSpec, init_params
-from tuning.scenarios import static_load, training_scenarios
-from tuning.vehicle_objective import vehicle_objective, vehicle_setup
+from jglocal.params import static_normal_load
+from tuning import cli, objectives, train
+from tuning.config import ConfigError, config_from_dict
+from tuning.objectives import initial_weights
+from tuning.objectives.vehicle import vehicle_loss, vehicle_setup
 
 
 def make_cfg(**over):
@@ -36,16 +36,29 @@ def make_cfg(**over):
     return config_from_dict(data)
 
 
+def static_load(plant) -> float:
+    return static_normal_load(plant.vehicle.m, plant.num_wheels)
+
+
+#: The tuning problems of the configs used here (built once per config).
+_PROBLEMS: dict = {}
+
+
+def vehicle_objective(params, scenarios, nominal, spec, cfg, setup):
+    """The vehicle loss with config ``cfg`` on the test's short maneuver ``setup``."""
+    if cfg not in _PROBLEMS:
+        with jax.ensure_compile_time_eval():  # may be first called while jit traces
+            _PROBLEMS[cfg] = objectives.build_problem(cfg, nominal, default_init="vehicle")
+    return vehicle_loss(params, scenarios, _PROBLEMS[cfg], setup)
+
+
 @pytest.fixture(scope="module")
 def problem():
     cfg = make_cfg()
-    nominal = jglocal.default_plant()
-    spec = WeightSpec(sharing=cfg.weights.sharing, q_form=cfg.weights.q_form, num_wheels=4)
-    params0 = init_params(initial_weights(cfg), spec)
-    scenarios = training_scenarios(cfg.scenarios, cfg.seed, static_load(nominal))
+    p = objectives.build_problem(cfg, default_init="vehicle")
     setup = vehicle_setup(cfg)._replace(
         traj=trajectory.straight(distance=0.2, duration=0.3, hold=0.1), num_steps=200)
-    return cfg, nominal, spec, params0, scenarios, setup
+    return cfg, p.nominal, p.spec, p.initial_params, p.training, setup
 
 
 # ------------------------------------------------------------------------------------- config
@@ -201,7 +214,7 @@ def test_spectral_radius_estimate_bounds_the_step_ratio(name):
     """The objective's smooth bound on the design closed loop's spectral radius is an upper
     bound within 15 % of the eigenvalue radius (power 64), with a finite gradient, so the
     STEP_TOO_LONG hard goal sees what closed_loop.step_ratio sees."""
-    from tuning.vehicle_objective import spectral_radius_estimate
+    from tuning.objectives.vehicle import spectral_radius_estimate
 
     w = jglocal.vehicle_weights() if name == "vehicle" else jglocal.paper_weights("fig4")
     road = jglocal.vehicle.uniform_road("dry_concrete")

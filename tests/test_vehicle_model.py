@@ -24,8 +24,8 @@ from jglocal.wheel import network_field
 
 N = 4
 S = wheel_signs(N)  # s_i = (-1)^i = [-1, 1, -1, 1]
-LAM0 = 0.05  # operating slip of the Sec. V point (SPEC D8)
-OMEGA0 = 20.0  # rad/s (SPEC D8)
+LAM0 = 0.05  # operating slip of the Sec. V point (D8)
+OMEGA0 = 20.0  # rad/s (D8)
 # Jacobian identities: jacfwd is exact differentiation, the change of variables costs one 4x4
 # block inverse of a diagonal-dominant matrix, so entries agree to a few float64 roundings.
 IDENTITY_RTOL = 1e-9
@@ -235,7 +235,7 @@ def test_jacobian_matches_derivation(setup, point):
     I = np.eye(N)
     close = partial(np.testing.assert_allclose, rtol=IDENTITY_RTOL, atol=IDENTITY_ATOL)
     close(A[FORCE, FORCE], -I / tau)  # tire lag, eq. (3)
-    close(A[FORCE, LAM], S_t / tau * I)  # the tangent F_N mu'(lambda_0), SPEC section 7
+    close(A[FORCE, LAM], S_t / tau * I)  # the tangent F_N mu'(lambda_0), D12
     close(A[FORCE, :6], 0.0)  # h_cg = 0: F_dot sees only (lambda, F)
     close(B[LAM], cf["p_T"] * I)  # torque input
     close(B[FORCE], 0.0)
@@ -284,6 +284,74 @@ def test_plant_in_controller_coordinates(setup):
     close(W[:, wheels] @ B[wheels], B_hat)
 
 
+def y_right_directions(chassis, phi):
+    """``(u_x [N], u_y [N])``: world components of each wheel's unit force direction in the frame
+    with x forward (at heading 0) and y to the right, at eq. (4)'s heading ``phi``. With z down
+    that heading is positive clockwise seen from above, i.e. the plant's heading is ``-phi``."""
+    u = np.asarray(vehicle.rotation(-phi)) @ np.asarray(vehicle.force_directions(chassis)).T
+    return u[0], -u[1]
+
+
+@pytest.mark.parametrize("phi", [0.0, 0.3, -0.5])
+def test_eq4_slip_rows_in_y_right_reading(setup, phi):
+    """Read eq. (4) with F_x,i = F_i sin(theta_i), F_y,i = -s_i F_i cos(theta_i) (the world
+    components, y to the right, theta_i = alpha + s_i phi) and lambda_x,i = lambda_y,i = lambda_i:
+    its a31 F_x and a42 F_y are -C1 F / omega on every wheel at every heading, and the plant's
+    local reaction and torque column are v_w g_w = (1 - lambda_0)(1 + O((v_eps/v_w)^2)) times
+    eq. (4)'s a31 F_x / F, a42 F_y / F and B. The reading does not reach the tire-lag rows
+    (they would need S_t sin(theta_i) and -s_i S_t cos(theta_i)); the loop products
+    (1,3)(3,1) and (2,4)(4,2), the same in every reading that rescales components, keep eq.
+    (4)'s 1/(sin theta v_w g_w) and the even wheels' opposite sign."""
+    ch, road, model = setup["chassis"], setup["road"], setup["model"]
+    theta = model.a + S * phi
+    ux, uy = y_right_directions(ch, phi)
+    np.testing.assert_allclose(ux, np.sin(theta), rtol=0, atol=1e-15)  # roundings only
+    np.testing.assert_allclose(uy, -S * np.cos(theta), rtol=0, atol=1e-15)
+    # the plant at heading -phi with the same body velocity
+    x = np.asarray(setup["x_op"]).copy()
+    x[2] = -phi
+    x[3:5] = np.asarray(vehicle.rotation(-phi)) @ x[3:5]
+    A, B = (np.asarray(m) for m in plant_jacobian(jnp.asarray(x), jnp.full(N, setup["T0"]),
+                                                  ch, road))
+    cf = closed_forms(model, OMEGA0, LAM0, 0.0)
+    p_F = np.diag(A[LAM, FORCE] - cf["q"])  # local reaction: total minus body coupling
+    p_T = np.diag(B[LAM])
+    plant = default_plant()
+    eq4 = linearize(plant._replace(op=plant.op._replace(phi=jnp.asarray(phi))))
+    a, b = np.asarray(eq4.a), np.asarray(eq4.b)[:, :, 0]
+    # eq. (4)'s trig factors are the inverse of the decomposition: heading-free products
+    np.testing.assert_allclose(a[:, 2, 0] * ux, -model.C1 / OMEGA0, rtol=1e-12)
+    np.testing.assert_allclose(a[:, 3, 1] * uy, -model.C1 / OMEGA0, rtol=1e-12)
+    # plant = v_w g_w x eq. (4), exactly (measured 4e-16; jacfwd and the 4x4 inverse: 1e-9)
+    k = cf["v_w"] * cf["g_w"]
+    close = partial(np.testing.assert_allclose, rtol=IDENTITY_RTOL, atol=0)
+    close(p_F, k * a[:, 2, 0] * ux)
+    close(p_F, k * a[:, 3, 1] * uy)
+    close(p_T, k * b[:, 2])
+    close(p_T, k * b[:, 3])
+    # ... and (1 - lambda_0) x eq. (4) to the regularization: measured 2.37e-3, bound
+    # (v_eps/v_w)^2 / 2 = 2.5e-3
+    tol = (ch.v_eps / cf["v_w"]) ** 2 / 2
+    for eq4_entry in (a[:, 2, 0] * ux, a[:, 3, 1] * uy):
+        np.testing.assert_allclose(p_F, (1 - LAM0) * eq4_entry, rtol=tol, atol=0)
+    np.testing.assert_allclose(p_T, (1 - LAM0) * b[:, 2], rtol=tol, atol=0)
+    assert np.all(np.abs(p_F / ((1 - LAM0) * a[:, 2, 0] * ux) - 1) > 0.5 * tol)  # not exact
+    # Tire-lag rows: in the reading dF_x/dlambda = sin(theta) S_t / tau, dF_y/dlambda =
+    # -s_i cos(theta) S_t / tau; eq. (4) (D8) has S_t / tau_x and S_t / tau_y on every wheel.
+    S_t_tau = np.diag(A[FORCE, LAM])
+    tau_x, tau_y = np.asarray(plant.tire.tau[0])
+    np.testing.assert_allclose(a[:, 0, 2], S_t_tau, rtol=1e-10)
+    np.testing.assert_allclose(a[:, 1, 3], S_t_tau * tau_x / tau_y, rtol=1e-10)
+    # reading-independent loop products, over the plant's (S_t / tau) p_F
+    loop_x = a[:, 0, 2] * a[:, 2, 0] / (S_t_tau * p_F)
+    loop_y = a[:, 1, 3] * a[:, 3, 1] * tau_y / tau_x / (S_t_tau * p_F)
+    np.testing.assert_allclose(loop_x, 1 / (ux * k), rtol=1e-9)
+    np.testing.assert_allclose(loop_y, 1 / (uy * k), rtol=1e-9)
+    assert np.all(np.sign(loop_y) == -S)  # even wheels: a positive force-slip loop in eq. (4)
+    if phi == 0.0:
+        np.testing.assert_allclose(np.abs(loop_x), 1.4922, atol=5e-5)
+
+
 def test_tire_lag_rows_agree_with_eq4(setup):
     """Rows 1-2: -1/tau and S_t/tau with the same tangent (D8); the plant has one tau per wheel,
     so eq. (4)'s y rows (tau_y = 0.02 s, D8) are slower by tau / tau_y."""
@@ -308,8 +376,9 @@ def test_tire_lag_rows_agree_with_eq4(setup):
 
 def test_torque_input(setup):
     """Scalar slip: dlambda_dot/dT = v_w g_w / (I_w omega) = (1 - lambda_0)(1 + O((v_eps/v_w)^2))
-    times eq. (4)'s 1/(I_w omega); in the controller's coordinates the column carries
-    cos(theta_i) and sin(theta_i) as well."""
+    times eq. (4)'s 1/(I_w omega), so eq. (4) has 1/(v_w g_w) = 1.0551 times the plant's torque
+    authority (5.5 %). In the controller's coordinates the column carries cos(theta_i) and
+    sin(theta_i) as well: that map, not eq. (4), turns 1.0551 into 1.4922 (= sqrt(2) 1.0551)."""
     model, B, b = setup["model"], setup["B"], np.asarray(setup["eq4"].b)[:, :, 0]
     cf = closed_forms(model, OMEGA0, LAM0, 0.0)
     ratio = np.diag(B[LAM]) / b[:, 2]
@@ -321,13 +390,25 @@ def test_torque_input(setup):
     _, B_hat = lifted_plant(setup)
     np.testing.assert_allclose(B_hat[2::4].sum(1) / b[:, 2], np.cos(theta) * ratio, rtol=1e-12)
     np.testing.assert_allclose(B_hat[3::4].sum(1) / b[:, 3], np.sin(theta) * ratio, rtol=1e-12)
+    # Torque authority of eq. (4) over the plant's. Unscaled slip: 1/(v_w g_w) = 1.05512
+    # (measured), 1/(1 - lambda_0) = 1.05263 up to the regularization's (v_eps/v_w)^2 / 2.
+    excess = b[:, 2] / np.diag(B[LAM])
+    np.testing.assert_allclose(excess, 1 / (1 - LAM0), rtol=(model.ch.v_eps / cf["v_w"]) ** 2 / 2)
+    assert np.all((excess > 1.05) & (excess < 1.06))  # about 5.5 %, not 49 %
+    # In the controller's coordinates (slip scaled by cos theta = 1/sqrt(2)): 1.4922, the
+    # unscaled excess times 1/cos(theta) exactly.
+    lifted_excess = b[:, 2] / B_hat[2::4].sum(1)
+    np.testing.assert_allclose(lifted_excess / excess, 1 / np.cos(theta), rtol=1e-12)
+    np.testing.assert_allclose(lifted_excess, 1.4922, atol=5e-5)  # the former "49 %"
 
 
 def test_tire_reaction_trig_factors_and_even_sign(setup):
     """Local reaction through the wheel spin: the plant's -(1 - lambda_0) C1 / omega on every
     wheel; eq. (4)'s a31 = -C1 / (omega sin theta) and a42 = s_i C1 / (omega cos theta):
-    measured ratios equal 1 / (sin theta v_w g_w) and -s_i / (cos theta v_w g_w), so the even
-    wheels' y row has the opposite (destabilizing) sign."""
+    measured ratios equal 1 / (sin theta v_w g_w) and -s_i / (cos theta v_w g_w), so against the
+    plant's scalar force F (and in the controller's coordinates, which scale F and lambda alike)
+    the even wheels' a42 has the opposite sign. In the y-right reading the trig factors and this
+    sign belong to the force components instead (test_eq4_slip_rows_in_y_right_reading)."""
     model, a = setup["model"], np.asarray(setup["eq4"].a)
     cf = closed_forms(model, OMEGA0, LAM0, 0.0)
     theta = model.a + S * 0.0
@@ -340,7 +421,7 @@ def test_tire_reaction_trig_factors_and_even_sign(setup):
     np.testing.assert_allclose(a[:, 3, 1] / p_F, -S / (np.cos(theta) * cf["v_w"] * cf["g_w"]),
                                rtol=1e-10)
     assert np.all(p_F < 0)  # physics: the reaction always opposes the slip
-    assert np.all(np.sign(a[:, 3, 1]) == S)  # eq. (4): positive (wrong sign) on wheels 2, 4
+    assert np.all(np.sign(a[:, 3, 1]) == S)  # eq. (4): positive on wheels 2, 4, unlike p_F
     # same 1/omega scale with C1: |a31 sin theta / p_F| = 1 to O(lambda_0)
     assert np.all(np.abs(np.abs(a[:, 2, 0] * np.sin(theta) / p_F) - 1) <= 1.2 * LAM0)
 
@@ -372,6 +453,20 @@ def test_body_coupling(setup):
     a = np.asarray(setup["eq4"].a)
     assert np.all(a[:, 2, 0] + a_c[:, 2, 0] < 0)
     assert np.all(np.sign(a[:, 3, 1] + a_c[:, 3, 1]) == S)
+    # y-right reading (F_x,j = F_j sin theta_j, F_y,j = -s_j F_j cos theta_j, phi = 0): row 3
+    # couples every pair with -C2/omega per newton, row 4 with -s_i s_j C2/omega. Only their mean
+    # is the plant's translational part (e_i . e_j = (1 + s_i s_j)/2): each row alone couples
+    # opposite-handed wheels (+/- C2/omega) where the plant has 0, and neither has a yaw term.
+    ux, uy = y_right_directions(ch, 0.0)
+    row3 = Gamma * a_c[:, 2, 0][:, None] * ux[None, :]
+    row4 = Gamma * a_c[:, 3, 1][:, None] * uy[None, :]
+    np.testing.assert_allclose(row3, -scale, rtol=1e-12)
+    np.testing.assert_allclose(row4, -np.outer(S, S) * scale, rtol=1e-12)
+    np.testing.assert_allclose((row3 + row4) / 2 * cf["v_w"] / cf["d"], translational,
+                               rtol=1e-12, atol=1e-15)
+    opposite = np.outer(S, S) < 0
+    assert np.all(np.abs(row3[opposite]) > 0.5 * scale)
+    assert np.all(np.abs(translational[opposite]) < 1e-15)  # e_i . e_j = 0, up to roundings
     # the yaw term outweighs the translational one on this chassis: m k^2 / I_z ~ 2.96
     assert ch.m * model.k[0] ** 2 / ch.I_z == pytest.approx(2.963, abs=1e-3)
 
@@ -405,6 +500,13 @@ def test_slip_drift_and_phi_dot_terms(setup):
     np.testing.assert_allclose(plant_phi / df[:, 2], v_t / cf["d"], rtol=1e-9)
     assert np.all(np.abs(plant_phi / df[:, 2] - 1) <= LAM0 + (model.ch.v_eps / cf["v_w"]) ** 2)
     assert np.all(np.sign(df[:, 3]) == -np.sign(plant_phi))  # y row: opposite sign
+    # The y-right reading has phi clockwise (phi = -phi_plant), so d/dphi_dot_plant = -df: there
+    # the y row agrees (cot^2(alpha) v_t / d, 1 at 45 deg, to O(lambda_0)) and the x row has the
+    # opposite sign. The two rows' terms have opposite signs, so one disagrees in either reading.
+    np.testing.assert_allclose(plant_phi / -df[:, 3], v_t / cf["d"] / np.tan(model.a) ** 2,
+                               rtol=1e-9)
+    assert np.all(np.sign(-df[:, 2]) == -np.sign(plant_phi))
+    assert np.all(np.sign(df[:, 2]) == -np.sign(df[:, 3]))
 
 
 def test_yawing_slip_drift_matches_a33_phi_dot_part(setup):
@@ -427,11 +529,14 @@ def test_yawing_slip_drift_matches_a33_phi_dot_part(setup):
     bound = 2 * phi_dot * np.abs(model.k) / v_t + (eps / v_w) ** 2
     assert np.all(np.abs(p_lam / eq4_a33 - 1) <= bound)
     assert np.all(np.sign(eq4_a44) == -np.sign(p_lam))
+    # y-right reading (phi_dot = -phi_dot_plant): a44 agrees (tan = cot at 45 deg), a33 does not
+    assert np.all(np.abs(p_lam / -eq4_a44 - 1) <= bound)
+    assert np.all(np.sign(-eq4_a33) == -np.sign(p_lam))
 
 
 def test_wheel_stability_plant_vs_eq4(setup):
     """Every plant wheel's (F, lambda) linearization is stable (alone and coupled through the
-    body); eq. (4)'s even wheels are open-loop unstable, its odd wheels stable (SPEC section 2)."""
+    body); eq. (4)'s even wheels are open-loop unstable, its odd wheels stable (D11)."""
     A, a = setup["A"], np.asarray(setup["eq4"].a)
     for i in range(N):
         block = np.array([[A[10 + i, 10 + i], A[10 + i, 6 + i]],
@@ -445,7 +550,9 @@ def test_wheel_stability_plant_vs_eq4(setup):
 
 def test_plant_wheel_block_is_heading_invariant(setup):
     """The plant is rotation invariant: at heading phi (same body velocity) its (lambda, F)
-    Jacobian is unchanged, while eq. (4)'s a31 scales by sin(alpha) / sin(alpha + s_i phi)."""
+    Jacobian is unchanged, while eq. (4)'s a31 scales by sin(alpha) / sin(alpha + s_i phi): the
+    inverse of the change of the force's world component F sin(theta_i) in the y-right reading,
+    where a31 F_x keeps the plant's value (test_eq4_slip_rows_in_y_right_reading)."""
     ch, road, model = setup["chassis"], setup["road"], setup["model"]
     phi = 0.3
     x = np.asarray(setup["x_op"]).copy()

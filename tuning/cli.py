@@ -1,10 +1,10 @@
 """``tune-gains``: tune the hierarchical LQR weights over friction scenarios.
 
-With no arguments it runs the embedded default: the SPEC D8 plant, the paper's Fig. 5 weights
-as the starting point, 32 training scenarios (a dry-to-icy Monte Carlo mixture with the named
-scenarios mixed in), Adam for 150 steps (about a minute on 2 CPU cores), then an exact
-evaluation on 256 held-out scenarios of the paper's Fig. 4 and Fig. 5 weights and the tuned
-ones. Outputs go to ``--out`` (default ``results/tune-gains``).
+With no arguments it runs the embedded default: the default plant (docs/design.md#D8), the
+paper's Fig. 5 weights as the starting point, 32 training scenarios (a dry-to-icy Monte Carlo
+mixture with the named scenarios mixed in), Adam for 150 steps (about a minute on 2 CPU cores),
+then an exact evaluation on 256 held-out scenarios of the paper's Fig. 4 and Fig. 5 weights and
+the tuned ones. Outputs go to ``--out`` (default ``results/tune-gains``).
 
 Exit codes: 0 done; 2 bad arguments or config (nothing written); 130 interrupted (a
 checkpoint was written: continue with ``--resume DIR``).
@@ -13,12 +13,12 @@ checkpoint was written: continue with ``--resume DIR``).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 from jglocal import runtime
+from tuning import objectives
 
 DEFAULT_OUT = Path("results/tune-gains")
 
@@ -36,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenarios", type=int, help="training scenarios (overrides the config)")
     p.add_argument("--heldout", type=int, help="held-out evaluation scenarios")
     p.add_argument("--seed", type=int, help="seed of the training scenarios")
-    p.add_argument("--objective", choices=["section5", "vehicle"],
+    p.add_argument("--objective", choices=objectives.names(),
                    help="objective kind: section5 (the paper's wheel responses, default) or "
                    "vehicle (a closed-loop maneuver of the whole vehicle, section [vehicle])")
     p.add_argument("--out", type=Path, help=f"output directory (default {DEFAULT_OUT})")
@@ -56,7 +56,7 @@ def resolve_config(args):
         config_to_dict,
         load_config,
     )
-    from tuning.train import read_checkpoint_config
+    from tuning.io import read_checkpoint_config
 
     if args.resume is not None:
         if args.config is not None:
@@ -107,16 +107,12 @@ def main(argv=None) -> int:
 
 
 def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=None) -> int:
-    """Tune, evaluate and write every output to ``out``; returns the exit code."""
+    """Build, fit, evaluate and write every output to ``out``; returns the exit code."""
     import jax
 
-    import jglocal
-    from tuning import evaluate as ev
-    from tuning import report
     from tuning.config import dumps_toml
-    from tuning.parametrize import to_weights
-    from tuning.scenarios import heldout_scenarios, static_load
-    from tuning.train import Interrupted, atomic_write_text, fit
+    from tuning.io import atomic_write_text
+    from tuning.train import Interrupted, fit
 
     def say(msg):
         if not quiet:
@@ -124,103 +120,27 @@ def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=N
 
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "config.toml", dumps_toml(cfg))
-    say(f"tune-gains: {cfg.scenarios.count} scenarios, {cfg.steps} steps, seed {cfg.seed}, "
-        f"{len(jax.devices())} {jax.devices()[0].platform} device(s) -> {out}")
+    say(f"tune-gains: {cfg.objective_kind} objective, {cfg.scenarios.count} scenarios, "
+        f"{cfg.steps} steps, seed {cfg.seed}, {len(jax.devices())} "
+        f"{jax.devices()[0].platform} device(s) -> {out}")
     t0 = time.perf_counter()
+    objective = objectives.build(cfg)
     try:
-        result = fit(cfg, out, resume=resume, progress=not quiet, callback=callback)
+        result = fit(cfg, objective, out, resume=resume, progress=not quiet, callback=callback)
     except Interrupted as stop:
         say(f"\ntune-gains: interrupted at step {stop.result.steps_done}; checkpoint in {out}. "
             f"Continue with: tune-gains --resume {out}")
         return 130
-    t_fit = time.perf_counter() - t0
-    say(f"tune-gains: {result.steps_done} steps in {t_fit:.1f} s (compile "
+    say(f"tune-gains: {result.steps_done} steps in {time.perf_counter() - t0:.1f} s (compile "
         f"{result.compile_s:.1f} s), best training loss {result.best_loss:.4g}"
         + (", stopped early on a plateau" if result.stopped_early else "")
         + (f", {result.skipped} non-finite steps skipped" if result.skipped else ""))
-
-    if cfg.objective_kind == "vehicle":
-        return _finish_vehicle(cfg, out, result, say, quiet, t0, t_fit)
-
-    plant = jglocal.default_plant()
-    weights = {
-        "fig4": jglocal.paper_weights("fig4"),
-        "fig5": jglocal.paper_weights("fig5"),
-        "tuned": to_weights(result.best_params, result.spec),
-    }
-    t1 = time.perf_counter()
-    heldout = heldout_scenarios(cfg.scenarios, cfg.seed, static_load(plant))
-    results = {name: ev.evaluate(w, heldout, plant) for name, w in weights.items()}
-    rows = ev.summary_table(results)
-    table = ev.format_table(rows)
-    say(f"tune-gains: held-out evaluation ({cfg.scenarios.heldout} scenarios, seed "
-        f"{cfg.seed + cfg.scenarios.heldout_seed_offset}, exact metrics) in "
-        f"{time.perf_counter() - t1:.1f} s")
-
-    nominal = {name: ev.nominal_metrics(w, plant) for name, w in weights.items()}
-    report.write_gains(
-        out / "gains.json", result, plant,
-        {"tuned": weights["tuned"], "initial": to_weights(result.initial_params, result.spec)},
-        nominal, rows,
-        extra={"heldout_seed": cfg.seed + cfg.scenarios.heldout_seed_offset,
-               "wall_time_s": {"fit": t_fit, "compile": result.compile_s,
-                               "evaluate": time.perf_counter() - t1}},
-    )
-    atomic_write_text(out / "heldout_table.txt", table + "\n")
-    atomic_write_text(out / "heldout_summary.json", json.dumps(rows, indent=2))
-    report.plot_loss(result.history, out / "loss.png")
-    report.plot_responses(plant, weights, out / "responses.png")
-    report.plot_distributions(results, out / "heldout_distributions.png")
+    evaluation = objective.evaluate(result, say)
+    written = objective.report(out, result, evaluation)
     if not quiet:
-        print(table)
-    say(f"tune-gains: wrote gains.json, history.csv, heldout_table.txt, loss.png, "
-        f"responses.png, heldout_distributions.png to {out} "
+        print(evaluation.table)
+    say(f"tune-gains: wrote {', '.join(written)} to {out} "
         f"({time.perf_counter() - t0:.1f} s in all)")
-    return 0
-
-
-def _finish_vehicle(cfg, out: Path, result, say, quiet: bool, t0: float, t_fit: float) -> int:
-    """Held-out evaluation and outputs of a vehicle-objective run."""
-    import jglocal
-    from tuning import report
-    from tuning import vehicle_report as vr
-    from tuning.parametrize import to_weights
-    from tuning.scenarios import heldout_scenarios, static_load
-    from tuning.train import atomic_write_text
-
-    plant = jglocal.default_plant()
-    weights = {
-        "initial": to_weights(result.initial_params, result.spec),
-        "fig4": jglocal.paper_weights("fig4"),
-        "tuned": to_weights(result.best_params, result.spec),
-    }
-    t1 = time.perf_counter()
-    heldout = heldout_scenarios(cfg.scenarios, cfg.seed, static_load(plant))
-    results = {}
-    for name, w in weights.items():
-        say(f"tune-gains: held-out {name} ({cfg.scenarios.heldout} scenarios)")
-        results[name] = vr.evaluate_vehicle(w, heldout, cfg)
-    rows = vr.vehicle_summary(results)
-    table = vr.format_vehicle_table(rows)
-    say(f"tune-gains: held-out evaluation ({cfg.scenarios.heldout} scenarios, seed "
-        f"{cfg.seed + cfg.scenarios.heldout_seed_offset}, exact metrics, maneuver "
-        f"{cfg.vehicle.maneuver}) in {time.perf_counter() - t1:.1f} s")
-    maneuver_metrics = vr.plot_vehicle_paths(
-        {k: weights[k] for k in ("initial", "tuned")}, cfg, out / "paths.png")
-    vr.write_vehicle_gains(
-        out / "gains.json", result, plant, weights, maneuver_metrics, rows,
-        extra={"heldout_seed": cfg.seed + cfg.scenarios.heldout_seed_offset,
-               "wall_time_s": {"fit": t_fit, "compile": result.compile_s,
-                               "evaluate": time.perf_counter() - t1}},
-    )
-    atomic_write_text(out / "heldout_table.txt", table + "\n")
-    atomic_write_text(out / "heldout_summary.json", json.dumps(rows, indent=2))
-    report.plot_loss(result.history, out / "loss.png")
-    vr.plot_vehicle_distributions(results, out / "heldout_distributions.png")
-    if not quiet:
-        print(table)
-    say(f"tune-gains: wrote gains.json, history.csv, heldout_table.txt, loss.png, paths.png, "
-        f"heldout_distributions.png to {out} ({time.perf_counter() - t0:.1f} s in all)")
     return 0
 
 

@@ -1,4 +1,4 @@
-"""Tuner configuration: frozen dataclasses that round-trip through TOML (STYLE 12).
+"""Tuner configuration: frozen dataclasses that round-trip through TOML.
 
 A config file has top-level keys (``seed``, ``steps``, ``checkpoint_every``, ``objective_kind``)
 and one table per section, ``[weights]``, ``[scenarios]``, ``[objective]``, ``[optimizer]``;
@@ -191,7 +191,6 @@ _CHOICES = {
     "objective.grid": ("coarse", "quick", "default"),
     "optimizer.name": ("adam", "adamw", "sgd"),
     "optimizer.schedule": ("constant", "cosine", "warmup_cosine"),
-    "objective_kind": ("section5", "vehicle"),
     "vehicle.maneuver": ("straight", "diagonal", "rotate", "square"),
     "vehicle.belief": ("true", "nominal"),
 }
@@ -259,7 +258,9 @@ def _check_values(cfg: TunerConfig) -> None:
             node = node[part]
         return node
 
-    for key, choices in _CHOICES.items():
+    from tuning import objectives  # the registry knows the objective kinds
+
+    for key, choices in {**_CHOICES, "objective_kind": objectives.names()}.items():
         if get(key) not in choices:
             raise ConfigError(f"{key} must be one of {list(choices)}, got {get(key)!r}")
     for key in _POSITIVE:
@@ -373,14 +374,14 @@ def dumps_toml(cfg: TunerConfig) -> str:
     return "\n".join(lines) + "\n"
 
 
-def initial_weights(cfg: TunerConfig):
-    """The starting :class:`jglocal.params.Weights` of ``cfg.weights.init`` (``"auto"``: the
-    paper's Fig. 5 weights for the section5 objective, vehicle weights for the vehicle one)."""
+def initial_weights(cfg: TunerConfig, default: str = "fig5"):
+    """The starting :class:`jglocal.params.Weights` of ``cfg.weights.init``; ``"auto"`` takes
+    ``default``, the objective's own choice (``INITIAL`` of its module in
+    :mod:`tuning.objectives`: the paper's Fig. 5 weights for section5, the vehicle weights for
+    the vehicle objective)."""
     import jglocal
 
-    init = cfg.weights.init
-    if init == "auto":
-        init = "vehicle" if cfg.objective_kind == "vehicle" else "fig5"
+    init = default if cfg.weights.init == "auto" else cfg.weights.init
     if init == "vehicle":
         return jglocal.vehicle_weights()
     return jglocal.paper_weights(init)

@@ -20,18 +20,13 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jglocal import friction
 from jglocal.friction import Burckhardt, Scenario
-from jglocal.params import GRAVITY, Plant
 
 __all__ = ["sample_scenarios", "stack_scenarios", "named_batch", "training_scenarios",
-           "heldout_scenarios", "static_load"]
-
-
-def static_load(plant: Plant) -> float:
-    """Static normal load per wheel, ``m g / N`` (N)."""
-    return float(plant.vehicle.m) * GRAVITY / plant.num_wheels
+           "heldout_scenarios", "shard_scenarios"]
 
 
 def stack_scenarios(scenarios) -> Scenario:
@@ -86,3 +81,17 @@ def heldout_scenarios(cfg, seed: int, F_N_static: float) -> Scenario:
     """Held-out Monte Carlo scenarios: seed ``seed + heldout_seed_offset``, none named."""
     return sample_scenarios(jax.random.PRNGKey(seed + cfg.heldout_seed_offset), cfg.heldout, cfg,
                             F_N_static)
+
+
+def shard_scenarios(scenarios: Scenario, devices=None) -> Scenario:
+    """Place the scenario batch across ``devices`` (all by default) along its leading axis (a
+    1-D mesh; parameters stay replicated and XLA inserts the reductions)."""
+    devices = jax.devices() if devices is None else devices
+    count = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
+    if len(devices) == 1:
+        return scenarios
+    if count % len(devices):
+        raise ValueError(f"scenarios.count = {count} must be a multiple of the number of "
+                         f"devices ({len(devices)}) to shard the scenario batch")
+    mesh = Mesh(np.asarray(devices), ("scenarios",))
+    return jax.device_put(scenarios, NamedSharding(mesh, PartitionSpec("scenarios")))

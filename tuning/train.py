@@ -1,27 +1,26 @@
 """The tuning loop: an optax-shaped ``TrainState``, a pure jitted ``step``, and :func:`fit`.
 
-``step(state, scenarios)`` computes one ``value_and_grad`` of the aggregated objective over
-the whole scenario batch, clips the gradient, applies the optimizer and returns metrics as
-aux outputs. Non-finite losses or gradients are skipped and counted, never applied
-(``optax.apply_if_finite``). :func:`fit` runs steps with checkpoints written atomically
-(temporary file, then rename), early stopping on a plateau, a progress line and clean handling
-of Ctrl-C (a checkpoint is written, then :class:`Interrupted` is raised). Resuming from a
-checkpoint restores the exact state, so a resumed run reproduces the uninterrupted one.
+``step(state, scenarios)`` computes one ``value_and_grad`` of the objective's aggregated loss
+(:attr:`tuning.objectives.Objective.loss`) over the whole scenario batch, clips the gradient,
+applies the optimizer and returns metrics as aux outputs. Non-finite losses or gradients are
+skipped and counted, never applied (``optax.apply_if_finite``). :func:`fit` runs steps with
+checkpoints written atomically (:mod:`tuning.io`), early stopping on a plateau, a progress line
+and clean handling of Ctrl-C (a checkpoint is written, then :class:`Interrupted` is raised).
+Resuming from a checkpoint restores the exact state, so a resumed run reproduces the
+uninterrupted one. Nothing here depends on which objective is tuned.
 
 Scaling: when more than one JAX device is visible the scenario batch is sharded along its
-leading axis over a 1-D mesh (``jax.sharding``); parameters are replicated, XLA inserts the
-reductions, and the result equals the single-device run (up to summation order).
+leading axis over a 1-D mesh (:func:`tuning.scenarios.shard_scenarios`); parameters are
+replicated, XLA inserts the reductions, and the result equals the single-device run (up to
+summation order).
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
 import math
-import os
 import signal
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -30,23 +29,13 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-import jglocal
 from jglocal.friction import Scenario
-from jglocal.params import Plant
-from tuning.config import (
-    OptimizerConfig,
-    TunerConfig,
-    config_from_dict,
-    dumps_toml,
-    initial_weights,
-)
-from tuning.objective import ObjectiveAux, objective
-from tuning.parametrize import TunableParams, WeightSpec, init_params, to_weights
-from tuning.scenarios import static_load, training_scenarios
+from tuning.config import OptimizerConfig, TunerConfig, dumps_toml
+from tuning.io import load_checkpoint, save_checkpoint, versions, write_history
+from tuning.objectives import Objective, build
+from tuning.parametrize import TunableParams, WeightSpec, to_weights
 
 __all__ = [
     "TrainState",
@@ -56,12 +45,9 @@ __all__ = [
     "make_optimizer",
     "init_state",
     "make_step",
-    "shard_scenarios",
     "fit",
-    "HISTORY_FIELDS",
+    "tuned_weights",
 ]
-
-CHECKPOINT = "checkpoint.npz"
 
 
 class TrainState(NamedTuple):
@@ -75,12 +61,11 @@ class TrainState(NamedTuple):
 
 
 class StepMetrics(NamedTuple):
-    """Aux outputs of one step: loss, objective summaries (:class:`ObjectiveAux`, or
-    :class:`tuning.vehicle_objective.VehicleAux` for the vehicle objective), gradient norm,
-    finiteness."""
+    """Aux outputs of one step: loss, the objective's summaries (its aux NamedTuple),
+    gradient norm, finiteness."""
 
     loss: jax.Array
-    aux: ObjectiveAux
+    aux: Any
     grad_norm: jax.Array
     finite: jax.Array
 
@@ -115,21 +100,10 @@ def init_state(params: TunableParams, optimizer: optax.GradientTransformation) -
                       step=jnp.asarray(0, jnp.int32), skipped=jnp.asarray(0, jnp.int32))
 
 
-def make_step(nominal: Plant, spec: WeightSpec, cfg: TunerConfig,
-              optimizer: optax.GradientTransformation) -> Callable:
-    """The jitted ``step(state, scenarios) -> (state, StepMetrics)``. It compiles once per
-    scenario-batch shape."""
-    ocfg = cfg.objective
-    if cfg.objective_kind == "vehicle":
-        from tuning.vehicle_objective import vehicle_objective, vehicle_setup
-
-        vsetup = vehicle_setup(cfg)
-
-        def loss_fn(params, scenarios):
-            return vehicle_objective(params, scenarios, nominal, spec, cfg, vsetup)
-    else:
-        def loss_fn(params, scenarios):
-            return objective(params, scenarios, nominal, spec, ocfg)
+def make_step(objective: Objective, optimizer: optax.GradientTransformation):
+    """The jitted ``step(state, scenarios) -> (state, StepMetrics)`` of ``objective``. It
+    compiles once per scenario-batch shape."""
+    loss_fn = objective.loss
 
     def step(state: TrainState, scenarios: Scenario):
         (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, scenarios)
@@ -146,26 +120,6 @@ def make_step(nominal: Plant, spec: WeightSpec, cfg: TunerConfig,
         return new_state, metrics
 
     return jax.jit(step)
-
-
-def shard_scenarios(scenarios: Scenario, devices=None) -> Scenario:
-    """Place the scenario batch across ``devices`` (all by default) along its leading axis."""
-    devices = jax.devices() if devices is None else devices
-    count = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
-    if len(devices) == 1:
-        return scenarios
-    if count % len(devices):
-        raise ValueError(f"scenarios.count = {count} must be a multiple of the number of "
-                         f"devices ({len(devices)}) to shard the scenario batch")
-    mesh = Mesh(np.asarray(devices), ("scenarios",))
-    sharding = NamedSharding(mesh, PartitionSpec("scenarios"))
-    return jax.device_put(scenarios, sharding)
-
-
-#: history.csv columns of the section5 objective (the vehicle objective has its own aux fields).
-HISTORY_FIELDS = ("step", "loss", "best_loss", "rise_ms", "overshoot_pct", "worst_overshoot_pct",
-                  "settling_ms", "peak_torque", "margin", "hard", "failed", "grad_norm",
-                  "finite", "elapsed_s")
 
 
 class FitResult(NamedTuple):
@@ -185,80 +139,13 @@ class FitResult(NamedTuple):
     run_s: float
 
 
-# ------------------------------------------------------------------------------- checkpoints
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        # mkstemp creates 0600 files; give outputs the usual umask-based permissions.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (a reader sees the old or the new file, whole)."""
-    _atomic_write_bytes(Path(path), text.encode())
-
-
-def save_checkpoint(directory: Path, state: TrainState, best_params: TunableParams,
-                    meta: dict) -> Path:
-    """Atomically write ``directory/checkpoint.npz`` (state leaves, best params, metadata)."""
-    import io
-
-    arrays = {f"state_{k}": np.asarray(x) for k, x in
-              enumerate(jax.tree_util.tree_leaves(state))}
-    arrays.update({f"best_{k}": np.asarray(x) for k, x in
-                   enumerate(jax.tree_util.tree_leaves(best_params))})
-    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    buf = io.BytesIO()
-    np.savez(buf, **arrays)
-    path = Path(directory) / CHECKPOINT
-    _atomic_write_bytes(path, buf.getvalue())
-    return path
-
-
-def load_checkpoint(directory: Path, like_state: TrainState, like_params: TunableParams):
-    """Restore ``(state, best_params, meta)`` saved by :func:`save_checkpoint`."""
-    path = Path(directory) / CHECKPOINT
-    if not path.exists():
-        raise FileNotFoundError(f"no checkpoint to resume from: {path}")
-    with np.load(path) as data:
-        meta = json.loads(bytes(data["meta"]).decode())
-        s_leaves, s_def = jax.tree_util.tree_flatten(like_state)
-        b_leaves, b_def = jax.tree_util.tree_flatten(like_params)
-        state = jax.tree_util.tree_unflatten(
-            s_def, [jnp.asarray(data[f"state_{k}"], dtype=jnp.asarray(x).dtype)
-                    for k, x in enumerate(s_leaves)])
-        best = jax.tree_util.tree_unflatten(
-            b_def, [jnp.asarray(data[f"best_{k}"]) for k in range(len(b_leaves))])
-    return state, best, meta
-
-
-def read_checkpoint_config(directory: Path) -> TunerConfig:
-    """The config a checkpoint was written with (resume runs with it)."""
-    import tomllib
-
-    with np.load(Path(directory) / CHECKPOINT) as data:
-        meta = json.loads(bytes(data["meta"]).decode())
-    return config_from_dict(tomllib.loads(meta["config_toml"]))
-
-
 # ---------------------------------------------------------------------------------- the loop
 class Progress:
     """One status line: step, loss, best loss, a metric summary, rate and ETA (stderr)."""
 
-    def __init__(self, total: int, enabled: bool, stream=None, every_s: float = 0.5):
-        self.total, self.enabled = total, enabled
+    def __init__(self, total: int, enabled: bool, summary: Callable[[dict], str] = lambda r: "",
+                 stream=None, every_s: float = 0.5):
+        self.total, self.enabled, self.summary = total, enabled, summary
         self.stream = stream or sys.stderr
         self.every_s = every_s
         self.last = 0.0
@@ -272,17 +159,10 @@ class Progress:
             return
         self.last = now
         left = self.total - row["step"]
-        eta = left / rate if rate > 0 else float("nan")
-        if "rise_ms" in row:
-            summary = (f"rise {row['rise_ms']:.2f} ms OS {row['overshoot_pct']:.1f}% (worst "
-                       f"{row['worst_overshoot_pct']:.0f}%) margin {row['margin']:.1f}/s")
-        else:
-            summary = (f"path {row['path_mm']:.1f} mm (worst {row['worst_path_mm']:.0f}) "
-                       f"heading {row['heading_mrad']:.1f} mrad slip/peak "
-                       f"{row['slip_ratio']:.2f} T {row['rms_torque']:.2f} N m dt*rho "
-                       f"{row['step_ratio']:.2f}")
+        eta = f"{left / rate:4.0f} s" if rate > 0 else "   -"  # unknown until measured
+        summary = self.summary(row)
         line = (f"step {row['step']:5d}/{self.total} loss {row['loss']:.4g} best "
-                f"{row['best_loss']:.4g} | {summary} | {rate:.2f} step/s ETA {eta:4.0f} s")
+                f"{row['best_loss']:.4g} | {summary} | {rate:.2f} step/s ETA {eta}")
         if self.tty:
             self.stream.write("\r" + line.ljust(120))
         else:
@@ -306,43 +186,39 @@ def _row(step: int, metrics: StepMetrics, best: float, elapsed: float) -> dict:
     }
 
 
-def setup(cfg: TunerConfig, nominal: Plant | None = None):
-    """Everything a run derives from its config: nominal plant, spec, initial parameters,
-    training scenarios (sharded over the visible devices) and the optimizer."""
-    nominal = jglocal.default_plant() if nominal is None else nominal
-    spec = WeightSpec(sharing=cfg.weights.sharing, q_form=cfg.weights.q_form,
-                      num_wheels=nominal.num_wheels)
-    params0 = init_params(initial_weights(cfg), spec)
-    scenarios = shard_scenarios(training_scenarios(cfg.scenarios, cfg.seed, static_load(nominal)))
-    optimizer = make_optimizer(cfg.optimizer, cfg.steps)
-    return nominal, spec, params0, scenarios, optimizer
-
-
 def fit(
     cfg: TunerConfig,
+    objective: Objective | None = None,
     out_dir: str | Path | None = None,
     *,
     resume: bool = False,
     progress: bool = True,
     callback: Callable[[int, TrainState, dict], None] | None = None,
-    nominal: Plant | None = None,
 ) -> FitResult:
-    """Run the tuner. With ``out_dir``, checkpoints (every ``cfg.checkpoint_every`` steps, at
-    the end and on Ctrl-C) and ``history.csv`` go there; ``resume=True`` continues from its
-    checkpoint. ``callback(step, state, row)`` runs after each step (it may raise
-    ``KeyboardInterrupt``, which is handled exactly like Ctrl-C)."""
+    """Run the tuner on ``objective`` (default: :func:`tuning.objectives.build` of ``cfg``,
+    whose ``objective_kind`` picks it). With ``out_dir``, checkpoints (every
+    ``cfg.checkpoint_every`` steps, at the end and on Ctrl-C) and ``history.csv`` go there;
+    ``resume=True`` continues from its checkpoint. ``callback(step, state, row)`` runs after
+    each step (it may raise ``KeyboardInterrupt``, which is handled exactly like Ctrl-C)."""
+    objective = build(cfg) if objective is None else objective
+    if objective.problem.config != cfg:
+        raise ValueError("fit: the objective was built from another config than cfg")
     out = Path(out_dir) if out_dir is not None else None
-    nominal, spec, params0, scenarios, optimizer = setup(cfg, nominal)
-    step_fn = make_step(nominal, spec, cfg, optimizer)
+    problem = objective.problem
+    spec, params0, scenarios = problem.spec, problem.initial_params, problem.training
+    optimizer = make_optimizer(cfg.optimizer, cfg.steps)
+    step_fn = make_step(objective, optimizer)
     state = init_state(params0, optimizer)
     best_params, best_loss, since_best, history = params0, math.inf, 0, []
+    fields = ("step", "loss", "best_loss", *objective.aux_fields, "grad_norm", "finite",
+              "elapsed_s")
     if resume:
         if out is None:
             raise ValueError("resume needs out_dir")
         state, best_params, meta = load_checkpoint(out, state, params0)
         best_loss, since_best, history = meta["best_loss"], meta["since_best"], meta["history"]
     start_step = int(state.step)
-    bar = Progress(cfg.steps, progress)
+    bar = Progress(cfg.steps, progress, objective.progress)
     stopped_early = False
     compile_s = 0.0
     t_start = time.perf_counter()
@@ -355,7 +231,7 @@ def fit(
     def checkpoint():
         if out is not None:
             save_checkpoint(out, state, best_params, meta())
-            write_history(out / "history.csv", history)
+            write_history(out / "history.csv", history, fields)
 
     try:
         with _deferred_sigint() as sigint:
@@ -439,23 +315,6 @@ def _result(cfg, spec, params0, state, best_params, best_loss, history, stopped_
         steps_done=int(state.step), skipped=int(state.skipped), stopped_early=stopped_early,
         compile_s=compile_s, run_s=time.perf_counter() - t_start,
     )
-
-
-def write_history(path: Path, history: list[dict]) -> None:
-    """``history.csv``, written atomically."""
-    fields = list(history[0]) if history else list(HISTORY_FIELDS)
-    lines = [",".join(fields)]
-    for row in history:
-        lines.append(",".join(str(row[f]) for f in fields))
-    atomic_write_text(path, "\n".join(lines) + "\n")
-
-
-def versions() -> dict:
-    import matplotlib
-
-    return {"jglocal": jglocal.__version__, "jax": jax.__version__, "numpy": np.__version__,
-            "optax": optax.__version__, "matplotlib": matplotlib.__version__,
-            "python": sys.version.split()[0]}
 
 
 def tuned_weights(result: FitResult):

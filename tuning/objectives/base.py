@@ -1,0 +1,120 @@
+"""The one interface every tuning objective implements, and what all of them share.
+
+A tuning objective is an :class:`Objective`: a NamedTuple of pure functions (in the way an
+optax ``GradientTransformation`` is a pair of them) built once from a :class:`Problem`:
+
+==============  ==========================================================================
+``terms``       ``(params, scenario) -> terms``: design, simulate and score one scenario
+                (vmap it over a batch); a NamedTuple with at least ``loss``
+``loss``        ``(params, scenarios) -> (loss, aux)``: the aggregated training loss over a
+                batch (leading axis) and scalar summaries (a NamedTuple: the history columns)
+``progress``    ``row -> str``: the objective's part of the progress line, from a history row
+``curves``      ``(column, label, scale)`` of the history drawn in ``loss.png``
+``evaluate``    ``(result, say) -> Evaluation``: exact metrics on the held-out scenarios for
+                the weight sets the objective compares (never surrogates)
+``report``      ``(out, result, evaluation) -> files``: ``gains.json``, tables and figures
+==============  ==========================================================================
+
+:func:`build_problem` makes what every objective needs, once: the nominal design plant, the
+parametrization, the starting parameters and the training and held-out scenario batches. The
+registry that maps ``objective_kind`` to an objective is :mod:`tuning.objectives`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+
+from jglocal.friction import Scenario
+from jglocal.params import Plant, Weights, default_plant, static_normal_load
+from tuning.config import TunerConfig, initial_weights
+from tuning.parametrize import TunableParams, WeightSpec, init_params
+from tuning.scenarios import heldout_scenarios, shard_scenarios, training_scenarios
+
+__all__ = ["Problem", "Objective", "Evaluation", "build_problem", "aggregate", "aggregate_of"]
+
+
+class Problem(NamedTuple):
+    """What a run derives from its config before any objective is involved (built once by
+    :func:`build_problem` and passed on): the config, the nominal design plant, the weight
+    parametrization, the starting parameters, the training scenarios (sharded over the
+    visible devices) and the held-out scenarios (another seed)."""
+
+    config: TunerConfig
+    nominal: Plant
+    spec: WeightSpec
+    initial_params: TunableParams
+    training: Scenario
+    heldout: Scenario
+
+
+class Evaluation(NamedTuple):
+    """Exact held-out evaluation: the weight sets compared (``{name: Weights}``, ``"tuned"``
+    and ``"initial"`` among them), the per-scenario metrics of each (``results``), summary
+    rows (``heldout_summary.json``), the text table, objective-specific records for
+    ``gains.json`` (``extra``) and the wall time (s)."""
+
+    weights: dict[str, Weights]
+    results: dict[str, Any]
+    rows: list[dict]
+    table: str
+    extra: dict
+    seconds: float
+
+
+class Objective(NamedTuple):
+    """A tuning objective (module docstring). ``name`` is its ``objective_kind``;
+    ``initial`` the starting weights of ``weights.init = "auto"``."""
+
+    name: str
+    problem: Problem
+    terms: Callable[[TunableParams, Scenario], Any]
+    loss: Callable[[TunableParams, Scenario], tuple[Array, Any]]
+    aux_fields: tuple[str, ...]
+    progress: Callable[[dict], str]
+    curves: tuple[tuple[str, str, float], ...]
+    evaluate: Callable[..., Evaluation]
+    report: Callable[..., tuple[str, ...]]
+
+
+def build_problem(cfg: TunerConfig, nominal: Plant | None = None, *,
+                  default_init: str = "fig5") -> Problem:
+    """The :class:`Problem` of ``cfg`` (``nominal`` defaults to the D8 plant,
+    ``docs/design.md#D8``); ``default_init`` resolves ``weights.init = "auto"``."""
+    nominal = default_plant() if nominal is None else nominal
+    spec = WeightSpec(sharing=cfg.weights.sharing, q_form=cfg.weights.q_form,
+                      num_wheels=nominal.num_wheels)
+    F_N = static_normal_load(nominal.vehicle.m, nominal.num_wheels)
+    return Problem(
+        config=cfg, nominal=nominal, spec=spec,
+        initial_params=init_params(initial_weights(cfg, default_init), spec),
+        training=shard_scenarios(training_scenarios(cfg.scenarios, cfg.seed, F_N)),
+        heldout=heldout_scenarios(cfg.scenarios, cfg.seed, F_N),
+    )
+
+
+def aggregate(losses: Array, how: str, *, alpha: float = 0.8, temperature: float = 0.5) -> Array:
+    """Aggregate per-scenario ``losses: [S]`` (docs/design.md#D15): ``"mean"``, ``"worst"``
+    (soft max ``tau log mean exp(L / tau)``, exact as the temperature goes to 0) or ``"cvar"``
+    (mean of the ``ceil((1 - alpha) S)`` largest)."""
+    S = losses.shape[0]
+    if how == "mean":
+        return jnp.mean(losses)
+    if how == "worst":
+        return temperature * (jax.nn.logsumexp(losses / temperature) - math.log(S))
+    if how == "cvar":
+        # The tolerance keeps exact multiples exact: (1 - 0.7) * 10 = 3.0000000000000004.
+        k = max(1, math.ceil((1.0 - alpha) * S - 1e-9))
+        return jnp.mean(jnp.sort(losses)[S - k:])
+    raise ValueError(f"unknown aggregate {how!r}; expected 'mean', 'worst' or 'cvar'")
+
+
+def aggregate_of(cfg: TunerConfig, losses: Array) -> Array:
+    """:func:`aggregate` as ``cfg.objective`` configures it."""
+    o = cfg.objective
+    return aggregate(losses, o.aggregate, alpha=o.cvar_alpha, temperature=o.worst_temperature)

@@ -1,0 +1,376 @@
+"""The closed-loop vehicle objective (``objective_kind = "vehicle"``, docs/design.md#D15).
+
+The same weights as the Section V objective (Q_i, R_i, r_g, r_pg through
+:mod:`tuning.parametrize`) are scored on a maneuver of the whole vehicle
+(:mod:`jglocal.closed_loop`) over a batch of friction scenarios:
+
+* the lower layer is designed once, on the nominal D8 plant at the Sec. V operating point, from
+  the weights (a fixed design: the scheduled one redesigns inside the rollout and is left to
+  evaluation, it is too costly to differentiate at every step);
+* each scenario runs the maneuver on its road, with the controller's belief either the true
+  road (``belief = "true"``: a friction estimator is assumed) or the nominal dry road;
+* per scenario, smooth terms (all differentiable, no exact metric in the loss):
+  ``path``: RMS position error / ``path_scale_m``; ``heading``: RMS heading error /
+  ``heading_scale_rad``; ``slip``: soft peak (log-sum-exp over time and wheels) of
+  ``|lambda_i| / lambda_peak,i`` (slip relative to the friction peak of the wheel's surface),
+  penalized above ``slip_limit``; ``torque``: RMS torque / ``torque_scale``;
+* aggregated over scenarios as configured in ``[objective]`` (mean, soft worst case, CVaR),
+  plus a hard goal on the step ratio ``dt * rho(A_cl) <= 4`` (D13), so the optimizer cannot
+  exploit the integrator instead of the vehicle.
+
+Gradients flow from these terms through the ``lax.scan`` of Rosenbrock steps, the gain matrix
+and the Riccati solutions (implicit gradient) to the weights.
+
+Held-out scenarios are scored with the exact metrics of :func:`jglocal.closed_loop.run_metrics`
+for the initial, the paper's Fig. 4 and the tuned weights. Figures: the maneuver's path and
+per-wheel slip on three named roads (dry concrete, ice, split friction) for the initial and
+tuned weights, and the held-out distributions.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+import jglocal
+from jglocal import closed_loop, friction, trajectory
+from jglocal.friction import Scenario
+from jglocal.hlqr import design_traced
+from jglocal.params import Plant, Weights, static_normal_load
+from jglocal.upper import default_tracking
+from jglocal.vehicle import Road, default_chassis, rest_state, road_from_scenario, uniform_road
+from tuning import report
+from tuning.config import TunerConfig
+from tuning.objectives.base import Evaluation, Objective, Problem, aggregate_of
+from tuning.parametrize import TunableParams, to_weights
+
+__all__ = ["NAME", "INITIAL", "build", "VehicleAux", "VehicleTerms", "VehicleSetup",
+           "vehicle_setup", "vehicle_loss", "spectral_radius_estimate", "VEHICLE_METRICS",
+           "NAMED_ROADS", "evaluate_weights", "vehicle_summary", "format_vehicle_table"]
+
+NAME = "vehicle"
+INITIAL = "vehicle"  # jglocal.vehicle_weights(): scaled for the closed-loop vehicle
+
+
+class VehicleAux(NamedTuple):
+    """Summaries next to the loss (means over scenarios unless noted): RMS path error (mm),
+    worst scenario's RMS path error (mm), RMS heading error (mrad), soft peak slip relative to
+    the friction peak, RMS torque (N m), ``dt`` times the (estimated) fastest pole of the
+    lower layer's design closed loop, scenarios whose run or design failed."""
+
+    path_mm: Array
+    worst_path_mm: Array
+    heading_mrad: Array
+    slip_ratio: Array
+    rms_torque: Array
+    step_ratio: Array
+    failed: Array
+
+
+class VehicleTerms(NamedTuple):
+    """Per-scenario terms: RMS path error (m), RMS heading error (rad), soft peak slip ratio,
+    RMS torque (N m), run or design failed, and the scenario's loss (soft + hard)."""
+
+    path: Array
+    heading: Array
+    slip_peak: Array
+    rms_torque: Array
+    failed: Array
+    loss: Array
+
+
+class VehicleSetup(NamedTuple):
+    """Static pieces of the vehicle objective, built once from the config."""
+
+    traj: trajectory.Trajectory
+    chassis: object
+    x0: Array
+    nominal_road: Road
+    num_steps: int
+
+
+def vehicle_setup(cfg: TunerConfig) -> VehicleSetup:
+    """Maneuver, chassis, start state and step count of ``cfg.vehicle``."""
+    chassis = default_chassis()
+    traj = trajectory.maneuver(cfg.vehicle.maneuver)
+    num_steps = closed_loop.num_steps_for(traj, cfg.vehicle.dt)
+    return VehicleSetup(traj=traj, chassis=chassis, x0=rest_state(),
+                        nominal_road=uniform_road("dry_concrete", chassis), num_steps=num_steps)
+
+
+def spectral_radius_estimate(A: Array, power: int = 64) -> Array:
+    """``||A^k||_F^(1/k)`` with ``k = power`` (a power of two): an upper bound on the spectral
+    radius that tends to it as k grows, and smooth where ``eigvals`` is not (repeated
+    eigenvalues: odd and even wheels pair up). Repeated squaring of a matrix renormalized at
+    every step, with the logarithms of the norms carried along: the entries of ``A`` span
+    ``1e-2 .. 1e5`` here, and the plain 64th power underflows."""
+    log_norm = jnp.log(jnp.linalg.norm(A))  # log ||A^(2^j)||, j = 0
+    B = A / jnp.linalg.norm(A)
+    k = 1
+    while k < power:
+        B = B @ B
+        nB = jnp.linalg.norm(B)
+        log_norm = 2.0 * log_norm + jnp.log(nB)
+        B = B / nB
+        k *= 2
+    return jnp.exp(log_norm / power)
+
+
+def _controller(weights, gain: Array, nominal: Plant, belief: Road,
+                cfg: TunerConfig) -> closed_loop.Controller:
+    """The fixed-design controller with lower-layer ``gain`` and the road ``belief``."""
+    return closed_loop.Controller(
+        tracking=default_tracking(), gain=gain, weights=weights, design_plant=nominal,
+        torque_limit=jnp.asarray(cfg.vehicle.torque_limit, dtype=float), belief=belief,
+    )
+
+
+def _soft_max(x: Array, temperature: float) -> Array:
+    return temperature * jax.nn.logsumexp(x.reshape(-1) / temperature)
+
+
+def _terms(weights: Weights, gain: Array, dstatus: Array, scenario: Scenario,
+           problem: Problem, setup: VehicleSetup) -> VehicleTerms:
+    vc = problem.config.vehicle
+    road = road_from_scenario(scenario)
+    belief = road if vc.belief == "true" else setup.nominal_road
+    ctrl = _controller(weights, gain, problem.nominal, belief, problem.config)
+    run = closed_loop.simulate_core(setup.x0, setup.traj, setup.chassis, road, ctrl,
+                                    jnp.asarray(vc.dt, dtype=float), 1, setup.num_steps, False)
+    e = run.x[:, :2] - run.ref[:, :2]
+    path = jnp.sqrt(jnp.mean(jnp.sum(e * e, axis=-1)) + 1e-12)
+    dphi = run.x[:, 2] - run.ref[:, 2]
+    heading = jnp.sqrt(jnp.mean(jnp.sin(dphi) ** 2) + 1e-12)
+    ratio = jnp.abs(run.slip) / friction.peak_slip(road.coeffs)
+    slip_peak = _soft_max(ratio, vc.slip_temperature)
+    rms_torque = jnp.sqrt(jnp.mean(run.torque ** 2))
+    soft = (vc.path_weight * path / vc.path_scale_m
+            + vc.heading_weight * heading / vc.heading_scale_rad
+            + vc.torque_weight * rms_torque / vc.torque_scale)
+    hard = vc.slip_weight * jax.nn.softplus((slip_peak - vc.slip_limit) / 0.1)
+    failed = (run.status != 0) | (dstatus != 0)
+    return VehicleTerms(path=path, heading=heading, slip_peak=slip_peak, rms_torque=rms_torque,
+                        failed=failed, loss=soft + hard)
+
+
+def _design(params: TunableParams, problem: Problem):
+    weights = to_weights(params, problem.spec)
+    d = design_traced(problem.nominal, weights)
+    return weights, d.F, d.diagnostics.status, d.A_cl
+
+
+def vehicle_loss(params: TunableParams, scenarios: Scenario, problem: Problem,
+                 setup: VehicleSetup) -> tuple[Array, VehicleAux]:
+    """Aggregated vehicle loss over a batch of scenarios and its summaries."""
+    cfg = problem.config
+    weights, gain, dstatus, A_cl = _design(params, problem)
+    ratio_dt = cfg.vehicle.dt * spectral_radius_estimate(A_cl)
+    # A sharp softplus (scale 0.05): negligible below the limit (1e-4 at the vehicle weights'
+    # 3.45), steep above it.
+    step_penalty = cfg.objective.penalty_weight * jax.nn.softplus(
+        (ratio_dt - closed_loop.MAX_STEP_RATIO) / 0.05)
+    t = jax.vmap(lambda s: _terms(weights, gain, dstatus, s, problem, setup))(scenarios)
+    aux = VehicleAux(path_mm=1e3 * jnp.mean(t.path), worst_path_mm=1e3 * jnp.max(t.path),
+                     heading_mrad=1e3 * jnp.mean(t.heading), slip_ratio=jnp.mean(t.slip_peak),
+                     rms_torque=jnp.mean(t.rms_torque), step_ratio=ratio_dt,
+                     failed=jnp.sum(t.failed))
+    return aggregate_of(cfg, t.loss) + step_penalty, aux
+
+
+# ------------------------------------------------------------------ held-out exact evaluation
+#: (field of RunMetrics, label, unit scale, unit)
+VEHICLE_METRICS = (
+    ("rms_path_error", "RMS path error", 1e3, "mm"),
+    ("max_path_error", "max path error", 1e3, "mm"),
+    ("final_error", "final error", 1e3, "mm"),
+    ("max_heading_error", "max heading error", 1e3, "mrad"),
+    ("peak_slip", "peak |slip|", 1.0, "-"),
+    ("peak_torque", "peak |T|", 1.0, "N m"),
+    ("rms_torque", "RMS torque", 1.0, "N m"),
+)
+
+NAMED_ROADS = ("uniform_dry_concrete", "uniform_ice", "split_left_ice")
+
+
+def _eval_controller(weights: Weights, cfg: TunerConfig, setup: VehicleSetup,
+                     nominal: Plant) -> closed_loop.Controller:
+    return closed_loop.make_controller(weights, setup.nominal_road, design_plant=nominal,
+                                       torque_limit=cfg.vehicle.torque_limit)
+
+
+def evaluate_weights(weights: Weights, scenarios: Scenario, cfg: TunerConfig,
+                     setup: VehicleSetup, nominal: Plant, progress=None) -> dict:
+    """Exact metrics of ``cfg.vehicle``'s maneuver for each scenario: a dict of numpy ``[S]``
+    arrays (the :class:`~jglocal.closed_loop.RunMetrics` fields and ``status``)."""
+    roads = jax.vmap(road_from_scenario)(scenarios)
+    metrics, status = closed_loop.simulate_many(
+        setup.x0, setup.traj, setup.chassis, roads,
+        _eval_controller(weights, cfg, setup, nominal), dt=cfg.vehicle.dt,
+        num_steps=setup.num_steps, belief_is_road=cfg.vehicle.belief == "true",
+        progress=progress)
+    return {**metrics._asdict(), "status": status}
+
+
+def vehicle_summary(results: dict[str, dict], tolerance_m: float = 0.05) -> list[dict]:
+    """Rows ``{weights, metric, unit, median, p90, worst, mean}`` plus, per weight set, the
+    fraction of scenarios whose max path error is within ``tolerance_m`` and the failures."""
+    rows = []
+    for name, res in results.items():
+        for field, label, scale, unit in VEHICLE_METRICS:
+            v = np.asarray(res[field], dtype=float) * scale
+            rows.append({"weights": name, "metric": label, "unit": unit,
+                         "median": float(np.median(v)), "p90": float(np.percentile(v, 90)),
+                         "worst": float(np.max(v)), "mean": float(np.mean(v))})
+        within = np.asarray(res["max_path_error"]) <= tolerance_m
+        rows.append({"weights": name, "metric": f"within {1e3 * tolerance_m:.0f} mm",
+                     "unit": "fraction", "median": float(np.mean(within)),
+                     "p90": float("nan"), "worst": float("nan"),
+                     "mean": float(np.mean(within))})
+        rows.append({"weights": name, "metric": "flagged runs", "unit": "count",
+                     "median": float(np.sum(np.asarray(res["status"]) != 0)),
+                     "p90": float("nan"), "worst": float("nan"), "mean": float("nan")})
+    return rows
+
+
+def format_vehicle_table(rows: list[dict]) -> str:
+    """A fixed-width text table of :func:`vehicle_summary` rows."""
+    head = f"{'weights':<10} {'metric':<20} {'unit':<9} {'median':>10} {'p90':>10} {'worst':>10}"
+    lines = [head, "-" * len(head)]
+
+    def f(x):
+        return f"{x:10.4g}" if np.isfinite(x) else f"{'':>10}"
+
+    for r in rows:
+        lines.append(f"{r['weights']:<10} {r['metric']:<20} {r['unit']:<9} {f(r['median'])} "
+                     f"{f(r['p90'])} {f(r['worst'])}")
+    return "\n".join(lines)
+
+
+def _evaluate(problem: Problem, setup: VehicleSetup, result, say=print) -> Evaluation:
+    cfg = problem.config
+    t0 = time.perf_counter()
+    weights = {"initial": to_weights(result.initial_params, problem.spec),
+               "fig4": jglocal.paper_weights("fig4"),
+               "tuned": to_weights(result.best_params, problem.spec)}
+    results = {}
+    for name, w in weights.items():
+        say(f"tune-gains: held-out {name} ({cfg.scenarios.heldout} scenarios)")
+        results[name] = evaluate_weights(w, problem.heldout, cfg, setup, problem.nominal)
+    rows = vehicle_summary(results)
+    say(f"tune-gains: held-out evaluation ({cfg.scenarios.heldout} scenarios, seed "
+        f"{cfg.seed + cfg.scenarios.heldout_seed_offset}, exact metrics, maneuver "
+        f"{cfg.vehicle.maneuver}) in {time.perf_counter() - t0:.1f} s")
+    return Evaluation(weights=weights, results=results, rows=rows,
+                      table=format_vehicle_table(rows), extra={},
+                      seconds=time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------------------------ figures
+def plot_vehicle_paths(weights: dict[str, Weights], cfg: TunerConfig, setup: VehicleSetup,
+                       nominal: Plant, path: Path) -> dict:
+    """Path (X, Y) with the reference, and per-wheel |slip| over time, of the maneuver on
+    :data:`NAMED_ROADS` for each weight set. Returns the runs' metrics (for gains.json)."""
+    plt = report.pyplot()
+    named = friction.named_scenarios(static_normal_load(setup.chassis.m))
+    fig, axes = plt.subplots(2, len(NAMED_ROADS), figsize=(5 * len(NAMED_ROADS), 8))
+    summary = {}
+    for col, road_name in enumerate(NAMED_ROADS):
+        road = road_from_scenario(named[road_name])
+        ax_p, ax_s = axes[0, col], axes[1, col]
+        for k, (name, w) in enumerate(weights.items()):
+            ctrl = _eval_controller(w, cfg, setup, nominal)
+            if cfg.vehicle.belief == "true":
+                ctrl = ctrl._replace(belief=road)
+            run = closed_loop.simulate(setup.x0, setup.traj, setup.chassis, road, ctrl,
+                                       dt=cfg.vehicle.dt, num_steps=setup.num_steps)
+            x, ref, t = np.asarray(run.x), np.asarray(run.ref), np.asarray(run.t)
+            if k == 0:
+                ax_p.plot(ref[:, 0], ref[:, 1], "k--", lw=1, label="reference")
+            ax_p.plot(x[:, 0], x[:, 1], color=f"C{k}", label=name)
+            ax_s.plot(t, np.max(np.abs(np.asarray(run.slip)), axis=1), color=f"C{k}",
+                      label=name)
+            summary[f"{road_name}/{name}"] = {
+                k2: float(v) for k2, v in closed_loop.run_metrics(run)._asdict().items()}
+        ax_p.set_title(f"{cfg.vehicle.maneuver} on {road_name}")
+        ax_p.set_xlabel("X (m)")
+        ax_p.set_ylabel("Y (m)")
+        ax_p.axis("equal")
+        ax_p.legend(fontsize=8)
+        ax_s.set_yscale("log")
+        ax_s.set_xlabel("t (s)")
+        ax_s.set_ylabel("max over wheels |slip| (-)")
+    report.write_figure(fig, path)
+    return summary
+
+
+def plot_vehicle_distributions(results: dict[str, dict], path: Path) -> None:
+    """Held-out CDFs of RMS path error, peak slip and RMS torque for each weight set."""
+    plt = report.pyplot()
+    fields = (("rms_path_error", "RMS path error (m)"), ("peak_slip", "peak |slip| (-)"),
+              ("rms_torque", "RMS torque (N m)"))
+    fig, axes = plt.subplots(1, len(fields), figsize=(5 * len(fields), 4))
+    for ax, (field, label) in zip(axes, fields, strict=True):
+        for k, (name, res) in enumerate(results.items()):
+            v = np.sort(np.asarray(res[field], dtype=float))
+            ax.step(v, np.arange(1, v.size + 1) / v.size, where="post", color=f"C{k}",
+                    label=name)
+        ax.set_xscale("log")
+        ax.set_xlabel(label)
+        ax.set_ylabel("fraction of held-out scenarios")
+        ax.legend(fontsize=8)
+    report.write_figure(fig, path)
+
+
+def _report(problem: Problem, setup: VehicleSetup, objective: Objective, out: Path, result,
+            evaluation: Evaluation) -> tuple[str, ...]:
+    cfg = problem.config
+    maneuver_metrics = plot_vehicle_paths(
+        {k: evaluation.weights[k] for k in ("initial", "tuned")}, cfg, setup, problem.nominal,
+        out / "paths.png")
+    head = {"plant": "jglocal.vehicle default chassis on friction scenarios; lower layer "
+                     f"designed on the {report.PLANT_LABEL}",
+            "maneuver": cfg.vehicle.maneuver}
+    report.write_gains(out / "gains.json", objective, result,
+                       evaluation._replace(extra={**evaluation.extra,
+                                                  "maneuver_metrics": maneuver_metrics}), head)
+    report.write_tables(out, evaluation)
+    report.plot_loss(objective, result.history, out / "loss.png")
+    plot_vehicle_distributions(evaluation.results, out / "heldout_distributions.png")
+    return ("gains.json", "history.csv", "heldout_table.txt", "loss.png", "paths.png",
+            "heldout_distributions.png")
+
+
+def _progress(row: dict) -> str:
+    return (f"path {row['path_mm']:.1f} mm (worst {row['worst_path_mm']:.0f}) "
+            f"heading {row['heading_mrad']:.1f} mrad slip/peak {row['slip_ratio']:.2f} "
+            f"T {row['rms_torque']:.2f} N m dt*rho {row['step_ratio']:.2f}")
+
+
+def build(problem: Problem) -> Objective:
+    """The vehicle objective on ``problem``."""
+    setup = vehicle_setup(problem.config)
+
+    def terms(params, scenario):
+        weights, gain, dstatus, _ = _design(params, problem)
+        return _terms(weights, gain, dstatus, scenario, problem, setup)
+
+    def loss(params, scenarios):
+        return vehicle_loss(params, scenarios, problem, setup)
+
+    obj = Objective(
+        name=NAME, problem=problem, terms=terms, loss=loss, aux_fields=VehicleAux._fields,
+        progress=_progress,
+        curves=(("path_mm", "mean RMS path error (mm)", 1.0),
+                ("heading_mrad", "mean RMS heading error (mrad)", 1.0),
+                ("slip_ratio", "soft peak slip / friction-peak slip (-)", 1.0),
+                ("rms_torque", "mean RMS torque (N m)", 1.0)),
+        evaluate=lambda result, say=print: _evaluate(problem, setup, result, say),
+        report=lambda out, result, ev: _report(problem, setup, obj, Path(out), result, ev),
+    )
+    return obj
