@@ -28,14 +28,14 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from jglocal import runtime  # noqa: E402
 
-runtime.configure()  # float64 for the design (SPEC section 8) and the XLA CPU workaround
+runtime.configure()  # float64 for the design (D13) and the XLA CPU workaround
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jglocal  # noqa: E402
-from jglocal import section5 as s5  # noqa: E402
+from jglocal import regulation as reg  # noqa: E402
 from jglocal.linearize import linearize  # noqa: E402
 from jglocal.params import Weights  # noqa: E402
 from jglocal.riccati import solve_care  # noqa: E402
@@ -120,7 +120,7 @@ def bench_gradient(segments, repeats: int):
     theta = log_weights("fig4")
 
     def loss(th):
-        return s5.loss(plant, weights_from_log(th), segments)
+        return reg.loss(plant, weights_from_log(th), segments)
 
     forward = jax.jit(loss)
     value_and_grad = jax.jit(jax.value_and_grad(loss))
@@ -148,7 +148,7 @@ def main(argv=None) -> int:
     result = {
         "device": str(jax.devices()[0]),
         "care": bench_care(batches, scipy_samples=100 if args.quick else 1000, repeats=repeats),
-        "gradient": bench_gradient(s5.QUICK_GRID if args.quick else s5.DEFAULT_GRID, repeats),
+        "gradient": bench_gradient(reg.QUICK_GRID if args.quick else reg.DEFAULT_GRID, repeats),
     }
     if args.json:
         with open(args.json, "w") as fh:

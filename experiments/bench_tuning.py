@@ -8,7 +8,7 @@ the same run (machines are noisy):
 1. **Baseline** (what a scipy + python-control user would write), per scenario: central finite
    differences over the 14 log-weights (28 loss evaluations, plus 1 for the value); each
    evaluation solves the four local CAREs with ``scipy.linalg.solve_continuous_are``, builds
-   the hierarchical gain ``F = -(R_l^{-1} + R_g + R_pg) B^T P_l`` (eq. 9, SPEC D5) with
+   the hierarchical gain ``F = -(R_l^{-1} + R_g + R_pg) B^T P_l`` (eq. 9, D5) with
    numpy, simulates the Sec. V error-coordinate regulation (D7) with ``scipy.linalg.expm`` on
    the objective's own scoring grid (``grid_of(cfg)``), runs ``control.step_info`` on each of
    the eight force signals and forms the same loss as :mod:`tuning.objectives.section5` with exact
@@ -29,7 +29,7 @@ the same run (machines are noisy):
    (``tuning.cli.run(TunerConfig(), ...)``, about a minute) and where it goes (compile, steps,
    held-out evaluation, report), from its ``gains.json``.
 
-The plant is the SPEC D8 default (an assumption: the paper gives no values). No test asserts
+The plant is the default plant (D8, an assumption: the paper gives no values). No test asserts
 these timings.
 
 Usage::
@@ -56,14 +56,14 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from jglocal import runtime  # noqa: E402
 
-runtime.configure()  # float64 for the design (SPEC section 8) and the XLA CPU workaround
+runtime.configure()  # float64 for the design (D13) and the XLA CPU workaround
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
 
 import jglocal  # noqa: E402
-from jglocal import section5 as s5  # noqa: E402
+from jglocal import regulation as reg  # noqa: E402
 from jglocal.linearize import linearize  # noqa: E402
 from jglocal.params import static_normal_load, with_scenario  # noqa: E402
 from tuning import objectives  # noqa: E402
@@ -100,7 +100,7 @@ class NumpyScenario:
         self.a, self.b = np.asarray(lin.a), np.asarray(lin.b)
         self.A_net, self.B = np.asarray(lin.A_net), np.asarray(lin.B)
         self.K, self.Gamma = np.asarray(plant.K), np.asarray(plant.Gamma)
-        self.x_star = np.asarray(s5.targets(plant.num_wheels))
+        self.x_star = np.asarray(reg.targets(plant.num_wheels))
 
 
 def baseline_design(sc: NumpyScenario, theta: np.ndarray, groups: np.ndarray):
@@ -177,18 +177,18 @@ def baseline_gradient(sc, theta, groups, segments, t, cfg, h: float = 1e-2):
 def bench_baseline(nominal, scenarios, count: int, theta: np.ndarray, spec: WeightSpec,
                    cfg: ObjectiveConfig):
     segments = grid_of(cfg)
-    t = s5.time_grid(segments)
+    t = reg.time_grid(segments)
     groups = group_of_wheel(spec)
     prepared = [NumpyScenario(nominal, jax.tree_util.tree_map(lambda x, i=i: x[i], scenarios))
                 for i in range(count)]  # outside the timed region
     # The baseline designs what jglocal designs (same F to rounding), so it times the same work.
-    from jglocal.hlqr import design_from_linear
+    from jglocal.hlqr import design_traced
     from tuning.parametrize import to_weights
 
     weights = to_weights(init_params(jglocal.paper_weights("fig5"), spec), spec)
     sc0 = jax.tree_util.tree_map(lambda x: x[0], scenarios)
     p0 = with_scenario(nominal, sc0)
-    F_jax = np.asarray(design_from_linear(linearize(p0), weights, p0.K, p0.Gamma).F)
+    F_jax = np.asarray(design_traced(p0, weights).F)
     F_np = baseline_design(prepared[0], theta, groups)[0]
     f_err = float(np.max(np.abs(F_np - F_jax)) / np.max(np.abs(F_jax)))
 
@@ -309,7 +309,7 @@ def main(argv=None) -> int:
 
     load_start = os.getloadavg()  # the machine may be shared: record how busy it was
     print(f"jax {jax.__version__} on {jax.devices()[0].platform} "
-          f"({len(jax.devices())} device(s)), float64; SPEC D8 plant (assumed)")
+          f"({len(jax.devices())} device(s)), float64; default plant (D8, assumed)")
     nominal = jglocal.default_plant()
     spec = WeightSpec()  # paper sharing, diagonal Q: 14 log-weights
     cfg = ObjectiveConfig()  # default objective and scoring grid

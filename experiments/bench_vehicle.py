@@ -8,7 +8,7 @@ machine is shared and noisy):
    (``--sizes``; ``--quick``: 1 and 16). Each scenario is a draw of
    :func:`tuning.scenarios.sample_scenarios` (seed 0, default :class:`~tuning.config.
    ScenarioConfig`); the maneuver is ``diagonal`` (2 m at 45 degrees in 4 s, 1 s hold: 5
-   vehicle-seconds) integrated by ROS2 with ``dt = 2 ms``, 2500 steps per scenario, from rest;
+   vehicle-seconds) integrated by Rosenbrock steps of ``dt = 2 ms``, 2500 per scenario, from rest;
    the controller is ``make_controller(params.vehicle_weights(), dry concrete)`` (one belief for
    all roads, as ``simulate_many`` takes it). Compile time is reported apart (the first call
    minus the steady-state time at the same chunk shape); steady-state times are medians of
@@ -19,7 +19,7 @@ machine is shared and noisy):
    scenarios and over the 2 ms intervals; at the start of each interval the upper layer
    (tracking, allocation, slip references) is evaluated from the sampled state and held, and
    ``scipy.integrate.solve_ivp`` integrates the plant under the continuous lower layer
-   (``closed_loop.closed_loop_field``, the field the ROS2 steps integrate) across the interval.
+   (``closed_loop.closed_loop_field``, what the Rosenbrock steps integrate) across the interval.
    That is the same zero-order hold as the JAX simulation; a single ``solve_ivp`` over the
    horizon cannot hold a command sampled from the state at the interval starts. To make the
    baseline as fast as it can be, the right-hand side and its Jacobian (``jax.jacfwd``) are
@@ -73,15 +73,14 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from jglocal import runtime  # noqa: E402
 
-runtime.configure()  # float64 for the design (SPEC section 8) and the XLA CPU workaround
+runtime.configure()  # float64 for the design (D13) and the XLA CPU workaround
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jglocal import closed_loop, params, trajectory, vehicle  # noqa: E402
-from jglocal.params import GRAVITY  # noqa: E402
-from jglocal.trajectory import evaluate  # noqa: E402
+from jglocal.trajectory import reference_at  # noqa: E402
 from jglocal.upper import UpperCommand, upper_layer  # noqa: E402
 from tuning.config import ScenarioConfig  # noqa: E402
 from tuning.scenarios import sample_scenarios  # noqa: E402
@@ -124,7 +123,7 @@ class Baseline:
         self.method, self.rtol, self.atol = method, rtol, atol
 
         def command(x, t, road):
-            cmd = upper_layer(x, evaluate(traj, t), ctrl.tracking, chassis, ctrl.belief)
+            cmd = upper_layer(x, reference_at(traj, t), ctrl.tracking, chassis, ctrl.belief)
             return jnp.concatenate([cmd.wrench, cmd.F_ref, cmd.slip_ref])
 
         def field(x, c, road):
@@ -182,7 +181,7 @@ class Baseline:
 def path_errors(traj, xs: np.ndarray, dt: float) -> tuple[float, float]:
     """``(max, final)`` position error of sampled states against the reference."""
     t = np.arange(xs.shape[0]) * dt
-    ref = np.asarray(jax.vmap(lambda s: evaluate(traj, s).pose)(jnp.asarray(t)))
+    ref = np.asarray(jax.vmap(lambda s: reference_at(traj, s).pose)(jnp.asarray(t)))
     e = np.linalg.norm(xs[:, :2] - ref[:, :2], axis=1)
     return float(e.max()), float(e[-1])
 
@@ -227,7 +226,7 @@ def compare_methods(traj, chassis, ctrl, x0, road, dt, num_steps) -> list[dict]:
     ref, _ = Baseline(traj, chassis, ctrl, "Radau", 1e-8, 1e-10).run(x0, road, dt, num_steps)
     run = closed_loop.simulate(x0, traj, chassis, road, ctrl, dt=dt, num_steps=num_steps)
     jax_err = float(np.linalg.norm(np.asarray(run.x[-1, :2]) - ref[-1, :2]))
-    print(f"method comparison (1 scenario, {num_steps} intervals); JAX ROS2 final position "
+    print(f"method comparison (1 scenario, {num_steps} intervals); JAX Rosenbrock final position "
           f"vs a Radau rtol 1e-8 reference: {jax_err:.2e} m")
     rows = []
     for method, rtol in (("Radau", 1e-3), ("Radau", 1e-4), ("BDF", 1e-3), ("BDF", 1e-4),
@@ -322,8 +321,8 @@ def main(argv=None) -> int:
     print(f"jax {jax.__version__} on {jax.devices()[0].platform} "
           f"({len(jax.devices())} device(s)), float64, {os.cpu_count()} CPUs, load average "
           f"{load_start[0]:.1f}")
-    chassis = vehicle.default_chassis()
-    F_N = float(chassis.m) * GRAVITY / 4.0
+    chassis = params.default_vehicle()
+    F_N = params.static_normal_load(chassis.m)
     ctrl = closed_loop.make_controller(params.vehicle_weights(),
                                        vehicle.uniform_road("dry_concrete", chassis))
     traj = scaled_maneuver(args.maneuver, time_scale)
@@ -336,14 +335,14 @@ def main(argv=None) -> int:
         jax.random.PRNGKey(args.seed), count, ScenarioConfig(), F_N)
     roads = jax.tree_util.tree_map(np.asarray, jax.vmap(vehicle.road_from_scenario)(scenarios))
     print(f"maneuver {args.maneuver} (time scale {time_scale:g}): {duration:g} vehicle-s per "
-          f"scenario = {num_steps} ROS2 steps of dt = {dt * 1e3:g} ms; vehicle_weights, "
+          f"scenario = {num_steps} Rosenbrock steps of dt = {dt * 1e3:g} ms; vehicle_weights, "
           f"belief dry concrete; scenarios: sample_scenarios seed {args.seed}")
 
     result = {"device": str(jax.devices()[0]), "quick": args.quick,
               "cpu_count": os.cpu_count(), "load_average_start": load_start,
               "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
               "maneuver": args.maneuver, "time_scale": time_scale, "duration_s": duration,
-              "dt_s": dt, "num_steps": num_steps, "integrator": "ROS2 (rosenbrock2_step)",
+              "dt_s": dt, "num_steps": num_steps, "integrator": "rosenbrock2_step",
               "controller": "make_controller(vehicle_weights(), uniform_road('dry_concrete'))",
               "chunk": args.chunk}
     if args.compare_methods:

@@ -117,13 +117,6 @@ def truncate(run: cl.VehicleRun, num_steps: int) -> cl.VehicleRun:
                            for f in cl.VehicleRun._fields if f != "status"})
 
 
-def describe_status(status: int) -> str:
-    names = [n for bit, n in ((cl.NONFINITE, "NONFINITE"), (cl.DESIGN_FAILED, "DESIGN_FAILED"),
-                              (cl.STEP_TOO_LONG, "STEP_TOO_LONG"))
-             if status & bit]
-    return "+".join(names) if names else "OK"
-
-
 def torque_stats(run: cl.VehicleRun, torque_limit: float) -> dict:
     """Fraction of (sample, wheel) pairs at the torque limit (within 0.1 %) and torque sign
     reversals per second per wheel (a reversal: from above +5 % of the limit to below -5 %, or
@@ -143,7 +136,7 @@ def torque_stats(run: cl.VehicleRun, torque_limit: float) -> dict:
 def simulate(traj, road, weights, scheduled: bool, num_steps: int, steps_own: int,
              dt: float = cl.DEFAULT_DT):
     """One run on ``road`` (the controller believes it), cut to its own ``steps_own`` steps."""
-    chassis = vh.default_chassis()
+    chassis = params.default_vehicle()
     ctrl = as_arrays(cl.make_controller(weights, road))
     run = cl.simulate(vh.rest_state(), traj, chassis, road, ctrl, dt=dt, num_steps=num_steps,
                       scheduled=scheduled, schedule_every=SCHEDULE_EVERY)
@@ -180,7 +173,7 @@ def row_for(maneuver, surface, controller, lower, run) -> dict:
         **{k: float(v) for k, v in m._asdict().items()},
         **torque_stats(run, cl.DEFAULT_TORQUE_LIMIT),
         "duration_s": float(run.t[-1]),
-        "status": describe_status(int(run.status)),
+        "status": cl.RunStatus.describe(int(run.status)),
     }
 
 
@@ -302,7 +295,7 @@ def write_gif(run: cl.VehicleRun, path: Path, fps: int = 12) -> None:
     """The chassis (0.5 x 0.4 m box, wheel 1 marked) driving the maneuver over its reference."""
     from matplotlib.animation import FuncAnimation, PillowWriter
 
-    chassis = vh.default_chassis()
+    chassis = params.default_vehicle()
     lx, ly = float(chassis.l_x), float(chassis.l_y)
     box = np.array([[lx, ly], [-lx, ly], [-lx, -ly], [lx, -ly], [lx, ly]])
     t, x, ref = np.asarray(run.t), np.asarray(run.x), np.asarray(run.ref)
@@ -358,7 +351,7 @@ def main(argv=None) -> int:
     own_steps = {name: cl.num_steps_for(traj, dt) for name, traj in maneuvers.items()}
     num_steps = -(-max(own_steps.values()) // SCHEDULE_EVERY) * SCHEDULE_EVERY
     padded = {name: pad_waypoints(traj, K) for name, traj in maneuvers.items()}
-    roads = {s: vh.uniform_road(s, vh.default_chassis()) for s in SURFACES}
+    roads = {s: vh.uniform_road(s, params.default_vehicle()) for s in SURFACES}
     controllers = {"vehicle": params.vehicle_weights(), "paper_fig4": params.paper_weights("fig4")}
 
     jobs = [(name, s, "vehicle", lower) for name in maneuvers for s in SURFACES

@@ -11,7 +11,7 @@ the distribution's statistics.
 
 The closed loop is :mod:`jglocal.closed_loop` with the fixed lower layer of
 ``make_controller(params.vehicle_weights(), belief)`` (``--gains`` adds the tuned weights of a
-``tune-gains`` output) on the default chassis (no dynamic load transfer), ROS2 steps of
+``tune-gains`` output) on the default chassis (no dynamic load transfer), Rosenbrock steps of
 ``dt = 2 ms``, from rest. What the controller believes about the road (``--belief``):
 
 * ``true``: each scenario's own per-wheel curves and loads (a perfect friction estimator;
@@ -71,7 +71,7 @@ from pathlib import Path
 
 from jglocal import runtime
 
-runtime.configure()  # float64 for the design (SPEC section 8) and the XLA CPU workaround
+runtime.configure()  # float64 for the design (D13) and the XLA CPU workaround
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -83,14 +83,13 @@ import numpy as np  # noqa: E402
 
 from jglocal import closed_loop, friction, params, trajectory, vehicle  # noqa: E402
 from jglocal.closed_loop import RunMetrics  # noqa: E402
-from jglocal.params import GRAVITY  # noqa: E402
 from tuning.config import ScenarioConfig  # noqa: E402
 from tuning.scenarios import named_batch, sample_scenarios  # noqa: E402
 
 METRICS = RunMetrics._fields
 BELIEFS = ("true", "nominal")
 #: Bins of the lowest per-wheel peak friction coefficient ``min_i mu_peak,i`` (snow 0.19, wet
-#: cobblestone 0.38, wet asphalt 0.80, dry concrete 1.09 on the SPEC section 7 curves).
+#: cobblestone 0.38, wet asphalt 0.80, dry concrete 1.09 on the D12 curves).
 FRICTION_BINS = ((0.0, 0.2, "a wheel on ice/snow"), (0.2, 0.6, "a wheel on wet ground"),
                  (0.6, np.inf, "every wheel grippy"))
 QUICK_COUNT = 64
@@ -298,8 +297,8 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
 
-    chassis = vehicle.default_chassis()
-    F_N = float(chassis.m) * GRAVITY / 4.0
+    chassis = params.default_vehicle()
+    F_N = params.static_normal_load(chassis.m)
     cfg = ScenarioConfig()
     random = jax.jit(sample_scenarios, static_argnums=(1, 2, 3))(
         jax.random.PRNGKey(args.seed), count, cfg, F_N)
@@ -381,7 +380,7 @@ def main(argv=None) -> int:
                    "chunk": args.chunk, "quick": args.quick,
                    "scenario_config": dataclasses.asdict(cfg),
                    "named_scenarios": named_names,
-                   "chassis": "default_chassis() (h_cg = 0: static loads)",
+                   "chassis": "default_vehicle() (h_cg = 0: static loads)",
                    "initial_state": "rest at the origin"},
         "wall_time_s": total_s,
         "compile_s": compile_s,

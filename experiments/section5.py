@@ -1,4 +1,4 @@
-"""Reproduce the paper's Section V (Figs. 4 and 5) on the SPEC D8 plant.
+"""Reproduce the paper's Section V (Figs. 4 and 5) on the default plant (D8).
 
 Writes to ``--out``:
 
@@ -28,7 +28,7 @@ from pathlib import Path
 
 from jglocal import runtime
 
-runtime.configure()  # float64 for the design (SPEC section 8) and the XLA CPU workaround
+runtime.configure()  # float64 for the design (D13) and the XLA CPU workaround
 
 import jax  # noqa: E402
 import matplotlib  # noqa: E402
@@ -38,7 +38,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jglocal  # noqa: E402
-from jglocal import section5 as s5  # noqa: E402
+from jglocal import regulation as reg  # noqa: E402
 from jglocal.hlqr import DesignStatus  # noqa: E402
 
 X_COLOR, Y_COLOR = "tab:blue", "tab:red"
@@ -48,8 +48,9 @@ X_REF_COLOR, Y_REF_COLOR = "gold", "tab:purple"
 def run_figure(plant, name: str, segments):
     weights = jglocal.paper_weights(name)
     d = jglocal.design(plant, weights)  # validates; raises naming the quantity on bad input
-    r = jax.jit(s5.simulate, static_argnums=2)(d, s5.targets(plant.num_wheels), segments)
-    m = jax.jit(s5.step_metrics)(r)
+    simulate = jax.jit(reg.simulate_regulation, static_argnums=2)
+    r = simulate(d, reg.targets(plant.num_wheels), segments)
+    m = jax.jit(reg.step_metrics)(r)
     return d, r, m
 
 
@@ -81,7 +82,7 @@ def plot_figure(r, name: str, path: Path, zoom_ms: float) -> None:
         ax.grid(alpha=0.3)
     axes[0, 0].legend(loc="best", fontsize=8)
     fig.suptitle(
-        f"Section V, {name} weights, SPEC D8 plant (assumed: m = 50 kg, r = 0.05 m, "
+        f"Section V, {name} weights, default plant (D8, assumed: m = 50 kg, r = 0.05 m, "
         "omega = 20 rad/s, dry concrete)",
         fontsize=10,
     )
@@ -97,7 +98,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
 
-    segments = s5.QUICK_GRID if args.quick else s5.DEFAULT_GRID
+    segments = reg.QUICK_GRID if args.quick else reg.DEFAULT_GRID
     plant = jglocal.default_plant()
     records, diagnostics = [], {}
     start = time.perf_counter()
@@ -113,9 +114,9 @@ def main(argv=None) -> int:
             "local_residual": float(diag.local_residual),
             "status": DesignStatus.describe(int(diag.status)),
         }
-        for wheel, wi in s5.REPORTED_WHEELS.items():
-            for signal, si in s5.SIGNALS.items():
-                paper_rise, paper_os = s5.PAPER_METRICS[(name, wheel, signal)]
+        for wheel, wi in reg.REPORTED_WHEELS.items():
+            for signal, si in reg.SIGNALS.items():
+                paper_rise, paper_os = reg.PAPER_METRICS[(name, wheel, signal)]
                 records.append({
                     "figure": name,
                     "wheel": wheel,
@@ -135,7 +136,7 @@ def main(argv=None) -> int:
         writer.writeheader()
         writer.writerows(records)
 
-    print("Section V on the SPEC D8 plant (assumed). Rise time 10-90 % [ms], overshoot [%].")
+    print("Section V on the default plant (D8, assumed). Rise time 10-90 % [ms], overshoot [%].")
     print(f"{'fig':5} {'wheel':5} {'sig':3} {'rise':>8} {'paper':>8} {'OS %':>8} {'paper':>8}"
           f" {'settle':>8}")
     for rec in records:

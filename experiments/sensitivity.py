@@ -1,6 +1,6 @@
 """Sensitivity of the Sec. V step-metric surrogates to each log-weight, at the paper's weights.
 
-For the nominal plant and the Sec. V regulation (D7, :func:`jglocal.section5.response`), the
+For the nominal plant and the Sec. V regulation (D7, :func:`jglocal.regulation.response`), the
 12 surrogates ``m`` (:func:`jglocal.metrics.soft_step_info`: rise time, overshoot, settling time
 of F_x and F_y, odd wheel 1 and even wheel 2) are differentiated with ONE ``jax.jacrev`` call
 with respect to the 14 log-weights ``theta`` of :mod:`tuning.parametrize` (``sharing="paper"``,
@@ -16,7 +16,7 @@ means the metric grows in proportion to the weight).
 The gradient is checked in the script on one column (``--fd-weight``, default the column with
 the largest norm): a 5-point central difference of the surrogates with h = 1e-4 on the
 log-weight must match jacrev, entry by entry in the normalized units of the matrix, within
-``FD_TOLERANCE`` (absolute; the forward solve's ~1e-9 relative noise (SPEC section 8) adds at
+``FD_TOLERANCE`` (absolute; the forward solve's ~1e-9 relative noise (D13) adds at
 most ~1e-5 at this step; measured errors ~1e-6). The step is narrow on purpose: at low
 temperature a surrogate follows the sample-to-sample shape of the interpolated metric, so its
 local derivative differs from a secant over h = 1e-2 (fast odd-wheel F_x rise time at the
@@ -49,7 +49,7 @@ from pathlib import Path
 
 from jglocal import runtime
 
-runtime.configure()  # float64 for the design and its gradients (SPEC section 8)
+runtime.configure()  # float64 for the design and its gradients (D13)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -62,10 +62,10 @@ from jax.flatten_util import ravel_pytree  # noqa: E402
 
 import jglocal  # noqa: E402
 from jglocal import metrics  # noqa: E402
-from jglocal import section5 as s5  # noqa: E402
+from jglocal import regulation as reg  # noqa: E402
 from tuning.parametrize import WeightSpec, init_params, param_names, to_weights  # noqa: E402
 
-PLANT_NOTE = "SPEC D8 plant (assumed: m = 50 kg, r = 0.05 m, omega = 20 rad/s, dry concrete)"
+PLANT_NOTE = "default plant (D8, assumed: m = 50 kg, r = 0.05 m, omega = 20 rad/s, dry concrete)"
 METRIC_FIELDS = ("rise_time", "overshoot", "settling_time")
 METRIC_SHORT = {"rise_time": "rise", "overshoot": "overshoot", "settling_time": "settling"}
 FD_STEP = 1e-4  # the gradient check (5-point stencil)
@@ -75,19 +75,19 @@ FD_TOLERANCE = 1e-4  # largest |S_fd - S_jacrev| in the checked column (matrix u
 
 def row_labels() -> list[str]:
     """Row order of the matrix: wheel class, then signal, then metric."""
-    return [f"{wheel} {signal} {METRIC_SHORT[f]}" for wheel in s5.REPORTED_WHEELS
-            for signal in s5.SIGNALS for f in METRIC_FIELDS]
+    return [f"{wheel} {signal} {METRIC_SHORT[f]}" for wheel in reg.REPORTED_WHEELS
+            for signal in reg.SIGNALS for f in METRIC_FIELDS]
 
 
 def make_metric_fn(plant, spec: WeightSpec, unravel, segments, temperature: float):
     """``theta: [14] -> (m: [12], (m, m_exact))``: surrogates in row order (seconds for times,
     % for overshoot) and, as aux, the same values again and the exact (interpolated) metrics of
     the same response (exact ones are not differentiated: they ride along for comparison)."""
-    rows = jnp.asarray(list(s5.REPORTED_WHEELS.values()))
+    rows = jnp.asarray(list(reg.REPORTED_WHEELS.values()))
 
     def fn(theta):
-        _, r = s5.response(plant, to_weights(unravel(theta), spec), segments)
-        y, y_final = s5.force_signals(r)  # [T, N, 2], [N, 2]
+        _, r = reg.response(plant, to_weights(unravel(theta), spec), segments)
+        y, y_final = reg.force_signals(r)  # [T, N, 2], [N, 2]
         y, y_final = y[:, rows], y_final[rows]  # wheel 1 (odd), wheel 2 (even)
         soft = metrics.soft_step_info(r.t, y, 0.0, y_final, temperature=temperature)
         exact = metrics.step_info(r.t, jax.lax.stop_gradient(y), 0.0, y_final)
@@ -148,7 +148,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
 
-    segments = s5.QUICK_GRID if args.quick else s5.DEFAULT_GRID
+    segments = reg.QUICK_GRID if args.quick else reg.DEFAULT_GRID
     plant = jglocal.default_plant()
     spec = WeightSpec(sharing="paper", q_form="diag", num_wheels=plant.num_wheels)
     cols = param_names(spec)

@@ -2,7 +2,7 @@
 
 The case glocal coordination exists for: the wheels on each side can transmit very different
 forces, and an uncoordinated lower layer turns the difference into a yaw moment. The vehicle
-(:func:`jglocal.vehicle.default_chassis`, 50 kg, an assumption) drives the straight maneuver of
+(:func:`jglocal.params.default_vehicle`, 50 kg, an assumption) drives the straight maneuver of
 :mod:`jglocal.trajectory` from rest on ``friction.named_scenarios(m g / 4)["split_left_ice"]``
 (wheels 1 FL and 4 RL on ice); the controller knows the road. Controllers (hierarchical LQR
 lower layer, :mod:`jglocal.closed_loop`):
@@ -90,13 +90,6 @@ def as_arrays(tree):
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), tree)
 
 
-def describe_status(status: int) -> str:
-    names = [n for bit, n in ((cl.NONFINITE, "NONFINITE"), (cl.DESIGN_FAILED, "DESIGN_FAILED"),
-                              (cl.STEP_TOO_LONG, "STEP_TOO_LONG"))
-             if status & bit]
-    return "+".join(names) if names else "OK"
-
-
 # -------------------------------------------------------------------------------- tuned row
 def tuned_weights(args, out: Path, sizes: dict) -> tuple[params.Weights | None, dict]:
     """The tuned weights and a record of where they came from (``weights`` None: no row).
@@ -166,7 +159,7 @@ def trained_on_main(cfg) -> bool:
 # ------------------------------------------------------------------------------- simulation
 def run_one(traj, road, weights, scheduled: bool) -> cl.VehicleRun:
     ctrl = as_arrays(cl.make_controller(weights, road))
-    run = cl.simulate(vh.rest_state(), traj, vh.default_chassis(), road, ctrl,
+    run = cl.simulate(vh.rest_state(), traj, params.default_vehicle(), road, ctrl,
                       scheduled=scheduled, schedule_every=SCHEDULE_EVERY)
     return jax.device_get(run)
 
@@ -184,7 +177,7 @@ def row_for(scenario: str, controller: str, lower: str, run: cl.VehicleRun) -> d
         "final_X": float(x[-1, 0]),
         **{k: float(v) for k, v in m._asdict().items()},
         **{f"peak_slip_w{i + 1}": float(v) for i, v in enumerate(peak)},
-        "status": describe_status(int(run.status)),
+        "status": cl.RunStatus.describe(int(run.status)),
     }
 
 
@@ -197,7 +190,7 @@ def dt_check(traj, road, weights: dict, dts: list[float]) -> list[dict]:
         per = []
         for dt in dts:
             ctrl = as_arrays(cl.make_controller(w, road))
-            run = jax.device_get(cl.simulate(vh.rest_state(), traj, vh.default_chassis(), road,
+            run = jax.device_get(cl.simulate(vh.rest_state(), traj, params.default_vehicle(), road,
                                              ctrl, dt=dt))
             x = np.asarray(run.x)
             per.append({"controller": name, "dt": dt,
@@ -395,8 +388,8 @@ def main(argv=None) -> int:
     sizes = QUICK if args.quick else FULL
     start = time.perf_counter()
 
-    chassis = vh.default_chassis()
-    F_N = float(chassis.m) * params.GRAVITY / 4.0
+    chassis = params.default_vehicle()
+    F_N = params.static_normal_load(chassis.m)
     named = friction.named_scenarios(F_N)
     roads = {MAIN: vh.road_from_scenario(named[MAIN]),
              MIRROR: vh.road_from_scenario(named[MIRROR])}

@@ -4,12 +4,13 @@ Tunes the hierarchical-LQR weights with :func:`tuning.train.fit` (Adam on the sy
 surrogate objective of :mod:`tuning.objective`, default scenario distribution) starting from the
 paper's Fig. 5 weights (and, with ``--from-fig4``, from Fig. 4 too). Then every weight set --
 the paper's Fig. 4 and Fig. 5 and the tuned one(s) -- is evaluated with EXACT step metrics
-(:mod:`tuning.evaluate`, fine default grid) on the SAME held-out scenarios, drawn with seed
+(:func:`tuning.objectives.section5.evaluate_weights`, fine default grid) on the SAME held-out
+scenarios, drawn with seed
 ``seed + heldout_seed_offset`` (never the training seed) and without the named scenarios.
 
 Writes to ``--out``:
 
-* ``tune_paper_table.json`` / ``.csv``: :func:`tuning.evaluate.summary_table` records
+* ``tune_paper_table.json`` / ``.csv``: :func:`tuning.objectives.section5.summary_table` records
   (weights x wheel class x signal x metric: median, worst, not-reached count);
 * ``tune_paper_table.md``: the same as a markdown table, medians and worst cases side by side;
 * ``tune_paper_verdict.json``: per (wheel, signal, metric), whether the tuned weights beat the
@@ -24,7 +25,7 @@ Writes to ``--out``:
   metric), ``tune_paper_responses.png`` (Sec. V responses on the nominal plant),
   ``tune_paper_loss.png`` (training loss curve).
 
-The plant is the SPEC D8 vehicle (an assumption: the paper gives no values); the scenarios
+The plant is the default vehicle (D8, an assumption: the paper gives no values); the scenarios
 change its tires (surface mixtures, slip, load transfer, relaxation times).
 
 Usage::
@@ -43,7 +44,7 @@ from pathlib import Path
 
 from jglocal import runtime
 
-runtime.configure()  # float64 for the design (SPEC section 8) and the XLA CPU workaround
+runtime.configure()  # float64 for the design (D13) and the XLA CPU workaround
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -54,7 +55,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jglocal  # noqa: E402
-from jglocal import section5 as s5  # noqa: E402
+from jglocal import regulation as reg  # noqa: E402
 from jglocal.hlqr import DesignStatus  # noqa: E402
 from jglocal.params import static_normal_load  # noqa: E402
 from tuning import report  # noqa: E402
@@ -71,7 +72,7 @@ from tuning.objectives import section5 as ev  # noqa: E402
 from tuning.scenarios import heldout_scenarios  # noqa: E402
 from tuning.train import fit, tuned_weights  # noqa: E402
 
-PLANT_NOTE = "SPEC D8 plant (assumed: m = 50 kg, r = 0.05 m, omega = 20 rad/s)"
+PLANT_NOTE = "default plant (D8, assumed: m = 50 kg, r = 0.05 m, omega = 20 rad/s)"
 WHEELS = {"odd": [0, 2], "even": [1, 3]}  # 0-based wheel rows of each class
 SIGNALS = {"Fx": 0, "Fy": 1}
 METRIC_LABELS = {"rise_time_ms": "rise [ms]", "overshoot_pct": "overshoot [%]",
@@ -133,8 +134,8 @@ def nominal_runs(plant, weights: dict) -> tuple[dict, dict, dict]:
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *weights.values())
 
     def one(w):
-        d, r = s5.response(plant, w, s5.DEFAULT_GRID)
-        return d, r, s5.step_metrics(r)
+        d, r = reg.response(plant, w, reg.DEFAULT_GRID)
+        return d, r, reg.step_metrics(r)
 
     d, r, m = jax.jit(jax.vmap(one))(stacked)
     responses, metrics, designs = {}, {}, {}
@@ -146,7 +147,7 @@ def nominal_runs(plant, weights: dict) -> tuple[dict, dict, dict]:
                 "overshoot_pct": float(m.overshoot[k, wi, si]),
                 "settling_time_ms": 1e3 * float(m.settling_time[k, wi, si]),
             }
-            for wheel, wi in s5.REPORTED_WHEELS.items() for signal, si in s5.SIGNALS.items()
+            for wheel, wi in reg.REPORTED_WHEELS.items() for signal, si in reg.SIGNALS.items()
         }
         # Largest |torque| over time and wheels (N m, about the operating point): the objective
         # does not penalize it by default (torque_weight = 0), so it is reported here.
@@ -171,8 +172,8 @@ def plot_responses(responses: dict, path: Path, zoom_ms: float = 60.0) -> None:
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), constrained_layout=True, sharex=True)
     styles = ["-", "--", "-.", ":"]
     for k, (name, (t, x, x_star)) in enumerate(responses.items()):
-        for row, (wheel, wi) in enumerate(s5.REPORTED_WHEELS.items()):
-            for col, (signal, si) in enumerate(s5.SIGNALS.items()):
+        for row, (wheel, wi) in enumerate(reg.REPORTED_WHEELS.items()):
+            for col, (signal, si) in enumerate(reg.SIGNALS.items()):
                 ax = axes[row, col]
                 ax.plot(t * 1e3, x[:, wi, si], styles[k % 4], color=f"C{k}", lw=1.3, label=name)
                 if k == 0:

@@ -44,7 +44,7 @@ from pathlib import Path
 
 from jglocal import runtime
 
-runtime.configure()  # float64 for the design and its gradients (SPEC section 8)
+runtime.configure()  # float64 for the design and its gradients (D13)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -60,7 +60,7 @@ from tuning import objectives  # noqa: E402
 from tuning.config import ConfigError, TunerConfig, config_from_dict, config_to_dict  # noqa: E402
 from tuning.train import init_state, make_optimizer, make_step  # noqa: E402
 
-PLANT_NOTE = "SPEC D8 plant (assumed: m = 50 kg, r = 0.05 m, omega = 20 rad/s)"
+PLANT_NOTE = "default plant (D8, assumed: m = 50 kg, r = 0.05 m, omega = 20 rad/s)"
 METHODS = ("adam", "random_search", "fd_descent")
 FD_STEP = 1e-2
 
@@ -114,7 +114,7 @@ def fd_points(theta: jax.Array, h: float) -> jax.Array:
 def make_fd_step(fwd, optimizer, unravel, h: float):
     """``(theta, opt_state) -> (theta, opt_state, loss_at_theta)``: a central-difference
     gradient from 2P + 1 calls of the compiled forward ``fwd`` (dispatched without waiting;
-    reusing ``fwd`` saves a compile, and a vmapped batch gains little here: SPEC section 8),
+    reusing ``fwd`` saves a compile, and a vmapped batch gains little here: D13),
     then the optimizer update (non-finite gradients skipped by ``apply_if_finite``, as in the
     Adam tuner)."""
 

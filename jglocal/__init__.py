@@ -1,14 +1,15 @@
 """jglocal: the glocal (hierarchical LQR) controller of a mecanum vehicle with wheel slip, in JAX.
 
-Pipeline (one module per stage, STYLE):
+Pipeline (one module per stage):
 ``params -> friction -> wheel (eq. 4) -> linearize (jacfwd, D2) -> riccati (CARE, implicit
-gradient) -> hlqr (eqs. 12-19) -> rollout (lax.scan) -> metrics / surrogates -> section5``,
+gradient) -> hlqr (eqs. 12-19) -> rollout (lax.scan) -> metrics / surrogates -> regulation``
+(the Sec. V experiment),
 and at the vehicle level ``vehicle (nonlinear plant) -> trajectory -> upper (tracking,
 allocation) -> lower (the hierarchical LQR on the plant) -> closed_loop (simulation)``.
 
 Importing jglocal does not change JAX's global configuration: call
 ``jglocal.runtime.configure()`` in your entry point (script, notebook, test session) to turn on
-float64 for design and gradients (SPEC sec. 8).
+float64 for design and gradients (D13).
 """
 
 from jglocal import (
@@ -19,9 +20,9 @@ from jglocal import (
     lower,
     metrics,
     params,
+    regulation,
     riccati,
     rollout,
-    section5,
     trajectory,
     upper,
     vehicle,
@@ -56,7 +57,7 @@ __all__ = [
     "hlqr",
     "rollout",
     "metrics",
-    "section5",
+    "regulation",
     "vehicle",
     "trajectory",
     "upper",

@@ -12,7 +12,7 @@ layers do on real vehicles. The scheduled variant holds its lower-layer gains fo
 
 Outputs are plain arrays, time axis first. A step that would produce a non-finite state is
 not taken (the state keeps its last finite value, time moves on) and ``status`` carries
-:data:`NONFINITE`: never NaN in the state.
+:attr:`RunStatus.NONFINITE`: never NaN in the state.
 """
 
 from __future__ import annotations
@@ -33,19 +33,19 @@ from jglocal.lower import (
     torque_command,
     wheel_coordinates,
 )
-from jglocal.params import Plant, Weights, check_plant, check_weights, is_concrete
+from jglocal.params import Plant, Vehicle, Weights, check_plant, check_weights, is_concrete
 from jglocal.rollout import rosenbrock2_step
-from jglocal.trajectory import Trajectory, check_trajectory, evaluate
+from jglocal.status import StatusFlags
+from jglocal.trajectory import Trajectory, check_trajectory, reference_at
 from jglocal.upper import TrackingGains, UpperCommand, upper_layer
-from jglocal.vehicle import Chassis, Road, check_chassis, check_road, outputs, vehicle_field
+from jglocal.vehicle import Road, check_road, check_vehicle, outputs, vehicle_field
 
 __all__ = [
     "Controller",
     "VehicleRun",
     "RunMetrics",
     "DEFAULT_DT",
-    "NONFINITE",
-    "DESIGN_FAILED",
+    "RunStatus",
     "closed_loop_field",
     "lower_layer_torque",
     "make_controller",
@@ -54,17 +54,24 @@ __all__ = [
     "run_metrics",
     "num_steps_for",
     "step_ratio",
-    "STEP_TOO_LONG",
     "MAX_STEP_RATIO",
     "simulate_many",
-    "stack_roads",
 ]
 
 DEFAULT_DT = 2e-3  # s; see the module docstring and tests/test_vehicle.py (step halving)
 
-NONFINITE = 1  # a step would have produced a non-finite state; it was not taken
-DESIGN_FAILED = 2  # a scheduled redesign failed; the previous gains were kept
-STEP_TOO_LONG = 4  # dt * (fastest lower-layer pole) > MAX_STEP_RATIO: results are not trusted
+
+
+class RunStatus(StatusFlags):
+    """Bit flags of ``VehicleRun.status`` (0 = OK; :meth:`describe` names them)."""
+
+    #: A step would have produced a non-finite state; it was not taken.
+    NONFINITE = 1
+    #: A scheduled redesign failed; the previous gains were kept.
+    DESIGN_FAILED = 2
+    #: ``dt * (fastest lower-layer pole) > MAX_STEP_RATIO``: the results are not trusted.
+    STEP_TOO_LONG = 4
+
 
 #: Largest ``dt * rho(A_cl)`` (rho: spectral radius of the lower layer's design closed loop)
 #: for which a run is trusted. L-stability keeps a longer step bounded, but a torque loop far
@@ -97,7 +104,7 @@ class VehicleRun(NamedTuple):
     """A simulated run (T steps). ``t [T+1]``; ``x [T+1, 6 + 2N]`` plant states;
     ``ref [T+1, 3]`` reference poses; ``torque [T+1, N]``, ``slip [T+1, N]``,
     ``F_ref [T+1, N]``, ``slip_ref [T+1, N]`` evaluated at each sample; ``status`` scalar int
-    (0 = OK, else :data:`NONFINITE` / :data:`DESIGN_FAILED` / :data:`STEP_TOO_LONG` bits)."""
+    (0 = OK, else :class:`RunStatus` bits)."""
 
     t: Array
     x: Array
@@ -109,23 +116,23 @@ class VehicleRun(NamedTuple):
     status: Array
 
 
-def lower_layer_torque(x: Array, cmd: UpperCommand, chassis: Chassis, road: Road,
+def lower_layer_torque(x: Array, cmd: UpperCommand, vehicle: Vehicle, road: Road,
                        ctrl: Controller, gain: Array, phi_s: Array) -> Array:
     """``[N]`` lower-layer torques at plant state ``x`` for the upper layer's command ``cmd``."""
-    out = outputs(x, chassis, road)
+    out = outputs(x, vehicle, road)
     F = x[6 + road.F_N.shape[0]:]
-    xw = wheel_coordinates(F, out.slip, phi_s, chassis.alpha)
-    xw_ref = wheel_coordinates(cmd.F_ref, cmd.slip_ref, phi_s, chassis.alpha)
-    return torque_command(gain, xw, xw_ref, feedforward(cmd.F_ref, chassis.r, chassis.alpha),
+    xw = wheel_coordinates(F, out.slip, phi_s, vehicle.alpha)
+    xw_ref = wheel_coordinates(cmd.F_ref, cmd.slip_ref, phi_s, vehicle.alpha)
+    return torque_command(gain, xw, xw_ref, feedforward(cmd.F_ref, vehicle.r, vehicle.alpha),
                           ctrl.torque_limit)
 
 
-def closed_loop_field(x: Array, cmd: UpperCommand, chassis: Chassis, road: Road,
+def closed_loop_field(x: Array, cmd: UpperCommand, vehicle: Vehicle, road: Road,
                       ctrl: Controller, gain: Array, phi_s: Array) -> Array:
     """``dx/dt`` of the plant under the continuous lower layer, for a held upper-layer
     command ``cmd`` (the upper layer is sampled once per step: module docstring)."""
-    T = lower_layer_torque(x, cmd, chassis, road, ctrl, gain, phi_s)
-    return vehicle_field(x, T, chassis, road)
+    T = lower_layer_torque(x, cmd, vehicle, road, ctrl, gain, phi_s)
+    return vehicle_field(x, T, vehicle, road)
 
 
 def design_closed_loop(ctrl: Controller) -> Array:
@@ -139,13 +146,14 @@ def design_closed_loop(ctrl: Controller) -> Array:
 
 def step_ratio(ctrl: Controller, dt: float) -> float:
     """``dt`` times the spectral radius of :func:`design_closed_loop` (eager, numpy); a run
-    with a ratio above :data:`MAX_STEP_RATIO` gets :data:`STEP_TOO_LONG`."""
+    with a ratio above :data:`MAX_STEP_RATIO` gets :attr:`RunStatus.STEP_TOO_LONG`."""
     A = np.asarray(design_closed_loop(ctrl))
     return float(dt) * float(np.max(np.abs(np.linalg.eigvals(A))))
 
 
 def _flag_step(status, ctrl, dt):
-    """Add :data:`STEP_TOO_LONG` (and warn) when the step is too long for the lower layer."""
+    """Add :attr:`RunStatus.STEP_TOO_LONG` (and warn) when the step is too long for the lower
+    layer."""
     if not is_concrete(ctrl, dt):
         return status
     ratio = step_ratio(ctrl, dt)
@@ -157,7 +165,7 @@ def _flag_step(status, ctrl, dt):
                   f"{ratio:.3g} > {MAX_STEP_RATIO} (its fastest pole is {ratio / float(dt):.3g} "
                   f"rad/s); use dt <= {MAX_STEP_RATIO * float(dt) / ratio:.2g} s. The run is "
                   "flagged STEP_TOO_LONG.", stacklevel=3)
-    return status | STEP_TOO_LONG
+    return status | RunStatus.STEP_TOO_LONG
 
 
 def num_steps_for(traj: Trajectory, dt: float = DEFAULT_DT) -> int:
@@ -171,8 +179,8 @@ def _check_time(traj, dt) -> None:
         raise ValueError(f"dt must be finite and > 0, got {float(dt)}")
 
 
-def _check(x0, traj, chassis, road, ctrl, dt, num_steps, schedule_every) -> None:
-    check_chassis(chassis)
+def _check(x0, traj, vehicle, road, ctrl, dt, num_steps, schedule_every) -> None:
+    check_vehicle(vehicle)
     N = np.shape(road.F_N)[0] if np.ndim(road.F_N) == 1 else -1
     if N < 1:
         raise ValueError(f"road.F_N must be a 1-D [N] array, got shape {np.shape(road.F_N)}")
@@ -203,7 +211,7 @@ def _check(x0, traj, chassis, road, ctrl, dt, num_steps, schedule_every) -> None
 DEFAULT_LIMITS = ScheduleLimits()
 
 
-def simulate(x0: Array, traj: Trajectory, chassis: Chassis, road: Road, ctrl: Controller, *,
+def simulate(x0: Array, traj: Trajectory, vehicle: Vehicle, road: Road, ctrl: Controller, *,
              dt: float = DEFAULT_DT, num_steps: int | None = None, scheduled: bool = False,
              schedule_every: int = 20, limits: ScheduleLimits = DEFAULT_LIMITS) -> VehicleRun:
     """Simulate the closed loop from ``x0 [6 + 2N]`` for ``num_steps`` steps of ``dt``.
@@ -217,25 +225,25 @@ def simulate(x0: Array, traj: Trajectory, chassis: Chassis, road: Road, ctrl: Co
     _check_time(traj, dt)
     if num_steps is None:
         num_steps = num_steps_for(traj, dt)
-    _check(x0, traj, chassis, road, ctrl, dt, num_steps, schedule_every)
+    _check(x0, traj, vehicle, road, ctrl, dt, num_steps, schedule_every)
     if not scheduled:
         schedule_every = num_steps
     num_blocks = -(-num_steps // schedule_every)
-    run = _simulate(x0, traj, chassis, road, ctrl, jnp.asarray(dt), num_blocks,
+    run = _simulate(x0, traj, vehicle, road, ctrl, jnp.asarray(dt), num_blocks,
                     schedule_every, scheduled, limits)
     return run._replace(status=_flag_step(run.status, ctrl, dt))
 
 
 @partial(jax.jit, static_argnums=(6, 7, 8, 9))
-def _simulate(x0, traj, chassis, road, ctrl, dt, num_blocks, block_len, scheduled, limits):
-    return simulate_core(x0, traj, chassis, road, ctrl, dt, num_blocks, block_len, scheduled,
+def _simulate(x0, traj, vehicle, road, ctrl, dt, num_blocks, block_len, scheduled, limits):
+    return simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks, block_len, scheduled,
                          limits)
 
 
-def simulate_core(x0, traj, chassis, road, ctrl, dt, num_blocks: int, block_len: int,
+def simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks: int, block_len: int,
                   scheduled: bool, limits: ScheduleLimits = DEFAULT_LIMITS) -> VehicleRun:
     """The traced simulation (no validation): ``num_blocks * block_len`` steps. Pure;
-    vmappable; differentiable in every float leaf of ``ctrl``, ``road`` and ``chassis``."""
+    vmappable; differentiable in every float leaf of ``ctrl``, ``road`` and ``vehicle``."""
     N = road.F_N.shape[0]
     z0 = jnp.concatenate([jnp.asarray(x0, dtype=dt.dtype), jnp.zeros((1,), dt.dtype)])
 
@@ -248,10 +256,10 @@ def simulate_core(x0, traj, chassis, road, ctrl, dt, num_blocks: int, block_len:
 
     def sample(z, gain, phi_s):
         x, t = z[:-1], z[-1]
-        ref = evaluate(traj, t)
-        cmd = upper_layer(x, ref, ctrl.tracking, chassis, ctrl.belief)
-        T = lower_layer_torque(x, cmd, chassis, road, ctrl, gain, phi_s)
-        slip = outputs(x, chassis, road).slip
+        ref = reference_at(traj, t)
+        cmd = upper_layer(x, ref, ctrl.tracking, vehicle, ctrl.belief)
+        T = lower_layer_torque(x, cmd, vehicle, road, ctrl, gain, phi_s)
+        slip = outputs(x, vehicle, road).slip
         return cmd, (x, t, ref.pose, T, slip, cmd.F_ref, cmd.slip_ref)
 
     # Status flags are recorded per step and reduced after the scans, not carried: an integer
@@ -259,12 +267,13 @@ def simulate_core(x0, traj, chassis, road, ctrl, dt, num_blocks: int, block_len:
     # differentiation (jax 0.10.2).
     def step(z, _, gain, phi_s):
         cmd, rec = sample(z, gain, phi_s)
-        field = partial(closed_loop_field, cmd=cmd, chassis=chassis, road=road, ctrl=ctrl,
+        field = partial(closed_loop_field, cmd=cmd, vehicle=vehicle, road=road, ctrl=ctrl,
                         gain=gain, phi_s=phi_s)
         # W uses the Jacobian of the loop without the torque limit: where the limit is active
         # the exact Jacobian has no feedback and the step turns explicit on the stiff slip
-        # mode (chatter between +/-T_max). ROS2 is second order for any W (a W-method).
-        unlimited = partial(closed_loop_field, cmd=cmd, chassis=chassis, road=road,
+        # mode (chatter between +/-T_max). The Rosenbrock method is second order for any W (a
+        # W-method).
+        unlimited = partial(closed_loop_field, cmd=cmd, vehicle=vehicle, road=road,
                             ctrl=ctrl._replace(torque_limit=jnp.inf), gain=gain, phi_s=phi_s)
         x_next = rosenbrock2_step(field, z[:-1], dt, J=jax.jacfwd(unlimited)(z[:-1]))
         ok = jnp.all(jnp.isfinite(x_next))
@@ -284,8 +293,8 @@ def simulate_core(x0, traj, chassis, road, ctrl, dt, num_blocks: int, block_len:
     init = (z0, jnp.asarray(ctrl.gain, dt.dtype), jnp.zeros((), dt.dtype))
     (z_end, gain_end, phi_end), (recs, ok, failed) = jax.lax.scan(block, init, None,
                                                                   length=num_blocks)
-    status = (jnp.where(jnp.all(ok), 0, NONFINITE)
-              + jnp.where(jnp.any(failed), DESIGN_FAILED, 0)).astype(jnp.int32)
+    status = (jnp.where(jnp.all(ok), 0, int(RunStatus.NONFINITE))
+              + jnp.where(jnp.any(failed), int(RunStatus.DESIGN_FAILED), 0)).astype(jnp.int32)
     recs = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), recs)
     _, last = sample(z_end, gain_end, phi_end)
     x, t, ref, T, slip, F_ref, slip_ref = (
@@ -333,7 +342,7 @@ def make_controller(weights: Weights, belief: Road, *, design_plant: Plant | Non
                     tracking: TrackingGains | None = None,
                     torque_limit: float = DEFAULT_TORQUE_LIMIT) -> Controller:
     """A controller with the fixed lower layer designed once on ``design_plant`` (default: the
-    SPEC D8 plant at the Sec. V operating point, omega_i = 20 rad/s, phi = phi_dot = 0).
+    default plant (D8) at the Sec. V operating point, omega_i = 20 rad/s, phi = phi_dot = 0).
     Raises if that design fails (:func:`jglocal.hlqr.design` names the wheel)."""
     from jglocal.hlqr import design
     from jglocal.params import default_plant
@@ -348,23 +357,18 @@ def make_controller(weights: Weights, belief: Road, *, design_plant: Plant | Non
     )
 
 
-def stack_roads(roads) -> Road:
-    """Stack a sequence of :class:`~jglocal.vehicle.Road` into one with a leading batch axis."""
-    return jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(v) for v in a]), *roads)
-
-
 @partial(jax.jit, static_argnums=(6, 7, 8, 9, 10))
-def _many(x0, traj, chassis, roads, ctrl, dt, num_blocks, block_len, scheduled, limits,
+def _many(x0, traj, vehicle, roads, ctrl, dt, num_blocks, block_len, scheduled, limits,
           belief_is_road):
     def one(road):
         c = ctrl._replace(belief=road) if belief_is_road else ctrl
-        run = simulate_core(x0, traj, chassis, road, c, dt, num_blocks, block_len, scheduled,
+        run = simulate_core(x0, traj, vehicle, road, c, dt, num_blocks, block_len, scheduled,
                             limits)
         return run_metrics(run), run.status
     return jax.vmap(one)(roads)
 
 
-def simulate_many(x0: Array, traj: Trajectory, chassis: Chassis, roads: Road, ctrl: Controller,
+def simulate_many(x0: Array, traj: Trajectory, vehicle: Vehicle, roads: Road, ctrl: Controller,
                   *, dt: float = DEFAULT_DT, num_steps: int | None = None,
                   scheduled: bool = False, schedule_every: int = 20,
                   limits: ScheduleLimits = DEFAULT_LIMITS, chunk_size: int = 1024,
@@ -387,7 +391,7 @@ def simulate_many(x0: Array, traj: Trajectory, chassis: Chassis, roads: Road, ct
     _check_time(traj, dt)
     if num_steps is None:
         num_steps = num_steps_for(traj, dt)
-    _check(x0, traj, chassis, first, ctrl, dt, num_steps, schedule_every)
+    _check(x0, traj, vehicle, first, ctrl, dt, num_steps, schedule_every)
     for k, leaf in enumerate(jax.tree_util.tree_leaves(roads)):
         if not np.all(np.isfinite(np.asarray(leaf))):
             raise ValueError(f"roads leaf {k} contains non-finite values (scenario "
@@ -405,7 +409,7 @@ def simulate_many(x0: Array, traj: Trajectory, chassis: Chassis, roads: Road, ct
         if n < chunk:  # pad with copies of the first road: one compiled shape
             part = jax.tree_util.tree_map(
                 lambda a, n=n: np.concatenate([a, np.repeat(a[:1], chunk - n, axis=0)]), part)
-        m, st = _many(jnp.asarray(x0, dtype=float), traj, chassis, part, ctrl,
+        m, st = _many(jnp.asarray(x0, dtype=float), traj, vehicle, part, ctrl,
                       jnp.asarray(dt, dtype=float), num_blocks, schedule_every, scheduled,
                       limits, bool(belief_is_road))
         metrics.append(jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[:n], m))

@@ -1,4 +1,4 @@
-"""Tire-road friction: Burckhardt curves and their tangent at an operating slip (SPEC section 7).
+"""Tire-road friction: Burckhardt curves and their tangent at an operating slip (D12).
 
 The Burckhardt model gives the friction coefficient as a function of slip ratio::
 
@@ -48,7 +48,7 @@ class Burckhardt(NamedTuple):
     c3: Array | float
 
 
-# SPEC section 7 table. "dry_concrete" is the default surface ("rough concrete" in the paper);
+# D12 table. "dry_concrete" is the default surface ("rough concrete" in the paper);
 # "ice" stands in for the paper's "oily floor".
 SURFACES: dict[str, Burckhardt] = {
     "dry_concrete": Burckhardt(1.1973, 25.168, 0.5373),
@@ -77,7 +77,7 @@ def surface(name: str) -> Burckhardt:
 
 
 def mu(coeffs: Burckhardt, lam: Array | float) -> Array:
-    """Friction coefficient ``mu(lambda)``, odd in lambda (sign-aware, SPEC section 7).
+    """Friction coefficient ``mu(lambda)``, odd in lambda (sign-aware, D12).
 
     Written with ``where`` rather than ``sign(lambda) * f(|lambda|)``: both are the same
     function, but autodiff of the latter gives slope 0 at lambda = 0 (``sign'`` and ``|.|'``
@@ -103,7 +103,7 @@ def tangent(coeffs: Burckhardt, lam0: Array | float, F_N: Array | float) -> tupl
     """Tangent ``(S_t, b)`` of ``F_N mu(lambda)`` at ``lambda_0`` (N per unit slip, N).
 
     ``S_t = F_N mu'(lambda_0)`` and ``b = F_N (mu(lambda_0) - mu'(lambda_0) lambda_0)``, so that
-    ``S_t lambda + b`` touches the curve at ``lambda_0`` (eq. 3, SPEC section 7).
+    ``S_t lambda + b`` touches the curve at ``lambda_0`` (eq. 3, D12).
     """
     slope = dmu(coeffs, lam0)
     S_t = F_N * slope
@@ -112,7 +112,7 @@ def tangent(coeffs: Burckhardt, lam0: Array | float, F_N: Array | float) -> tupl
 
 
 # ----------------------------------------------------------------------------------------------
-# Friction scenarios (SPEC section 7): a surface, an operating slip and a normal load per wheel.
+# Friction scenarios (D12): a surface, an operating slip and a normal load per wheel.
 #
 # Wheel layout (used for split friction and load transfer): wheels are numbered around the
 # vehicle, 1 front-left, 2 front-right, 3 rear-right, 4 rear-left, so that the diagonal pairs
@@ -120,8 +120,7 @@ def tangent(coeffs: Burckhardt, lam0: Array | float, F_N: Array | float) -> tupl
 
 #: ``[N, 2]`` signs of each wheel's position: (+1 front / -1 rear, +1 left / -1 right).
 WHEEL_POSITIONS = ((1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0))
-LEFT_WHEELS = (0, 3)  # 0-based rows of wheels 1 and 4
-RIGHT_WHEELS = (1, 2)
+LEFT_WHEELS = (0, 3)  # 0-based rows of wheels 1 and 4 (split friction puts them on ice)
 
 
 class Scenario(NamedTuple):
@@ -152,7 +151,7 @@ def mix(a: Burckhardt, b: Burckhardt, w) -> Burckhardt:
 
 
 #: Operating slip as a fraction of the surface's peak slip. 0.05 / peak(dry concrete) = 0.31,
-#: so the "dry_concrete" scenario reproduces the SPEC D8 plant (lambda_0 = 0.05).
+#: so the "dry_concrete" scenario reproduces the default plant (D8: lambda_0 = 0.05).
 DEFAULT_SLIP_FRACTION = 0.05 / float(
     np.log(1.1973 * 25.168 / 0.5373) / 25.168
 )

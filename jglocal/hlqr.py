@@ -1,4 +1,4 @@
-"""Hierarchical decentralized LQR (Sec. IV; SPEC D4-D6).
+"""Hierarchical decentralized LQR (Sec. IV; docs/design.md#D4, #D5, #D6).
 
 Step 1 (eq. 12): a local CARE per wheel, ``P_i = care(a_i, b_i, Q_i, R_i)``.
 
@@ -42,6 +42,7 @@ from jax import Array
 from jglocal.linearize import LinearNetwork, block_diag, linearize
 from jglocal.params import Plant, Weights, check_plant, check_weights, is_concrete
 from jglocal.riccati import STATUS_HINT, CareError, CareStatus, solve_care
+from jglocal.status import StatusFlags
 
 __all__ = ["Diagnostics", "DesignStatus", "HlqrDesign", "design", "design_traced",
            "design_from_linear", "network_gain"]
@@ -69,18 +70,17 @@ class Diagnostics(NamedTuple):
     status: Array
 
 
-class DesignStatus:
-    """Bit flags of ``Diagnostics.status`` (0 = OK)."""
+class DesignStatus(StatusFlags):
+    """Bit flags of ``Diagnostics.status`` (0 = OK; :meth:`describe` names them)."""
 
+    #: An omega_i = 0 or a heading where sin or cos of alpha + s_i phi vanishes (D11).
     SINGULAR_OPERATING_POINT = 1
+    #: A local CARE has no stabilizing solution (its ``local_status`` says why).
     LOCAL_CARE_FAILED = 2
+    #: ``R_l^{-1} + R_g + R_pg`` is not positive definite (D6 (c)).
     R_TOTAL_NOT_PD = 4
+    #: The closed loop ``A_net + B F`` is not Hurwitz (D6 (d)).
     UNSTABLE = 8
-
-    @classmethod
-    def describe(cls, status: int) -> list[str]:
-        names = [k for k, v in vars(cls).items() if isinstance(v, int) and status & v]
-        return names or ["OK"]
 
 
 class HlqrDesign(NamedTuple):
@@ -171,11 +171,11 @@ def design_from_linear(lin: LinearNetwork, weights: Weights, K: Array, Gamma: Ar
     abscissa = jnp.max(jnp.real(jnp.linalg.eigvals(A_cl)))
 
     status = (
-        jnp.where(lin.op_ok, 0, DesignStatus.SINGULAR_OPERATING_POINT)
-        + jnp.where(jnp.all(sols.status == CareStatus.OK), 0, DesignStatus.LOCAL_CARE_FAILED)
-        + jnp.where(min_eig_R > 0, 0, DesignStatus.R_TOTAL_NOT_PD)
+        jnp.where(lin.op_ok, 0, int(DesignStatus.SINGULAR_OPERATING_POINT))
+        + jnp.where(jnp.all(sols.status == CareStatus.OK), 0, int(DesignStatus.LOCAL_CARE_FAILED))
+        + jnp.where(min_eig_R > 0, 0, int(DesignStatus.R_TOTAL_NOT_PD))
         # UNSTABLE only for a closed loop that exists (a failed local CARE has none).
-        + jnp.where((abscissa < 0) | ~jnp.isfinite(abscissa), 0, DesignStatus.UNSTABLE)
+        + jnp.where((abscissa < 0) | ~jnp.isfinite(abscissa), 0, int(DesignStatus.UNSTABLE))
     ).astype(jnp.int32)
     diagnostics = Diagnostics(
         global_residual=global_residual,

@@ -1,7 +1,7 @@
 """Jacobian linearization of the wheel network (D2): eq. (4) -> eqs. (5)-(6).
 
 Everything here is ``jax.jacfwd`` of :mod:`jglocal.wheel`'s vector field at an operating
-point; no matrix is typed by hand (the analytic matrices of SPEC section 2 are the test oracle).
+point; no matrix is typed by hand (the analytic matrices of D11 are the test oracle).
 
 The network matrix is assembled as D3 reads eq. (6)::
 
@@ -33,7 +33,7 @@ class LinearNetwork(NamedTuple):
     a_c: ``[N, 4, 4]`` interconnection blocks ``a_ij`` (receiving wheel i);
     f: ``[N, 4]`` the field at ``x = 0, u = 0`` (eq. 4's ``f_i`` plus coupling of nothing);
     A_net: ``[4N, 4N]``; A_c: ``[4N, 4N]``; B: ``[4N, N]``;
-    op_ok: scalar bool, False at a singular operating point (the in-jit status, SPEC sec. 2).
+    op_ok: scalar bool, False at a singular operating point (the in-jit status, D11).
     """
 
     a: Array

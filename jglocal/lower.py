@@ -12,7 +12,7 @@ where ``phi_s`` is the heading the gains were designed for (0 for the fixed desi
 is a per-wheel scaling of the plant's scalar force and slip onto eq. (4)'s two components
 (at phi_s = 0 both get 1/sqrt(2)); it is not a body- or world-frame decomposition, because eq.
 (4)'s components are not those of the physical force either (docs/vehicle_model.md,
-"Coordinates"). The controller applies eq. (9) in error coordinates (SPEC D7) with a
+"Coordinates"). The controller applies eq. (9) in error coordinates (D7) with a
 steady-state feed-forward from eq. (1)::
 
     T = sat(T_ff + F (x - x*)),   T_ff,i = r sin(alpha) F*_i,   |T_i| <= T_max
@@ -30,8 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jglocal.hlqr import design_from_linear
-from jglocal.linearize import linearize
+from jglocal.hlqr import design_traced
 from jglocal.params import OperatingPoint, Plant, Weights, wheel_signs
 
 __all__ = [
@@ -95,6 +94,5 @@ def schedule_point(omega: Array, phi: Array, phi_dot: Array,
 def design_gain(plant: Plant, weights: Weights) -> tuple[Array, Array]:
     """Network gain ``F [N, 4N]`` of the hierarchical design at ``plant.op`` and its status
     (0 = OK, else :class:`jglocal.hlqr.DesignStatus` bits). Pure, jittable, vmappable."""
-    d = design_from_linear(linearize(plant), weights, jnp.asarray(plant.K),
-                           jnp.asarray(plant.Gamma))
+    d = design_traced(plant, weights)
     return d.F, d.diagnostics.status

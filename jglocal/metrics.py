@@ -1,4 +1,4 @@
-"""Step-response metrics and their smooth surrogates (SPEC section 6, decision D9).
+"""Step-response metrics and their smooth surrogates (docs/design.md#D9).
 
 D9. Every metric is computed on the normalized response::
 

@@ -3,11 +3,11 @@
 Array conventions (N wheels, N = 4 in the paper; wheel i = 1..N is row i-1):
 
 * per-wheel scalars: ``[N]``; per-wheel per-axis quantities: ``[N, 2]`` with the last axis
-  ``(x, y)`` in the world frame (SPEC section 1);
+  ``(x, y)`` in the world frame (D10);
 * graphs ``K`` and ``Gamma``: ``[N, N]``;
 * weights: ``Q: [N, 4, 4]``, ``R: [N, 1, 1]`` and four scalars ``r_g1, r_g2, r_pg1, r_pg2``.
 
-Units: SI throughout (kg, m, s, N, rad). The default plant is SPEC D8; it is an assumption
+Units: SI throughout (kg, m, s, N, rad). The default plant is D8; it is an assumption
 (the paper gives no plant values), and every result shown with it says so.
 """
 
@@ -34,6 +34,7 @@ __all__ = [
     "ring_graph",
     "tire_from_friction",
     "with_scenario",
+    "default_vehicle",
     "default_plant",
     "symmetric_plant",
     "paper_weights",
@@ -46,20 +47,33 @@ __all__ = [
     "check_weights",
 ]
 
-GRAVITY = 9.81  # m/s^2 (SPEC D8)
+GRAVITY = 9.81  # m/s^2 (D8)
 
 N_STATES = 4  # x_i = [F_x, F_y, lambda_x, lambda_y]
 N_INPUTS = 1  # u_i = T_i
 
 
 class Vehicle(NamedTuple):
-    """Rigid-body constants: mass ``m`` [kg], wheel radius ``r`` [m], wheel inertia ``I_w``
-    [kg m^2], roller angle ``alpha`` [rad] (pi/4 for mecanum wheels)."""
+    """The vehicle's body and wheel constants (SI units), used by every layer: the eq. (4)
+    design plant reads ``m, r, I_w, alpha``; the nonlinear plant (:mod:`jglocal.vehicle`) and
+    the upper layer read them all.
+
+    m: mass [kg]; r: wheel radius [m]; I_w: wheel spin inertia [kg m^2]; alpha: roller angle
+    [rad] (pi/4 for mecanum wheels); I_z: yaw inertia [kg m^2]; l_x, l_y: half wheelbase and
+    half track [m]; h_cg: height of the centre of mass [m] (0: static normal loads, > 0: load
+    transfer); v_eps: the slip ratio's low-speed regularization [m/s]. The defaults of the
+    last five are those of :func:`default_vehicle` (docs/design.md#D14).
+    """
 
     m: Array | float
     r: Array | float
     I_w: Array | float
     alpha: Array | float
+    I_z: Array | float = 50.0 * (0.5 ** 2 + 0.4 ** 2) / 12.0
+    l_x: Array | float = 0.25
+    l_y: Array | float = 0.20
+    h_cg: Array | float = 0.0
+    v_eps: Array | float = 0.05
 
 
 class Tire(NamedTuple):
@@ -109,7 +123,7 @@ class Weights(NamedTuple):
 
 
 def wheel_signs(num_wheels: int) -> np.ndarray:
-    """``s_i = (-1)^i`` for wheels i = 1..N: ``[-1, 1, -1, 1]`` for N = 4 (SPEC section 1)."""
+    """``s_i = (-1)^i`` for wheels i = 1..N: ``[-1, 1, -1, 1]`` for N = 4 (D10)."""
     return np.array([(-1.0) ** i for i in range(1, num_wheels + 1)])
 
 
@@ -140,7 +154,7 @@ def information_structure(adjacency) -> Array:
 
 
 def complete_graph(num_wheels: int = 4) -> Array:
-    """``K`` for the complete graph (SPEC section 3 default: every wheel talks to every wheel)."""
+    """``K`` for the complete graph (D3 default: every wheel talks to every wheel)."""
     return information_structure(np.ones((num_wheels, num_wheels)))
 
 
@@ -158,7 +172,7 @@ def tire_from_friction(
     """Tire parameters from friction curves: ``(S_t, b)`` = tangent of ``F_N mu`` at ``lam0``.
 
     Every argument broadcasts to ``[N, 2]`` (per wheel, per axis): a scenario sets a surface,
-    an operating slip and a normal load per wheel (SPEC section 7).
+    an operating slip and a normal load per wheel (D12).
     """
     S_t, b = friction.tangent(coeffs, lam0, F_N)
     shape = jnp.broadcast_shapes(jnp.shape(S_t), jnp.shape(tau))
@@ -184,6 +198,21 @@ def with_scenario(nominal: Plant, scenario: friction.Scenario) -> Plant:
     return nominal._replace(tire=tire)
 
 
+def default_vehicle(*, h_cg: float = 0.0) -> Vehicle:
+    """The default vehicle: a 50 kg mecanum platform (an assumption, docs/design.md#D8, D14).
+
+    m = 50 kg, r = 0.05 m and I_w = 0.005 kg m^2 (D8), alpha = pi/4; the class of small
+    industrial and research mecanum carriers (a KUKA youBot-size base scaled to 50 kg):
+    wheelbase 0.5 m and track 0.4 m (l_x = 0.25, l_y = 0.20), I_z of a uniform 0.5 x 0.4 m
+    plate, m (0.5^2 + 0.4^2) / 12 = 1.708 kg m^2; v_eps = 0.05 m/s. ``h_cg > 0`` turns on load
+    transfer in the nonlinear plant (0.15 m is typical for this class).
+    """
+    m, l_x, l_y = 50.0, 0.25, 0.20
+    return Vehicle(m=m, r=0.05, I_w=0.005, alpha=float(np.pi / 4),
+                   I_z=m * ((2 * l_x) ** 2 + (2 * l_y) ** 2) / 12.0, l_x=l_x, l_y=l_y,
+                   h_cg=float(h_cg), v_eps=0.05)
+
+
 def default_plant(
     surface: str = "dry_concrete",
     *,
@@ -194,14 +223,14 @@ def default_plant(
     K=None,
     Gamma=None,
 ) -> Plant:
-    """The SPEC D8 plant (an assumption: the paper gives no values).
+    """The default plant (D8, an assumption: the paper gives no values).
 
     m = 50 kg, r = 0.05 m, I_w = 0.005 kg m^2, alpha = pi/4; omega_i = 20 rad/s,
     omega_dot_i = 0, phi = phi_dot = 0; tau_x = 0.01 s, tau_y = 0.02 s; S_t and b on both axes
     from ``surface`` at slip ``lam0`` with F_N = m g / 4 (dry concrete: S_t = 983.9, b = 52.6).
     ``K`` defaults to the complete graph, ``Gamma`` to all-ones (D1).
     """
-    vehicle = Vehicle(m=50.0, r=0.05, I_w=0.005, alpha=float(np.pi / 4))
+    vehicle = default_vehicle()
     F_N = static_normal_load(vehicle.m, num_wheels)
     coeffs = friction.surface(surface)
     tau_arr = np.broadcast_to(np.asarray(tau, dtype=float), (num_wheels, 2))
@@ -221,15 +250,15 @@ def default_plant(
 
 def symmetric_plant(surface: str = "dry_concrete", **kwargs) -> Plant:
     """The degenerate variant tau_x = tau_y = 0.01 s: at phi = 0 the odd wheels' (a_i, b_i)
-    are *not* controllable (rank 2, SPEC section 2) but stabilizable."""
+    are *not* controllable (rank 2, D11) but stabilizable."""
     return default_plant(surface, tau=(0.01, 0.01), **kwargs)
 
 
-_PAPER_Q = {"fig4": (1e6, 1e7), "fig5": (10.0, 1e5)}  # (Q_odd, Q_even) scales, SPEC D7
+_PAPER_Q = {"fig4": (1e6, 1e7), "fig5": (10.0, 1e5)}  # (Q_odd, Q_even) scales, D7
 
 
 def paper_weights(name: str = "fig4", num_wheels: int = 4) -> Weights:
-    """The Sec. V weights (SPEC D7): Fig. 4 Q_odd = 1e6 I4, Q_even = 1e7 I4; Fig. 5
+    """The Sec. V weights (D7): Fig. 4 Q_odd = 1e6 I4, Q_even = 1e7 I4; Fig. 5
     Q_odd = 10 I4, Q_even = 1e5 I4; R = 10 and r_g1 = r_g2 = r_pg1 = r_pg2 = 0.01 in both."""
     if name not in _PAPER_Q:
         raise ValueError(f"unknown paper weights {name!r}; expected one of {sorted(_PAPER_Q)}")
@@ -259,7 +288,7 @@ def vehicle_weights(q_force: float = 1e-2, q_slip: float = 1e4, R: float = 1.0,
 
 
 # ----------------------------------------------------------------------------------------------
-# Validation (Python, before tracing). Each error names the offending quantity (STYLE 7).
+# Validation (Python, before tracing). Each error names the offending quantity.
 
 
 def is_concrete(*trees) -> bool:
@@ -274,7 +303,7 @@ def _shape(name: str, x, expected: tuple[int, ...]) -> None:
 
 
 #: Below this |sin| or |cos| of (alpha + s_i phi), eq. (4)'s coefficients are treated as
-#: infinite (SPEC section 2, singular points).
+#: infinite (D11, singular points).
 SINGULAR_TOL = 1e-6
 
 
@@ -298,7 +327,7 @@ def check_plant(plant: Plant) -> None:
         _shape(f"tire.{field}", getattr(plant.tire, field), (N, 2))
     _shape("K", plant.K, (N, N))
     _shape("Gamma", plant.Gamma, (N, N))
-    for field in ("m", "r", "I_w", "alpha"):
+    for field in Vehicle._fields:
         _shape(f"vehicle.{field}", getattr(plant.vehicle, field), ())
     if not is_concrete(plant):
         return

@@ -13,7 +13,7 @@ Forward solve (never differentiated through):
    ``H = [[A, -G], [-Q, -A^T]]``, ``G = B R^{-1} B^T``, with determinant scaling
    (Byers 1987; Kenney & Laub 1995). ``W = sign(H)`` annihilates the stable invariant subspace
    ``span [I; P]``: ``[W12; W22 + I] P = -[W11 + I; W21]``, solved by normal equations (no QR:
-   SPEC section 8 notes QR + triangular solves can deadlock under vmap(grad) on CPU);
+   D13 notes QR + triangular solves can deadlock under vmap(grad) on CPU);
 2. Newton-Kleinman refinement steps ``A_cl^T dP + dP A_cl = -F(P)``, which restore full
    accuracy (quadratic convergence) even where step 1 lost digits to conditioning.
 
@@ -25,8 +25,8 @@ Lyapunov equations ``A^T X + X A + C = 0`` (A Hurwitz) are solved by the sign fu
 iteration, so the 16-state network is cheap (a Kronecker solve would be O(n^6)).
 
 Gradient: a single ``custom_vjp`` from the implicit function theorem on ``F(P, theta) = 0``
-(STYLE 6): with ``A_cl = A - G P`` and the cotangent ``P_bar``, solve the adjoint Lyapunov
-equation ``A_cl Y + Y A_cl^T = P_bar`` and pull ``-Y`` back through ``F``'s dependence on
+(docs/design.md#D13): with ``A_cl = A - G P`` and the cotangent ``P_bar``, solve the adjoint
+Lyapunov equation ``A_cl Y + Y A_cl^T = P_bar`` and pull ``-Y`` back through ``F``'s dependence on
 ``(A, B, Q, R)``. One Lyapunov solve per backward pass.
 
 Status (inside jit; see :class:`CareStatus`): the solution is returned with a status code, and
@@ -75,6 +75,12 @@ class CareStatus(enum.IntEnum):
     #: The refined solution's relative residual exceeds ``residual_tol``.
     INACCURATE = 4
 
+    @classmethod
+    def describe(cls, status) -> str:
+        """``"OK"`` or the code's name and what it means (:data:`STATUS_HINT`)."""
+        code = cls(int(status))
+        return "OK" if code == cls.OK else f"{code.name}: {STATUS_HINT[code]}"
+
 
 class CareError(ValueError):
     """No stabilizing CARE solution (raised by eager calls; inside jit see ``status``)."""
@@ -102,7 +108,7 @@ def care_residual(P: Array, A: Array, B: Array, Q: Array, R: Array) -> Array:
 
 def relative_residual(P: Array, A: Array, B: Array, Q: Array, R: Array) -> Array:
     """``||F(P)|| / (2 ||A^T P|| + ||P G P|| + ||Q||)`` in Frobenius norm: the residual judged
-    against the scale of its own terms, never by an absolute threshold (SPEC section 8)."""
+    against the scale of its own terms, never by an absolute threshold (D13)."""
     PB = P @ B
     PGP = PB @ jnp.linalg.solve(R, PB.T)
     scale = 2 * jnp.linalg.norm(A.T @ P) + jnp.linalg.norm(PGP) + jnp.linalg.norm(Q)

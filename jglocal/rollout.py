@@ -1,9 +1,9 @@
-"""Closed-loop rollouts: ``lax.scan`` over time, time axis first (STYLE 3).
+"""Closed-loop rollouts: ``lax.scan`` over time, time axis first.
 
 * Linear time-invariant closed loops (the linearized network in error coordinates, D7) are
   simulated by exact discretization, ``e_{k+1} = expm(A_cl dt) e_k``: exact at any step, so the
   step only sets the sampling of the response, not its accuracy (poles reach 1e4-1e5 rad/s at
-  the paper's weights, SPEC D8).
+  the paper's weights, D8).
 * Stiff nonlinear fields (the vehicle plant under high-gain wheel control, :mod:`jglocal.vehicle`)
   use :func:`rosenbrock2_step`, a linearly implicit, L-stable second-order method.
 * Nonlinear or time-varying fields (eq. 4 with scheduling variables that move) use a
@@ -123,13 +123,14 @@ def simulate_network(
     return X, U
 
 
-#: ROS2's parameter ``gamma = 1 + 1/sqrt(2)``: L-stable, second order.
-ROS2_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)  # a Python float: exact in float64
+#: The two-stage Rosenbrock method's ``gamma = 1 + 1/sqrt(2)``: L-stable, second order.
+ROSENBROCK_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)  # a Python float: exact in float64
 
 
 def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
                      J: Array | None = None) -> Array:
-    """One step of the two-stage Rosenbrock method ROS2 for ``dx/dt = field(x)``.
+    """One step of the two-stage Rosenbrock method (known as ROS2 in the numerical literature;
+    nothing to do with the Robot Operating System) for ``dx/dt = field(x)``.
 
     ``W = I - gamma dt J``, ``k1 = W^{-1} field(x)``, ``k2 = W^{-1} (field(x + dt k1) - 2 k1)``,
     ``x+ = x + dt (3 k1 + k2) / 2`` with ``gamma = 1 + 1/sqrt(2)`` (Verwer, Spee, Blom and
@@ -144,7 +145,7 @@ def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
     if J is None:
         J = jax.jacfwd(field)(x)
     n = x.shape[0]
-    W = jnp.eye(n, dtype=x.dtype) - (ROS2_GAMMA * dt) * J
+    W = jnp.eye(n, dtype=x.dtype) - (ROSENBROCK_GAMMA * dt) * J
     lu = jsl.lu_factor(W)
     k1 = jsl.lu_solve(lu, field(x))
     k2 = jsl.lu_solve(lu, field(x + dt * k1) - 2.0 * k1)

@@ -1,10 +1,10 @@
 """Process set-up for entry points (scripts, the CLI, tests, notebooks); never run on import.
 
-:func:`configure` turns on float64 (the design needs it: SPEC section 8) and, on CPU, a
+:func:`configure` turns on float64 (the design needs it: D13) and, on CPU, a
 workaround for an XLA CPU scheduler deadlock: with jax 0.10.2 a vmapped batch of designs and
 rollouts (LU solves inside ``expm`` and the Riccati iterations, then ``lax.scan``) can hang
 forever under the concurrency-optimized scheduler (seen here on 256 scenarios, reproducibly;
-SPEC section 8 reports the same for vmap(grad) through QR). The flag
+D13 reports the same for vmap(grad) through QR). The flag
 ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` avoids it at no measurable cost.
 XLA reads its flags when the first backend starts, so call :func:`configure` before the first
 JAX computation.

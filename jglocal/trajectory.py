@@ -3,7 +3,7 @@
 A :class:`Trajectory` is a list of waypoints ``pose [K, 3]`` reached at times ``t [K]``
 (strictly increasing); between waypoints the reference follows a minimum-jerk (quintic) blend,
 so position, velocity and acceleration are continuous and start and end at rest. Being data,
-a trajectory is vmappable, mirrorable and checkable; :func:`evaluate` is pure jnp.
+a trajectory is vmappable, mirrorable and checkable; :func:`reference_at` is pure jnp.
 
 The named maneuvers of ``experiments/maneuvers.py`` are built here: straight, diagonal (the
 mecanum party trick: translate at 45 degrees without turning), rotate in place, and a square
@@ -23,7 +23,7 @@ from jglocal.params import is_concrete
 __all__ = [
     "Trajectory",
     "Reference",
-    "evaluate",
+    "reference_at",
     "check_trajectory",
     "mirror",
     "straight",
@@ -56,7 +56,7 @@ def _min_jerk(s: Array) -> tuple[Array, Array, Array]:
             60 * s * (1 - s) * (1 - 2 * s))
 
 
-def evaluate(traj: Trajectory, t: Array) -> Reference:
+def reference_at(traj: Trajectory, t: Array) -> Reference:
     """Reference pose, velocity and acceleration at time ``t`` (scalar). Before ``t[0]`` the
     first waypoint holds, after ``t[-1]`` the last."""
     times = jnp.asarray(traj.t)

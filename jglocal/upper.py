@@ -25,8 +25,9 @@ import jax.numpy as jnp
 from jax import Array
 
 from jglocal import friction
+from jglocal.params import Vehicle
 from jglocal.trajectory import Reference
-from jglocal.vehicle import Chassis, Road, force_map, rotation, unpack
+from jglocal.vehicle import Road, force_map, rotation, unpack
 
 __all__ = [
     "TrackingGains",
@@ -61,7 +62,7 @@ def _wrap(angle: Array) -> Array:
     return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
 
 
-def wrench_command(x: Array, ref: Reference, gains: TrackingGains, chassis: Chassis) -> Array:
+def wrench_command(x: Array, ref: Reference, gains: TrackingGains, vehicle: Vehicle) -> Array:
     """Body-frame wrench ``[3] = (F_x, F_y, M_z)`` that tracks ``ref`` from state ``x``."""
     state = unpack(x)
     e_pos = ref.pose[:2] - state.pose[:2]
@@ -69,8 +70,8 @@ def wrench_command(x: Array, ref: Reference, gains: TrackingGains, chassis: Chas
     acc = ref.acc[:2] + gains.kp_pos * e_pos + gains.kd_pos * e_vel
     e_phi = _wrap(ref.pose[2] - state.pose[2])
     yaw_acc = ref.acc[2] + gains.kp_phi * e_phi + gains.kd_phi * (ref.vel[2] - state.twist[2])
-    force_body = rotation(state.pose[2]).T @ (chassis.m * acc)
-    return jnp.concatenate([force_body, (chassis.I_z * yaw_acc)[None]])
+    force_body = rotation(state.pose[2]).T @ (vehicle.m * acc)
+    return jnp.concatenate([force_body, (vehicle.I_z * yaw_acc)[None]])
 
 
 def friction_limits(road: Road, rho) -> Array:
@@ -132,10 +133,10 @@ class UpperCommand(NamedTuple):
     slip_ref: Array
 
 
-def upper_layer(x: Array, ref: Reference, gains: TrackingGains, chassis: Chassis,
+def upper_layer(x: Array, ref: Reference, gains: TrackingGains, vehicle: Vehicle,
                 belief: Road) -> UpperCommand:
     """Tracking, allocation and slip references on the road the controller believes in."""
-    w = wrench_command(x, ref, gains, chassis)
-    f = allocate(w, force_map(chassis), friction_limits(belief, gains.rho))
+    w = wrench_command(x, ref, gains, vehicle)
+    f = allocate(w, force_map(vehicle), friction_limits(belief, gains.rho))
     lam = slip_reference(f, belief.F_N, belief.coeffs)
     return UpperCommand(wrench=w, F_ref=f, slip_ref=lam)

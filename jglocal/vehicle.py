@@ -11,7 +11,7 @@ tire force ``F_i`` (N) along the direction the rollers can transmit. Wheel i sit
 position ``p_i = (l_x P_i0, l_y P_i1)`` with ``P = friction.WHEEL_POSITIONS`` (1 front-left,
 2 front-right, 3 rear-right, 4 rear-left) and rollers at ``alpha`` (45 degrees) whose
 handedness is ``s_i = (-1)^i``: the diagonal pairs (1, 3) and (2, 4) share a roller orientation,
-which is the (-1)^i pattern of eq. (4) (SPEC section 1). A roller spins freely about its own
+which is the (-1)^i pattern of eq. (4) (D10). A roller spins freely about its own
 axis, so the ground force on wheel i is along the body-frame unit vector
 ``e_i = (sin alpha, s_i cos alpha)``; with that sign a positive force drives the vehicle forward.
 
@@ -44,20 +44,24 @@ import numpy as np
 from jax import Array
 
 from jglocal import friction
-from jglocal.params import GRAVITY, is_concrete, wheel_signs
+from jglocal.params import (
+    GRAVITY,
+    Vehicle,
+    default_vehicle,
+    is_concrete,
+    static_normal_load,
+    wheel_signs,
+)
 
 __all__ = [
-    "Chassis",
     "Road",
     "VehicleState",
-    "default_chassis",
     "road_from_scenario",
     "uniform_road",
-    "check_chassis",
+    "check_vehicle",
     "check_road",
     "pack",
     "unpack",
-    "state_size",
     "rest_state",
     "rolling_state",
     "wheel_positions",
@@ -74,26 +78,6 @@ __all__ = [
     "kinetic_energy",
     "rotation",
 ]
-
-
-class Chassis(NamedTuple):
-    """Rigid-body and wheel constants (SI units).
-
-    m: mass [kg]; I_z: yaw inertia [kg m^2]; r: wheel radius [m]; I_w: wheel spin inertia
-    [kg m^2]; alpha: roller angle [rad]; l_x, l_y: half wheelbase and half track [m];
-    h_cg: height of the centre of mass [m] (0: static normal loads, > 0: load transfer);
-    v_eps: the slip ratio's low-speed regularization [m/s].
-    """
-
-    m: Array | float
-    I_z: Array | float
-    r: Array | float
-    I_w: Array | float
-    alpha: Array | float
-    l_x: Array | float
-    l_y: Array | float
-    h_cg: Array | float
-    v_eps: Array | float
 
 
 class Road(NamedTuple):
@@ -115,25 +99,9 @@ class VehicleState(NamedTuple):
     F: Array
 
 
-#: Nominal tire relaxation time [s] of the plant: SPEC D8's tau_x (the eq. (4) design model keeps
+#: Nominal tire relaxation time [s] of the plant: D8's tau_x (the eq. (4) design model keeps
 #: its separate tau_x = 0.01 s and tau_y = 0.02 s; the plant has one force per wheel).
 TAU_NOMINAL = 0.01
-
-
-def default_chassis(*, h_cg: float = 0.0) -> Chassis:
-    """A 50 kg mecanum platform (an assumption, docs/vehicle_model.md).
-
-    The class of small industrial and research mecanum carriers (e.g. a KUKA youBot-size base
-    scaled to SPEC D8's 50 kg): m = 50 kg, r = 0.05 m and I_w = 0.005 kg m^2 from D8;
-    wheelbase 0.5 m and track 0.4 m (l_x = 0.25, l_y = 0.20); I_z of a uniform 0.5 x 0.4 m plate,
-    m (0.5^2 + 0.4^2) / 12 = 1.708 kg m^2; v_eps = 0.05 m/s. ``h_cg > 0`` turns on load transfer
-    (0.15 m is typical for this class).
-    """
-    m, l_x, l_y = 50.0, 0.25, 0.20
-    return Chassis(
-        m=m, I_z=m * ((2 * l_x) ** 2 + (2 * l_y) ** 2) / 12.0, r=0.05, I_w=0.005,
-        alpha=float(np.pi / 4), l_x=l_x, l_y=l_y, h_cg=float(h_cg), v_eps=0.05,
-    )
 
 
 def road_from_scenario(scenario: friction.Scenario, tau: float = TAU_NOMINAL) -> Road:
@@ -146,17 +114,17 @@ def road_from_scenario(scenario: friction.Scenario, tau: float = TAU_NOMINAL) ->
     )
 
 
-def uniform_road(surfaces="dry_concrete", chassis: Chassis | None = None,
+def uniform_road(surfaces="dry_concrete", vehicle: Vehicle | None = None,
                  tau: float = TAU_NOMINAL) -> Road:
     """A road from one surface name (all wheels) or one name per wheel, static loads m g / 4.
     An unknown surface raises ``ValueError`` naming it."""
-    chassis = default_chassis() if chassis is None else chassis
-    F_N = float(chassis.m) * GRAVITY / 4.0
+    vehicle = default_vehicle() if vehicle is None else vehicle
+    F_N = static_normal_load(vehicle.m)
     return road_from_scenario(friction.scenario(surfaces, F_N=F_N), tau=tau)
 
 
 # ----------------------------------------------------------------------------------------------
-# Validation (Python, before tracing; STYLE 7)
+# Validation (Python, before tracing)
 
 
 def _finite_positive(name: str, value, *, allow_zero: bool = False) -> None:
@@ -170,19 +138,19 @@ def _finite_positive(name: str, value, *, allow_zero: bool = False) -> None:
         raise ValueError(f"{name} must be {bound}{where}, got {arr}")
 
 
-def check_chassis(chassis: Chassis) -> None:
+def check_vehicle(vehicle: Vehicle) -> None:
     """Every constant scalar and finite; masses, lengths, inertias positive (``h_cg >= 0``)."""
-    for field in Chassis._fields:
-        if np.ndim(getattr(chassis, field)) != 0:
-            raise ValueError(f"chassis.{field} must be a scalar")
-    if not is_concrete(chassis):
+    for field in Vehicle._fields:
+        if np.ndim(getattr(vehicle, field)) != 0:
+            raise ValueError(f"vehicle.{field} must be a scalar")
+    if not is_concrete(vehicle):
         return
     for field in ("m", "I_z", "r", "I_w", "l_x", "l_y", "v_eps"):
-        _finite_positive(f"chassis.{field}", getattr(chassis, field))
-    _finite_positive("chassis.h_cg", chassis.h_cg, allow_zero=True)
-    a = float(chassis.alpha)
+        _finite_positive(f"vehicle.{field}", getattr(vehicle, field))
+    _finite_positive("vehicle.h_cg", vehicle.h_cg, allow_zero=True)
+    a = float(vehicle.alpha)
     if not (0.0 < a < np.pi / 2):
-        raise ValueError(f"chassis.alpha (roller angle) must be in (0, pi/2), got {a}")
+        raise ValueError(f"vehicle.alpha (roller angle) must be in (0, pi/2), got {a}")
 
 
 def check_road(road: Road, num_wheels: int = 4, name: str = "road") -> None:
@@ -208,11 +176,6 @@ def check_road(road: Road, num_wheels: int = 4, name: str = "road") -> None:
 # State packing
 
 
-def state_size(num_wheels: int = 4) -> int:
-    """``6 + 2 N``."""
-    return 6 + 2 * num_wheels
-
-
 def pack(state: VehicleState) -> Array:
     """``VehicleState -> [6 + 2N]``."""
     return jnp.concatenate([jnp.asarray(state.pose), jnp.asarray(state.twist),
@@ -232,12 +195,12 @@ def rest_state(pose=(0.0, 0.0, 0.0), num_wheels: int = 4) -> Array:
     return pack(VehicleState(jnp.asarray(pose, dtype=float), jnp.zeros(3), z, z))
 
 
-def rolling_state(chassis: Chassis, pose, twist, num_wheels: int = 4) -> Array:
+def rolling_state(vehicle: Vehicle, pose, twist, num_wheels: int = 4) -> Array:
     """Moving with world ``twist`` at ``pose``, every wheel rolling without slip (zero force)."""
     pose = jnp.asarray(pose, dtype=float)
     twist = jnp.asarray(twist, dtype=float)
     body = rotation(pose[2]).T @ twist[:2]
-    omega = inverse_kinematics(chassis, jnp.concatenate([body, twist[2:3]]))
+    omega = inverse_kinematics(vehicle, jnp.concatenate([body, twist[2:3]]))
     return pack(VehicleState(pose, twist, omega, jnp.zeros((num_wheels,))))
 
 
@@ -251,37 +214,37 @@ def rotation(phi: Array) -> Array:
     return jnp.stack([jnp.stack([c, -s]), jnp.stack([s, c])])
 
 
-def wheel_positions(chassis: Chassis) -> Array:
+def wheel_positions(vehicle: Vehicle) -> Array:
     """``[N, 2]`` wheel contact points in the body frame (numbering of
     :data:`jglocal.friction.WHEEL_POSITIONS`)."""
     P = jnp.asarray(friction.WHEEL_POSITIONS)
-    return P * jnp.stack([jnp.asarray(chassis.l_x), jnp.asarray(chassis.l_y)])
+    return P * jnp.stack([jnp.asarray(vehicle.l_x), jnp.asarray(vehicle.l_y)])
 
 
-def force_directions(chassis: Chassis) -> Array:
+def force_directions(vehicle: Vehicle) -> Array:
     """``[N, 2]`` body-frame unit vectors ``e_i = (sin alpha, s_i cos alpha)`` along which wheel
     i transmits force: the axis of the roller in contact (it rolls freely across that axis)."""
     s = jnp.asarray(wheel_signs(len(friction.WHEEL_POSITIONS)))
-    a = jnp.asarray(chassis.alpha)
+    a = jnp.asarray(vehicle.alpha)
     return jnp.stack([jnp.full_like(s, 1.0) * jnp.sin(a), s * jnp.cos(a)], axis=-1)
 
 
-def force_map(chassis: Chassis) -> Array:
+def force_map(vehicle: Vehicle) -> Array:
     """``M [3, N]``: body wrench ``(F_x, F_y, M_z) = M F`` of tire forces ``F [N]``."""
-    e = force_directions(chassis)
-    p = wheel_positions(chassis)
+    e = force_directions(vehicle)
+    p = wheel_positions(vehicle)
     moment = p[:, 0] * e[:, 1] - p[:, 1] * e[:, 0]
     return jnp.stack([e[:, 0], e[:, 1], moment])
 
 
-def contact_speeds(chassis: Chassis, state: VehicleState) -> tuple[Array, Array]:
+def contact_speeds(vehicle: Vehicle, state: VehicleState) -> tuple[Array, Array]:
     """``(v_w [N], v_t [N])``: the wheels' circumferential speeds and the ground speeds of their
     contact points, both along the force directions ``e_i`` (m/s)."""
     phi, phi_dot = state.pose[2], state.twist[2]
     v_body = rotation(phi).T @ state.twist[:2]
     # v_t = e . (v_body + phi_dot z x p) = e . v_body + phi_dot (p x e), the wrench map's rows.
-    v_t = force_map(chassis).T @ jnp.concatenate([v_body, phi_dot[None]])
-    v_w = chassis.r * state.omega * jnp.sin(chassis.alpha)
+    v_t = force_map(vehicle).T @ jnp.concatenate([v_body, phi_dot[None]])
+    v_w = vehicle.r * state.omega * jnp.sin(vehicle.alpha)
     return v_w, v_t
 
 
@@ -298,16 +261,16 @@ def slip_ratio(v_w: Array, v_t: Array, v_eps) -> Array:
     return (v_w - v_t) / den
 
 
-def normal_loads(chassis: Chassis, road: Road, F: Array) -> Array:
+def normal_loads(vehicle: Vehicle, road: Road, F: Array) -> Array:
     """``[N]`` normal loads: static ``road.F_N``, moved by the body acceleration when
     ``h_cg > 0``: wheel i carries ``F_N,i (1 - h a_x p_x,i / (g l_x) - h a_y p_y,i / (g l_y))``
     (p: front/left signs), clipped at 0 (a wheel lifts rather than pulls down). The
     acceleration is the tire forces' (states) over the mass, so nothing is implicit."""
-    a_body = (force_map(chassis)[:2] @ F) / chassis.m
+    a_body = (force_map(vehicle)[:2] @ F) / vehicle.m
     P = jnp.asarray(friction.WHEEL_POSITIONS)
-    h = chassis.h_cg
-    factor = 1.0 - h * a_body[0] * P[:, 0] / (GRAVITY * chassis.l_x) \
-        - h * a_body[1] * P[:, 1] / (GRAVITY * chassis.l_y)
+    h = vehicle.h_cg
+    factor = 1.0 - h * a_body[0] * P[:, 0] / (GRAVITY * vehicle.l_x) \
+        - h * a_body[1] * P[:, 1] / (GRAVITY * vehicle.l_y)
     return jnp.maximum(road.F_N * factor, 0.0)
 
 
@@ -324,25 +287,25 @@ class PlantOutputs(NamedTuple):
     wrench: Array
 
 
-def outputs(x: Array, chassis: Chassis, road: Road) -> PlantOutputs:
+def outputs(x: Array, vehicle: Vehicle, road: Road) -> PlantOutputs:
     """Slip, loads, steady-state tire forces and the body wrench at state ``x [6 + 2N]``."""
     state = unpack(x)
-    v_w, v_t = contact_speeds(chassis, state)
-    lam = slip_ratio(v_w, v_t, chassis.v_eps)
-    F_N = normal_loads(chassis, road, state.F)
+    v_w, v_t = contact_speeds(vehicle, state)
+    lam = slip_ratio(v_w, v_t, vehicle.v_eps)
+    F_N = normal_loads(vehicle, road, state.F)
     F_ss = F_N * friction.mu(road.coeffs, lam)
     return PlantOutputs(slip=lam, F_N=F_N, F_ss=F_ss, v_w=v_w, v_t=v_t,
-                        wrench=force_map(chassis) @ state.F)
+                        wrench=force_map(vehicle) @ state.F)
 
 
-def vehicle_field(x: Array, T: Array, chassis: Chassis, road: Road) -> Array:
+def vehicle_field(x: Array, T: Array, vehicle: Vehicle, road: Road) -> Array:
     """``dx/dt`` of the plant at state ``x [6 + 2N]`` under wheel torques ``T [N]`` (N m)."""
     state = unpack(x)
-    out = outputs(x, chassis, road)
-    F_dot = (out.F_ss - state.F) / road.tau  # eq. (3), nonlinear F_bar (SPEC section 7)
-    omega_dot = (T - chassis.r * jnp.sin(chassis.alpha) * state.F) / chassis.I_w  # eq. (1)
-    acc_world = rotation(state.pose[2]) @ out.wrench[:2] / chassis.m
-    yaw_acc = out.wrench[2] / chassis.I_z
+    out = outputs(x, vehicle, road)
+    F_dot = (out.F_ss - state.F) / road.tau  # eq. (3), nonlinear F_bar (D12)
+    omega_dot = (T - vehicle.r * jnp.sin(vehicle.alpha) * state.F) / vehicle.I_w  # eq. (1)
+    acc_world = rotation(state.pose[2]) @ out.wrench[:2] / vehicle.m
+    yaw_acc = out.wrench[2] / vehicle.I_z
     return jnp.concatenate([state.twist, acc_world, yaw_acc[None], omega_dot, F_dot])
 
 
@@ -350,22 +313,22 @@ def vehicle_field(x: Array, T: Array, chassis: Chassis, road: Road) -> Array:
 # Kinematics and energy
 
 
-def inverse_kinematics(chassis: Chassis, body_twist: Array) -> Array:
+def inverse_kinematics(vehicle: Vehicle, body_twist: Array) -> Array:
     """Wheel speeds ``omega [N]`` that roll without slip at body twist ``(v_x, v_y, phi_dot)``:
     ``r omega_i sin(alpha) = v_t,i`` (for alpha = 45 degrees the textbook
     ``omega_i = (v_x + s_i v_y + phi_dot (s_i x_i - y_i)) / r``)."""
-    return force_map(chassis).T @ body_twist / (chassis.r * jnp.sin(chassis.alpha))
+    return force_map(vehicle).T @ body_twist / (vehicle.r * jnp.sin(vehicle.alpha))
 
 
-def forward_kinematics(chassis: Chassis, omega: Array) -> Array:
+def forward_kinematics(vehicle: Vehicle, omega: Array) -> Array:
     """Least-squares body twist ``(v_x, v_y, phi_dot)`` of wheel speeds ``omega [N]`` (the
     pseudo-inverse of :func:`inverse_kinematics`)."""
-    J = force_map(chassis).T / (chassis.r * jnp.sin(chassis.alpha))  # [N, 3]
+    J = force_map(vehicle).T / (vehicle.r * jnp.sin(vehicle.alpha))  # [N, 3]
     return jnp.linalg.solve(J.T @ J, J.T @ omega)
 
 
-def kinetic_energy(x: Array, chassis: Chassis) -> Array:
+def kinetic_energy(x: Array, vehicle: Vehicle) -> Array:
     """Translational, yaw and wheel-spin kinetic energy [J]."""
     state = unpack(x)
-    return 0.5 * (chassis.m * jnp.sum(state.twist[:2] ** 2) + chassis.I_z * state.twist[2] ** 2
-                  + chassis.I_w * jnp.sum(state.omega ** 2))
+    return 0.5 * (vehicle.m * jnp.sum(state.twist[:2] ** 2) + vehicle.I_z * state.twist[2] ** 2
+                  + vehicle.I_w * jnp.sum(state.omega ** 2))

@@ -1,7 +1,7 @@
 """The wheel model, eq. (4), and the wheel network, eq. (6), as JAX vector fields.
 
 For wheel i (1-based) with ``s_i = (-1)^i``, ``theta_i = alpha + s_i phi``,
-``C1 = r sin(alpha) / I_w`` and ``C2 = 1 / (m r sin(alpha))`` (SPEC section 2)::
+``C1 = r sin(alpha) / I_w`` and ``C2 = 1 / (m r sin(alpha))`` (D11)::
 
     dF_x/dt      = (-F_x + S_tx lambda_x + b_x) / tau_x
     dF_y/dt      = (-F_y + S_ty lambda_y + b_y) / tau_y

@@ -1,4 +1,4 @@
-"""Bad input (STYLE 7, SPEC section 2): every rejected input raises a ``ValueError`` that names
+"""Bad input (D11): every rejected input raises a ``ValueError`` that names
 the quantity (and the wheel, 1-based), before any tracing where the values are concrete; inside
 jit, where values cannot be inspected, the design reports a status flag instead."""
 
@@ -221,7 +221,7 @@ def test_singular_operating_point_flag_in_jit(plant, weights, op_fields):
 # -------------------------------------------------------------------- non-stabilizable
 def past_peak_plant():
     """Symmetric tires (tau_x = tau_y, S_tx = S_ty) at phi = 0 make wheel 3's x and y
-    sub-systems identical, so one mode is uncontrollable (SPEC section 2); a negative stiffness
+    sub-systems identical, so one mode is uncontrollable (D11); a negative stiffness
     (operating past the friction peak) makes that mode unstable: not stabilizable."""
     p = jglocal.symmetric_plant()
     return with_tire(p, S_t=set_entry(p.tire.S_t, (2, slice(None)), -300.0))
@@ -250,7 +250,7 @@ def test_non_stabilizable_wheel_status_in_jit(weights):
 
 @pytest.fixture(scope="module")
 def lin_no_input_wheel2():
-    """Even wheel 2 is open-loop unstable (SPEC section 2); removing its input (b_2 = 0)
+    """Even wheel 2 is open-loop unstable (D11); removing its input (b_2 = 0)
     leaves no stabilizing solution of its local CARE."""
     plant = f64(jglocal.default_plant())
     lin = _linearize(plant)

@@ -38,5 +38,5 @@ def test_section5_quick(tmp_path):
     for name in ("section5_fig4.png", "section5_fig5.png", "section5_metrics.csv"):
         assert (tmp_path / name).stat().st_size > 500
     diag = json.loads((tmp_path / "section5_diagnostics.json").read_text())
-    assert diag["fig4"]["global_residual"] < 1e-10 and diag["fig4"]["status"] == ["OK"]
+    assert diag["fig4"]["global_residual"] < 1e-10 and diag["fig4"]["status"] == "OK"
     assert "rise" in proc.stdout and "paper" in proc.stdout

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jglocal
-from jglocal import section5 as s5
+from jglocal import regulation as reg
 from jglocal.params import Weights
 
 # theta = [log diag Q_odd (4), log diag Q_even (4), log R_odd, log R_even,
@@ -50,11 +50,11 @@ def test_surrogate_loss_gradient_matches_finite_differences(start):
     theta = theta_of(start) + jnp.asarray(np.random.default_rng(0).normal(0.0, 0.3, size=14))
 
     def loss(th):
-        return s5.loss(plant, weights_from_theta(th), s5.QUICK_GRID, temperature=0.05)
+        return reg.loss(plant, weights_from_theta(th), reg.QUICK_GRID, temperature=0.05)
 
     value_and_grad = jax.jit(jax.value_and_grad(loss))
     value, grad = value_and_grad(theta)
-    fd = five_point(jax.jit(loss), theta, h=1e-2)  # wide steps on log weights (SPEC sec. 8)
+    fd = five_point(jax.jit(loss), theta, h=1e-2)  # wide steps on log weights (D13)
     assert np.isfinite(value) and np.all(np.isfinite(grad))
     scale = np.max(np.abs(fd))
     err = np.abs(np.asarray(grad) - fd)
@@ -72,7 +72,7 @@ def test_gradient_is_exactly_reverse_of_forward_sensitivity():
     direction = direction / jnp.linalg.norm(direction)
 
     def loss(th):
-        return s5.loss(plant, weights_from_theta(th), s5.QUICK_GRID, temperature=0.05)
+        return reg.loss(plant, weights_from_theta(th), reg.QUICK_GRID, temperature=0.05)
 
     g = jax.jit(jax.grad(loss))(theta)
     f = jax.jit(loss)

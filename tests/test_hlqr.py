@@ -1,4 +1,4 @@
-"""Tests for the hierarchical LQR design (Sec. IV; SPEC D4-D6): inverse-optimality residual,
+"""Tests for the hierarchical LQR design (Sec. IV; D4-D6): inverse-optimality residual,
 gains against the direct formula and the decomposition (9), local CAREs against scipy,
 diagnostics against numpy, the purely local limit, and jit / vmap.
 
@@ -271,7 +271,7 @@ def test_diagnostics_match_numpy(fig_designs, name):
     assert r_min > 0
     assert int(d.diagnostics.status) == 0
     np.testing.assert_array_equal(np.asarray(d.diagnostics.local_status), 0)
-    assert DesignStatus.describe(int(d.diagnostics.status)) == ["OK"]
+    assert DesignStatus.describe(int(d.diagnostics.status)) == "OK"
 
 
 def test_min_eig_R_uses_symmetric_part():

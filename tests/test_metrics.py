@@ -1,4 +1,4 @@
-"""Tests for jglocal.metrics (SPEC section 6, D9): parity with python-control, closed forms,
+"""Tests for jglocal.metrics (docs/design.md#D9): parity with python-control, closed forms,
 invariance, batching, surrogate convergence, gradients and edge cases.
 
 Compilation dominates the run time on CPU (~0.3-1 s per function and shape, ~2.5 s for a

@@ -1,4 +1,4 @@
-"""Tests for jglocal.riccati (SPEC sections 2 and 8; STYLE practices 6-10).
+"""Tests for jglocal.riccati (docs/design.md#D11, #D13).
 
 Reference solvers: scipy's ``solve_continuous_are`` / ``solve_continuous_lyapunov`` (float64),
 closed-form scalar LQR, central finite differences, ``jax.test_util.check_grads`` and an
@@ -242,7 +242,7 @@ def test_random_systems_match_scipy(n, m, seed, count):
 # -------------------------------------------------------------------- 2. the paper's matrices
 def test_paper_wheels_match_scipy(paper):
     # The symmetric plant's odd wheels (index 0, 2) are uncontrollable (rank 2) but
-    # stabilizable (SPEC section 2): the hard case is really exercised. Every other wheel is
+    # stabilizable (D11): the hard case is really exercised. Every other wheel is
     # controllable; the even wheels are open-loop unstable.
     for (plant, _, i), (A, B, _, _) in paper.items():
         expected_rank = 2 if (plant == "symmetric" and i % 2 == 0) else 4
@@ -258,7 +258,7 @@ def test_paper_wheels_match_scipy(paper):
         sol = solve_care(A[k], B[k], Q[k], R[k])  # eager, check=True: raises on failure
         P_ref = scipy_care(A[k], B[k], Q[k], R[k])
         if label[1] == "fig4":
-            assert np.linalg.cond(P_ref) > 1e7  # condition ~2e7-5e7 (SPEC section 8)
+            assert np.linalg.cond(P_ref) > 1e7  # condition ~2e7-5e7 (D13)
         assert int(sol.status) == CareStatus.OK
         assert rel(sol.P, P_ref) < RTOL_P, (label, rel(sol.P, P_ref))
         assert float(sol.residual) < RTOL_RESIDUAL, label
@@ -319,7 +319,7 @@ def test_scalar_closed_form_property(a, b, q, r):
 def _fd_directions(rng, A, B, Q, R):
     """Paths theta(t) for each of A, B, Q, R: A(t) = A0 + t (A0 o E) (relative entry steps,
     sparsity kept), Q(t) = Q0 o exp(t D) and R(t) = R0 o exp(t D) with D symmetric (log
-    weights, SPEC section 8). Returns (path(t) -> (A, B, Q, R), d theta/dt at 0) per matrix."""
+    weights, D13). Returns (path(t) -> (A, B, Q, R), d theta/dt at 0) per matrix."""
     EA, EB = rng.standard_normal(A.shape), rng.standard_normal(B.shape)
     DQ, DR = sym(rng.standard_normal(Q.shape)), sym(rng.standard_normal(R.shape))
     return [
@@ -332,7 +332,7 @@ def _fd_directions(rng, A, B, Q, R):
 
 def test_gradient_matches_finite_differences(paper):
     """Implicit gradient vs a 5-point central stencil: h = 1e-2 on the log weights Q, R
-    (SPEC section 8: the forward solve's ~1e-12 noise swamps narrow steps) and h = 1e-3 on
+    (D13: the forward solve's ~1e-12 noise swamps narrow steps) and h = 1e-3 on
     relative entries of A, B (at 1e-2 their h^4 truncation error reaches ~2e-6; measured
     errors at these steps are <= 1e-9)."""
     rng = np.random.default_rng(7)
@@ -641,7 +641,7 @@ def test_float32_accurate_when_well_conditioned_and_never_silently_wrong():
 
 
 def test_float32_not_accurate_at_paper_weights(paper):
-    """SPEC section 8: float32 is not enough at the paper's weights. Measured: at Fig. 4
+    """D13: float32 is not enough at the paper's weights. Measured: at Fig. 4
     (Q = 1e6 / 1e7 I, cond(P) ~ 2e7-5e7) every wheel reports NOT_CONVERGED, so the failure
     is loud (P NaN; eager calls raise CareError). At Fig. 5 the odd wheels still solve
     (error ~1e-5) while the even wheels report INACCURATE or NOT_STABILIZING."""

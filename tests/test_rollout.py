@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg as sl
 
 import jglocal
-from jglocal import section5 as s5
+from jglocal import regulation as reg
 from jglocal.rollout import discretize, rollout_linear, rollout_rk4, simulate_network
 
 
@@ -50,7 +50,7 @@ def test_nonlinear_network_rollout_equals_exact_affine_solution_at_fixed_operati
     # u = F (x - x*) the closed loop is x' = A_cl x + (f - B F x*), solvable exactly.
     plant = jglocal.default_plant()
     d = jglocal.design(plant, jglocal.paper_weights("fig5"))
-    x_star = s5.targets()
+    x_star = reg.targets()
     dt = 2.0e-5  # below RK4's stability limit for the fastest pole (~1.8e4 rad/s at fig5)
     t = jnp.arange(0, 401) * dt
     X, U = jax.jit(simulate_network)(plant, d.F, x_star, t)
@@ -68,7 +68,7 @@ def test_time_varying_schedule_converges_with_step():
     # less than 1e-6 relative (the integrator, not the step, sets the answer).
     plant = jglocal.default_plant()
     d = jglocal.design(plant, jglocal.paper_weights("fig5"))
-    x_star = s5.targets()
+    x_star = reg.targets()
 
     def schedule(time):
         return plant.op._replace(
@@ -96,9 +96,9 @@ def test_batch_over_scenarios_equals_python_loop(batch_axis_surfaces):
     plants = [jglocal.default_plant(name) for name in batch_axis_surfaces]
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *plants)
     batched = jax.jit(
-        jax.vmap(lambda p: s5.response(p, weights, s5.QUICK_GRID)[1].x)
+        jax.vmap(lambda p: reg.response(p, weights, reg.QUICK_GRID)[1].x)
     )(stacked)
-    single = jax.jit(lambda p: s5.response(p, weights, s5.QUICK_GRID)[1].x)
+    single = jax.jit(lambda p: reg.response(p, weights, reg.QUICK_GRID)[1].x)
     for k, plant in enumerate(plants):
         np.testing.assert_allclose(batched[k], single(plant), rtol=1e-9, atol=1e-9)
     # Different surfaces really give different responses (the batch is not degenerate).

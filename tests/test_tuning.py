@@ -26,7 +26,7 @@ from jax.flatten_util import ravel_pytree
 
 import jglocal
 from jglocal import friction, runtime
-from jglocal import section5 as s5
+from jglocal import regulation as reg
 from jglocal.params import GRAVITY, static_normal_load, with_scenario
 from tuning import objectives, train
 from tuning.config import ObjectiveConfig, OptimizerConfig, ScenarioConfig, TunerConfig
@@ -468,7 +468,7 @@ def test_inverse_problem_recovers_the_responses(nominal):
         OptimizerConfig(learning_rate=0.05, schedule="constant", clip_norm=1e3), steps)
 
     def mismatch(p, target, scale):
-        x = s5.response(nominal, to_weights(p, spec), s5.QUICK_GRID)[1].x  # [T, N, 4]
+        x = reg.response(nominal, to_weights(p, spec), reg.QUICK_GRID)[1].x  # [T, N, 4]
         return jnp.mean(((x - target) / scale) ** 2), x
 
     @jax.jit  # one compilation serves the target, the descent and the final value
@@ -479,7 +479,7 @@ def test_inverse_problem_recovers_the_responses(nominal):
 
     p = perturb(p_star, 0.5)
     opt_state = optimizer.init(p)
-    x_shape = (s5.time_grid(s5.QUICK_GRID).size, 4, 4)
+    x_shape = (reg.time_grid(reg.QUICK_GRID).size, 4, 4)
     *_, target = update(p_star, opt_state, jnp.zeros(x_shape), jnp.ones((4, 4)))
     scale = jnp.max(jnp.abs(target), axis=0)  # per wheel and state: forces ~200 N, slips ~1
     history = []

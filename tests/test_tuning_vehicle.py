@@ -56,7 +56,7 @@ def vehicle_objective(params, scenarios, nominal, spec, cfg, setup):
 def problem():
     cfg = make_cfg()
     p = objectives.build_problem(cfg, default_init="vehicle")
-    setup = vehicle_setup(cfg)._replace(
+    setup = vehicle_setup(cfg, p.nominal.vehicle)._replace(
         traj=trajectory.straight(distance=0.2, duration=0.3, hold=0.1), num_steps=200)
     return cfg, p.nominal, p.spec, p.initial_params, p.training, setup
 
@@ -116,7 +116,7 @@ def test_objective_is_finite_and_its_summaries_are_consistent(problem, value_and
     road = jax.tree_util.tree_map(lambda a: a[0], jax.vmap(jglocal.vehicle.road_from_scenario)(
         scenarios))
     ctrl = closed_loop.make_controller(w, road, torque_limit=cfg.vehicle.torque_limit)
-    run = closed_loop.simulate(setup.x0, setup.traj, setup.chassis, road, ctrl,
+    run = closed_loop.simulate(setup.x0, setup.traj, setup.vehicle, road, ctrl,
                                num_steps=setup.num_steps)
     e = np.linalg.norm(np.asarray(run.x[:, :2] - run.ref[:, :2]), axis=1)
     rms0 = 1e3 * np.sqrt(np.mean(e ** 2))
@@ -126,7 +126,7 @@ def test_objective_is_finite_and_its_summaries_are_consistent(problem, value_and
 
 def test_objective_gradient_matches_finite_differences(problem, value_and_grad):
     """Directional derivative along a random direction in parameter space vs a 5-point central
-    difference (h = 1e-2 on log-weights: the forward solve's ~1e-9 relative noise, SPEC sec. 8,
+    difference (h = 1e-2 on log-weights: the forward solve's ~1e-9 relative noise, D13,
     swamps narrower steps). Tolerance 2 %: the stencil's O(h^4) error and the saturating clip."""
     cfg, nominal, spec, params0, scenarios, setup = problem
     vg, value = value_and_grad

@@ -1,6 +1,6 @@
 """Physical invariants of the vehicle plant and the closed loop, the integrator step, bad inputs.
 
-* Plant (jglocal.vehicle) integrated here with ROS2 (jglocal.rollout.rosenbrock2_step) under
+* Plant (jglocal.vehicle) integrated here with Rosenbrock steps (rollout.rosenbrock2_step) under
   hand-made torque laws: stiff tires give mecanum inverse kinematics; Newton-Euler holds in the
   field exactly and along a run to the integrator's O(h^2); coasting does not gain energy; the
   plant is mirror-equivariant; on ice a large torque spins the wheels up.
@@ -30,7 +30,7 @@ from jglocal import friction, params, trajectory, vehicle
 from jglocal.rollout import rosenbrock2_step
 
 N = 4
-CHASSIS = vehicle.default_chassis()
+CHASSIS = params.default_vehicle()
 F_N_STATIC = float(CHASSIS.m) * params.GRAVITY / N
 #: Mirror in the x axis, (x, y, phi) -> (x, -y, -phi), swaps left and right: wheels 1 <-> 2 and
 #: 3 <-> 4 (0-based rows below); e_1 = (sin a, -cos a) mirrors onto e_2 = (sin a, cos a).
@@ -38,7 +38,7 @@ MIRROR = np.array([1, 0, 3, 2])
 #: Sign of each state component under the mirror (pose, world twist; wheel spins and tire forces
 #: are permuted, not negated).
 MIRROR_SIGN = np.array([1.0, -1.0, -1.0, 1.0, -1.0, -1.0] + [1.0] * (2 * N))
-#: Every plant run is this many ROS2 steps (one compilation of _integrate for the whole file).
+#: Every plant run is this many Rosenbrock steps (one compilation of _integrate for the whole file).
 STEPS = 8000
 HOLD = 2e-3  # s: torque samples are held this long (the closed loop's default step)
 
@@ -49,7 +49,7 @@ HOLD = 2e-3  # s: torque samples are held this long (the closed loop's default s
 
 @jax.jit
 def _integrate(x0, T_open, omega_cmd, kp, ki, chassis, road, h):
-    """``X [STEPS + 1, 14]``: ROS2 steps of ``h`` of the plant under the wheel torques
+    """``X [STEPS + 1, 14]``: Rosenbrock steps of ``h`` of the plant under the wheel torques
     ``T = T_open_k + kp (omega_cmd_k - omega) + ki I_k`` (``T_open, omega_cmd [STEPS, 4]`` held
     over step k; the P part acts continuously inside the field, the integral ``I`` of the speed
     error is updated once per step)."""
@@ -187,7 +187,7 @@ def test_stiff_tires_follow_mecanum_inverse_kinematics(twist):
     (min-jerk). With very stiff tires the body moves as the wheels dictate: at every time the
     body twist equals forward_kinematics(omega), and it settles on the commanded twist. On dry
     concrete (tau = 10 ms, 330x softer) the same run slips visibly: the check discriminates."""
-    h = 2.5e-4  # 2 s; 2.5 tire time constants per step: ROS2 is L-stable, accuracy is the issue
+    h = 2.5e-4  # 2 s; 2.5 tire time constants per step: L-stable, accuracy is the issue
     t = h * np.arange(1, STEPS + 1)
     s = np.clip(t / 0.5, 0.0, 1.0)
     ramp = s ** 3 * (10 - 15 * s + 6 * s ** 2)
@@ -233,8 +233,8 @@ def test_field_is_newton_euler_with_the_wheel_reaction():
 
 
 def _random_torque_run(road, substeps):
-    """Random torques in [-3, 3] N m (seeded), each held for HOLD; ROS2 with h = HOLD /
-    substeps over STEPS steps. Returns (X, h)."""
+    """Random torques in [-3, 3] N m (seeded), each held for HOLD; Rosenbrock steps of h =
+    HOLD / substeps over STEPS steps. Returns (X, h)."""
     rng = np.random.default_rng(2)
     samples = rng.uniform(-3.0, 3.0, (STEPS // substeps, N))
     x0 = vehicle.rolling_state(CHASSIS, (0.0, 0.0, 0.3), (0.4, -0.2, 0.5))
@@ -247,7 +247,8 @@ def test_net_force_equals_mass_times_acceleration_along_a_run(surface):
     """Every step of a random-torque run: the finite-difference acceleration of the body
     velocity (V_{k+1} - V_k) / h equals the trapezoid average of the tire forces' world
     resultant / m (and of the yaw moment / I_z) up to the integrator's O(h^2): both the
-    trapezoid rule and ROS2 have O(h^3) local errors. The torque jumps every 2 ms excite the
+    trapezoid rule and the Rosenbrock step have O(h^3) local errors. The torque jumps every 2 ms
+    excite the
     lightly damped wheel-tire mode (~1e3 rad/s), so the steps are 2 ms / 16 and 2 ms / 32."""
     road = vehicle.uniform_road(surface)
     residual = {}
@@ -399,7 +400,8 @@ def test_plant_is_mirror_equivariant():
     np.testing.assert_allclose(f_m, mirror_state(f), rtol=1e-12, atol=1e-9)
 
     # Moderate torques (within dry grip, beyond ice grip) and steps of 0.25 ms: at 2 ms, rough
-    # open-loop torques make ROS2's map locally expanding and round-off grows to O(1).
+    # open-loop torques make the Rosenbrock step's map locally expanding and round-off grows
+    # to O(1).
     samples = rng.uniform(-1.0, 1.0, (STEPS // 8, N)) + np.array([1.0, 0.5, 0.0, 0.0])
     T_run = held(samples, 8)
     x0 = vehicle.rolling_state(CHASSIS, (0.1, 0.2, 0.3), (0.4, -0.2, 0.5))
@@ -530,8 +532,8 @@ def test_halving_the_step_keeps_the_run_metrics(controllers, road_name, maneuver
 
 def test_standstill_is_defined(controllers):
     """At rest the slip ratio is 0 (v_eps regularizes 0/0), the field vanishes, its Jacobian
-    (which ROS2 factorizes) is finite, and a spinning wheel on a still body has a finite slip
-    below 1. A closed-loop run from rest starts with slip exactly 0 and stays finite."""
+    (which the Rosenbrock step factorizes) is finite, and a spinning wheel on a still body has a
+    finite slip below 1. A closed-loop run from rest starts with slip exactly 0 and stays finite."""
     road = vehicle.uniform_road("dry_concrete")
     x_rest = vehicle.rest_state((0.3, -0.2, 0.7))
     slip = np.asarray(_outputs(jnp.stack([x_rest, x_rest.at[6].set(1e-3)]), CHASSIS, road).slip)
@@ -615,7 +617,7 @@ def _bad(**changes):
     """A simulate() argument set with some entries replaced (callables of the defaults)."""
     def build(ctrl):
         args = dict(x0=vehicle.rest_state(), traj=trajectory.maneuver("straight"),
-                    chassis=CHASSIS, road=vehicle.uniform_road("dry_concrete"), ctrl=ctrl)
+                    vehicle=CHASSIS, road=vehicle.uniform_road("dry_concrete"), ctrl=ctrl)
         kwargs = {}
         for key, change in changes.items():
             if key in args:
@@ -655,7 +657,7 @@ BAD_SIMULATE = {
                  r"controller\.gain contains non-finite values"),
     "negative_torque_limit": (_bad(ctrl=lambda c: c._replace(torque_limit=-1.0)),
                               r"controller\.torque_limit must be finite and >= 0"),
-    "chassis_zero_mass": (_bad(chassis=lambda c: c._replace(m=0.0)), r"chassis\.m must be > 0"),
+    "vehicle_zero_mass": (_bad(vehicle=lambda c: c._replace(m=0.0)), r"vehicle\.m must be > 0"),
     "zero_dt": (_bad(dt=0.0, num_steps=100), r"dt must be finite and > 0"),
     "nan_dt": (_bad(dt=float("nan"), num_steps=100), r"dt must be finite and > 0"),
     "zero_dt_default_steps": (_bad(dt=0.0), r"dt must be finite and > 0"),
@@ -674,7 +676,7 @@ def test_bad_simulate_input_raises_naming_it(controllers, case):
 
 @pytest.mark.parametrize("gain", [1e200, 1e300])
 def test_a_diverging_step_is_not_taken_and_never_puts_nan_in_the_state(controllers, gain):
-    """Absurd lower-layer gains (finite, so validation lets them through) overflow the ROS2
+    """Absurd lower-layer gains (finite, so validation lets them through) overflow the Rosenbrock
     Jacobian (and the torques) inside jit. A step whose result is non-finite is not taken: the
     state keeps its last finite value, status carries NONFINITE, and no NaN or inf reaches the
     state."""
@@ -684,6 +686,6 @@ def test_a_diverging_step_is_not_taken_and_never_puts_nan_in_the_state(controlle
     run = cl.simulate(x0, trajectory.maneuver("straight"), CHASSIS,
                       vehicle.uniform_road("dry_concrete"), ctrl)
     X = np.asarray(run.x)
-    assert int(run.status) & cl.NONFINITE
+    assert int(run.status) & cl.RunStatus.NONFINITE
     assert np.all(np.isfinite(X))
     np.testing.assert_array_equal(X[1], x0)  # the first step failed: not taken

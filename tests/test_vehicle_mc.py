@@ -13,7 +13,7 @@ import jax
 import numpy as np
 import pytest
 
-from jglocal import vehicle
+from jglocal import params
 from jglocal.closed_loop import RunMetrics
 from jglocal.params import GRAVITY
 from tuning.config import ScenarioConfig
@@ -119,7 +119,7 @@ def test_monte_carlo_npz_matches_summary_and_seed(mc):
             run["fraction_within_pose_tol"])
         assert np.all(data[f"{key}__peak_torque"] <= 6.0 + 1e-9)  # the torque limit
     # The scenarios are the seeded draws of tuning.scenarios.sample_scenarios.
-    F_N = float(vehicle.default_chassis().m) * GRAVITY / 4.0
+    F_N = float(params.default_vehicle().m) * GRAVITY / 4.0
     expect = jax.jit(sample_scenarios, static_argnums=(1, 2, 3))(
         jax.random.PRNGKey(SEED), COUNT, ScenarioConfig(), F_N)
     assert data["c1"].shape == (COUNT, 4)
@@ -180,7 +180,7 @@ def test_bench_vehicle_reports_throughputs(bench):
 
 
 def test_bench_vehicle_baseline_agrees_with_jax(bench):
-    """Two independent integrators (adaptive Radau per ZOH interval, fixed-step ROS2) of the
+    """Two independent integrators (adaptive Radau per ZOH interval, fixed-step Rosenbrock) of the
     same closed loop land within the benchmark's stated tolerance (at most 1 mm)."""
     result, _ = bench
     agree = result["agreement"]

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jglocal import friction, lower, vehicle
+from jglocal import friction, lower, params, vehicle
 from jglocal.linearize import linearize
 from jglocal.params import GRAVITY, default_plant, wheel_signs
 from jglocal.wheel import network_field
@@ -94,7 +94,7 @@ def straight_state(model, omega, lam, F):
 
 @pytest.fixture(scope="module")
 def setup():
-    chassis = vehicle.default_chassis()
+    chassis = params.default_vehicle()
     road = vehicle.uniform_road("dry_concrete", chassis)
     model = Model(chassis)
     coeffs = friction.surface("dry_concrete")
@@ -193,7 +193,7 @@ def test_energy_balance(setup):
 def test_load_transfer_balances_pitch_and_roll(setup):
     """h_cg > 0: loads sum to the weight, and the rear-front (left-right) difference times the
     half wheelbase (track) equals m a h (the pitch/roll moment of the tire forces)."""
-    ch = vehicle.default_chassis(h_cg=0.15)
+    ch = params.default_vehicle(h_cg=0.15)
     road = vehicle.uniform_road("dry_concrete", ch)
     F = jnp.array([40.0, 10.0, -20.0, 30.0])
     a_body = np.asarray(vehicle.force_map(ch))[:2] @ np.asarray(F) / ch.m

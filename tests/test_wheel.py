@@ -1,7 +1,7 @@
 """Tests for the wheel model (eq. 4), its Jacobian linearization (D2, D3), friction tangents
-(SPEC section 7) and the information structure (eq. 7).
+(D12) and the information structure (eq. 7).
 
-The oracle below is typed from SPEC section 2 with numpy and the standard library only; it
+The oracle below is typed from D11 with numpy and the standard library only; it
 shares no code with ``jglocal.wheel`` or ``jglocal.linearize``.
 """
 
@@ -32,7 +32,7 @@ ORACLE_ATOL = 1e-12
 
 # ------------------------------------------------------------------------------- the oracle
 def oracle(m, r, I_w, alpha, tau, S_t, b, omega, omega_dot, phi, phi_dot, Gamma):
-    """SPEC section 2 and D3, typed by hand. Arrays ``tau, S_t, b: [N, 2]``; ``omega,
+    """D11 and D3, typed by hand. Arrays ``tau, S_t, b: [N, 2]``; ``omega,
     omega_dot: [N]``. Returns ``(a [N,4,4], b_in [N,4,1], a_c [N,4,4], f [N,4], A_net, B)``."""
     C1 = r * math.sin(alpha) / I_w
     C2 = 1.0 / (m * r * math.sin(alpha))
@@ -252,7 +252,7 @@ def test_arnoldi_rank_helper():
 
 
 def test_symmetric_plant_structure():
-    """SPEC section 2: at phi = 0 with tau_x = tau_y, S_tx = S_ty the odd wheels are rank 2
+    """D11: at phi = 0 with tau_x = tau_y, S_tx = S_ty the odd wheels are rank 2
     (x and y sub-systems identical, one shared input) yet stable, hence stabilizable; even
     wheels are controllable and open-loop unstable."""
     lin = _linearize(jglocal.symmetric_plant())
@@ -289,7 +289,7 @@ def _mu_oracle(c, lam):
 
 
 def test_default_plant_tire_values():
-    """SPEC D8 / section 7: dry concrete at slip 0.05, F_N = m g / 4."""
+    """D8, D12: dry concrete at slip 0.05, F_N = m g / 4."""
     c1, c2, c3 = 1.1973, 25.168, 0.5373
     F_N = 50.0 * 9.81 / 4
     slope = c1 * c2 * math.exp(-c2 * 0.05) - c3
@@ -298,7 +298,7 @@ def test_default_plant_tire_values():
     tire = jglocal.default_plant().tire
     np.testing.assert_allclose(np.asarray(tire.S_t), S_t_want, rtol=1e-12)
     np.testing.assert_allclose(np.asarray(tire.b), b_want, rtol=1e-12)
-    # The rounded values quoted in SPEC D8 (to the last printed digit).
+    # The rounded values quoted in D8 (to the last printed digit).
     np.testing.assert_allclose(np.asarray(tire.S_t), 983.9, atol=0.05)
     np.testing.assert_allclose(np.asarray(tire.b), 52.6, atol=0.05)
     np.testing.assert_array_equal(np.asarray(tire.tau), [[0.01, 0.02]] * 4)

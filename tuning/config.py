@@ -39,7 +39,7 @@ class ConfigError(ValueError):
 class WeightsConfig:
     """What is tuned and from where.
 
-    init: starting weights, ``"fig4"`` or ``"fig5"`` (the paper's, SPEC D7), ``"vehicle"``
+    init: starting weights, ``"fig4"`` or ``"fig5"`` (the paper's, D7), ``"vehicle"``
     (:func:`jglocal.params.vehicle_weights`) or ``"auto"`` (fig5 for the section5 objective,
     vehicle for the vehicle objective);
     sharing: ``"paper"`` (odd and even wheels share Q and R, as in Sec. V) or ``"per_wheel"``;
@@ -91,7 +91,7 @@ class ObjectiveConfig:
     settling_temperature: the settling surrogate's own temperature, well below the 2 % band
     (at 0.05 the settling surrogate saturates at the end of the record: no gradient);
     grid: ``"coarse"`` (430 samples, the default), ``"quick"`` (860) or ``"default"`` (2900)
-    time grid of :mod:`jglocal.section5` for the surrogates; evaluation always uses exact
+    time grid of :mod:`jglocal.regulation` for the surrogates; evaluation always uses exact
     metrics on the default grid.
     """
 

@@ -10,7 +10,7 @@
 for groups ``g``: ``sharing="paper"`` has two groups (odd wheels 1, 3 and even wheels 2, 4
 share Q and R, as in Sec. V) and ``"per_wheel"`` one group per wheel.
 
-What construction does not guarantee (SPEC D6) is enforced in the objective: the positivity of
+What construction does not guarantee (D6) is enforced in the objective: the positivity of
 ``R_l^{-1} + R_g + R_pg`` (automatic for symmetric K and Gamma, not for directed graphs) and a
 closed-loop stability margin, each by a penalty with its margin reported.
 """

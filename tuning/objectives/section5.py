@@ -31,7 +31,7 @@ from jax import Array
 
 import jglocal
 from jglocal import metrics
-from jglocal import section5 as s5
+from jglocal import regulation as reg
 from jglocal.friction import Scenario
 from jglocal.hlqr import design_traced
 from jglocal.params import WHEEL_CLASSES, Plant, Weights, with_scenario
@@ -81,8 +81,9 @@ class Section5Aux(NamedTuple):
 
 
 def grid_of(cfg: ObjectiveConfig):
-    """The time grid of :mod:`jglocal.section5` that ``cfg.grid`` names."""
-    return {"coarse": s5.COARSE_GRID, "quick": s5.QUICK_GRID, "default": s5.DEFAULT_GRID}[cfg.grid]
+    """The time grid of :mod:`jglocal.regulation` that ``cfg.grid`` names."""
+    grids = {"coarse": reg.COARSE_GRID, "quick": reg.QUICK_GRID, "default": reg.DEFAULT_GRID}
+    return grids[cfg.grid]
 
 
 def scenario_terms(params: TunableParams, scenario: Scenario, nominal: Plant, spec: WeightSpec,
@@ -90,8 +91,8 @@ def scenario_terms(params: TunableParams, scenario: Scenario, nominal: Plant, sp
     """Design, simulate and score one scenario (vmap this over a batch of scenarios)."""
     plant = with_scenario(nominal, scenario)
     d = design_traced(plant, to_weights(params, spec))
-    r = s5.simulate(d, s5.targets(plant.num_wheels), grid_of(cfg))
-    y, y_final = s5.force_signals(r)
+    r = reg.simulate_regulation(d, reg.targets(plant.num_wheels), grid_of(cfg))
+    y, y_final = reg.force_signals(r)
     m = metrics.soft_step_info(r.t, y, 0.0, y_final, temperature=cfg.temperature,
                                settling_temperature=cfg.settling_temperature)
     tau_T = 0.01 * cfg.torque_scale  # soft max over time and wheels of |T|
@@ -150,8 +151,8 @@ class ScenarioMetrics(NamedTuple):
 def _exact_one(weights: Weights, scenario: Scenario, nominal: Plant, segments):
     plant = with_scenario(nominal, scenario)
     d = design_traced(plant, weights)
-    r = s5.simulate(d, s5.targets(plant.num_wheels), segments)
-    y, y_final = s5.force_signals(r)
+    r = reg.simulate_regulation(d, reg.targets(plant.num_wheels), segments)
+    y, y_final = reg.force_signals(r)
     m = metrics.step_info(r.t, y, 0.0, y_final)
     return (1e3 * m.rise_time, m.overshoot, 1e3 * m.settling_time,
             d.diagnostics.spectral_abscissa, d.diagnostics.status)
@@ -161,7 +162,7 @@ _exact_batch = jax.jit(jax.vmap(_exact_one, in_axes=(None, 0, None, None)), stat
 
 
 def evaluate_weights(weights: Weights, scenarios: Scenario, nominal: Plant,
-                     segments=s5.DEFAULT_GRID, chunk: int = 256) -> ScenarioMetrics:
+                     segments=reg.DEFAULT_GRID, chunk: int = 256) -> ScenarioMetrics:
     """Exact metrics of ``weights`` on every scenario of the batch (in chunks of ``chunk``)."""
     count = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
     # Arrays, not Python floats, so the paper's and the tuned weights share one compilation.
@@ -181,7 +182,7 @@ def summary_table(results: dict[str, ScenarioMetrics]) -> list[dict]:
     for name, res in results.items():
         ok = res.status == 0
         for wheel, idx in WHEEL_CLASSES.items():
-            for signal, col in s5.SIGNALS.items():
+            for signal, col in reg.SIGNALS.items():
                 for metric in METRICS:
                     values = getattr(res, metric)[ok][:, list(idx), col].ravel()
                     finite = values[np.isfinite(values)]
@@ -203,7 +204,7 @@ def format_table(rows: list[dict]) -> str:
         f" {n + ' median':>16} {n + ' worst':>15}" for n in names)
     lines = [head, "-" * len(head)]
     for wheel in WHEEL_CLASSES:
-        for signal in s5.SIGNALS:
+        for signal in reg.SIGNALS:
             for metric in METRICS:
                 line = f"{wheel:5} {signal:3} {metric:17}"
                 for n in names:
@@ -215,16 +216,16 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-_nominal_response = jax.jit(s5.response, static_argnums=2)
+_nominal_response = jax.jit(reg.response, static_argnums=2)
 
 
 def nominal_metrics(weights: Weights, nominal: Plant) -> dict:
     """Exact Sec. V metrics on the nominal plant (wheels 1 and 2), as JSON-ready records."""
-    _, r = _nominal_response(nominal, weights, s5.DEFAULT_GRID)
-    m = jax.jit(s5.step_metrics)(r)
+    _, r = _nominal_response(nominal, weights, reg.DEFAULT_GRID)
+    m = jax.jit(reg.step_metrics)(r)
     out = {}
-    for wheel, wi in s5.REPORTED_WHEELS.items():
-        for signal, si in s5.SIGNALS.items():
+    for wheel, wi in reg.REPORTED_WHEELS.items():
+        for signal, si in reg.SIGNALS.items():
             out[f"{wheel}_{signal}"] = {
                 "rise_time_ms": float(m.rise_time[wi, si]) * 1e3,
                 "overshoot_pct": float(m.overshoot[wi, si]),
@@ -258,11 +259,11 @@ def plot_responses(plant, weights: dict[str, Weights], path: Path, zoom_ms: floa
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), constrained_layout=True, sharex=True)
     styles = ["-", "--", ":", "-."]
     for k, (name, w) in enumerate(weights.items()):
-        _, r = _nominal_response(plant, w, s5.DEFAULT_GRID)
+        _, r = _nominal_response(plant, w, reg.DEFAULT_GRID)
         t = np.asarray(r.t) * 1e3
         x = np.asarray(r.x)
-        for row, (wheel, wi) in enumerate(s5.REPORTED_WHEELS.items()):
-            for col, (signal, si) in enumerate(s5.SIGNALS.items()):
+        for row, (wheel, wi) in enumerate(reg.REPORTED_WHEELS.items()):
+            for col, (signal, si) in enumerate(reg.SIGNALS.items()):
                 ax = axes[row, col]
                 ax.plot(t, x[:, wi, si], styles[k % 4], label=name)
                 if k == 0:

@@ -42,9 +42,9 @@ import jglocal
 from jglocal import closed_loop, friction, trajectory
 from jglocal.friction import Scenario
 from jglocal.hlqr import design_traced
-from jglocal.params import Plant, Weights, static_normal_load
+from jglocal.params import Plant, Vehicle, Weights, static_normal_load
 from jglocal.upper import default_tracking
-from jglocal.vehicle import Road, default_chassis, rest_state, road_from_scenario, uniform_road
+from jglocal.vehicle import Road, rest_state, road_from_scenario, uniform_road
 from tuning import report
 from tuning.config import TunerConfig
 from tuning.objectives.base import Evaluation, Objective, Problem, aggregate_of
@@ -89,19 +89,19 @@ class VehicleSetup(NamedTuple):
     """Static pieces of the vehicle objective, built once from the config."""
 
     traj: trajectory.Trajectory
-    chassis: object
+    vehicle: Vehicle
     x0: Array
     nominal_road: Road
     num_steps: int
 
 
-def vehicle_setup(cfg: TunerConfig) -> VehicleSetup:
-    """Maneuver, chassis, start state and step count of ``cfg.vehicle``."""
-    chassis = default_chassis()
+def vehicle_setup(cfg: TunerConfig, vehicle: Vehicle) -> VehicleSetup:
+    """Maneuver, start state and step count of ``cfg.vehicle`` for ``vehicle`` (the design
+    plant's: one description of the robot serves both layers)."""
     traj = trajectory.maneuver(cfg.vehicle.maneuver)
     num_steps = closed_loop.num_steps_for(traj, cfg.vehicle.dt)
-    return VehicleSetup(traj=traj, chassis=chassis, x0=rest_state(),
-                        nominal_road=uniform_road("dry_concrete", chassis), num_steps=num_steps)
+    return VehicleSetup(traj=traj, vehicle=vehicle, x0=rest_state(),
+                        nominal_road=uniform_road("dry_concrete", vehicle), num_steps=num_steps)
 
 
 def spectral_radius_estimate(A: Array, power: int = 64) -> Array:
@@ -141,7 +141,7 @@ def _terms(weights: Weights, gain: Array, dstatus: Array, scenario: Scenario,
     road = road_from_scenario(scenario)
     belief = road if vc.belief == "true" else setup.nominal_road
     ctrl = _controller(weights, gain, problem.nominal, belief, problem.config)
-    run = closed_loop.simulate_core(setup.x0, setup.traj, setup.chassis, road, ctrl,
+    run = closed_loop.simulate_core(setup.x0, setup.traj, setup.vehicle, road, ctrl,
                                     jnp.asarray(vc.dt, dtype=float), 1, setup.num_steps, False)
     e = run.x[:, :2] - run.ref[:, :2]
     path = jnp.sqrt(jnp.mean(jnp.sum(e * e, axis=-1)) + 1e-12)
@@ -210,7 +210,7 @@ def evaluate_weights(weights: Weights, scenarios: Scenario, cfg: TunerConfig,
     arrays (the :class:`~jglocal.closed_loop.RunMetrics` fields and ``status``)."""
     roads = jax.vmap(road_from_scenario)(scenarios)
     metrics, status = closed_loop.simulate_many(
-        setup.x0, setup.traj, setup.chassis, roads,
+        setup.x0, setup.traj, setup.vehicle, roads,
         _eval_controller(weights, cfg, setup, nominal), dt=cfg.vehicle.dt,
         num_steps=setup.num_steps, belief_is_road=cfg.vehicle.belief == "true",
         progress=progress)
@@ -277,7 +277,7 @@ def plot_vehicle_paths(weights: dict[str, Weights], cfg: TunerConfig, setup: Veh
     """Path (X, Y) with the reference, and per-wheel |slip| over time, of the maneuver on
     :data:`NAMED_ROADS` for each weight set. Returns the runs' metrics (for gains.json)."""
     plt = report.pyplot()
-    named = friction.named_scenarios(static_normal_load(setup.chassis.m))
+    named = friction.named_scenarios(static_normal_load(setup.vehicle.m))
     fig, axes = plt.subplots(2, len(NAMED_ROADS), figsize=(5 * len(NAMED_ROADS), 8))
     summary = {}
     for col, road_name in enumerate(NAMED_ROADS):
@@ -287,7 +287,7 @@ def plot_vehicle_paths(weights: dict[str, Weights], cfg: TunerConfig, setup: Veh
             ctrl = _eval_controller(w, cfg, setup, nominal)
             if cfg.vehicle.belief == "true":
                 ctrl = ctrl._replace(belief=road)
-            run = closed_loop.simulate(setup.x0, setup.traj, setup.chassis, road, ctrl,
+            run = closed_loop.simulate(setup.x0, setup.traj, setup.vehicle, road, ctrl,
                                        dt=cfg.vehicle.dt, num_steps=setup.num_steps)
             x, ref, t = np.asarray(run.x), np.asarray(run.ref), np.asarray(run.t)
             if k == 0:
@@ -333,7 +333,7 @@ def _report(problem: Problem, setup: VehicleSetup, objective: Objective, out: Pa
     maneuver_metrics = plot_vehicle_paths(
         {k: evaluation.weights[k] for k in ("initial", "tuned")}, cfg, setup, problem.nominal,
         out / "paths.png")
-    head = {"plant": "jglocal.vehicle default chassis on friction scenarios; lower layer "
+    head = {"plant": "jglocal.vehicle default vehicle on friction scenarios; lower layer "
                      f"designed on the {report.PLANT_LABEL}",
             "maneuver": cfg.vehicle.maneuver}
     report.write_gains(out / "gains.json", objective, result,
@@ -354,7 +354,7 @@ def _progress(row: dict) -> str:
 
 def build(problem: Problem) -> Objective:
     """The vehicle objective on ``problem``."""
-    setup = vehicle_setup(problem.config)
+    setup = vehicle_setup(problem.config, problem.nominal.vehicle)
 
     def terms(params, scenario):
         weights, gain, dstatus, _ = _design(params, problem)

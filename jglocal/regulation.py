@@ -1,5 +1,8 @@
 """The Section V experiment: regulation of all wheels to the paper's references (D7).
 
+(The module is named for what it simulates; ``experiments/section5.py`` is the script that
+reproduces the paper's Figs. 4 and 5 with it.)
+
 The paper drives every wheel from ``x = 0`` to ``x* = [-200, 200, 1, 0]`` (odd wheels) and
 ``[200, 200, 1, 0]`` (even wheels). With one torque per wheel no equilibrium of eq. (4) holds
 all four references in general, so D7 reads the experiment as regulation in error coordinates::
@@ -24,8 +27,7 @@ import numpy as np
 from jax import Array
 
 from jglocal import metrics
-from jglocal.hlqr import HlqrDesign, design_from_linear
-from jglocal.linearize import linearize
+from jglocal.hlqr import HlqrDesign, design_traced
 from jglocal.params import Plant, Weights, wheel_signs
 from jglocal.rollout import discretize, rollout_linear
 
@@ -37,7 +39,7 @@ __all__ = [
     "Response",
     "targets",
     "time_grid",
-    "simulate",
+    "simulate_regulation",
     "response",
     "force_signals",
     "step_metrics",
@@ -54,7 +56,7 @@ QUICK_GRID: tuple[tuple[float, int], ...] = ((2e-5, 500), (5e-4, 360))
 #: always uses exact metrics on DEFAULT_GRID.
 COARSE_GRID: tuple[tuple[float, int], ...] = ((4e-5, 250), (1e-3, 180))
 
-#: Paper-reported (rise time [ms], overshoot [%]) by figure, wheel class and signal (SPEC D7).
+#: Paper-reported (rise time [ms], overshoot [%]) by figure, wheel class and signal (D7).
 PAPER_METRICS: dict[tuple[str, str, str], tuple[float, float]] = {
     ("fig4", "odd", "Fx"): (2.2108, 1.993),
     ("fig4", "odd", "Fy"): (2.7212, 7.314),
@@ -94,7 +96,7 @@ def time_grid(segments=DEFAULT_GRID) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(dts)])
 
 
-def simulate(d: HlqrDesign, x_star: Array, segments=DEFAULT_GRID) -> Response:
+def simulate_regulation(d: HlqrDesign, x_star: Array, segments=DEFAULT_GRID) -> Response:
     """Error-coordinate regulation (D7) of the design's closed loop on a segmented grid."""
     N = x_star.shape[0]
     e = -x_star.reshape(-1)
@@ -112,9 +114,8 @@ def simulate(d: HlqrDesign, x_star: Array, segments=DEFAULT_GRID) -> Response:
 def response(plant: Plant, weights: Weights, segments=DEFAULT_GRID) -> tuple[HlqrDesign, Response]:
     """Design (Sec. IV) and simulate (Sec. V) in one pure, jittable call (no input checks:
     validate with :func:`jglocal.hlqr.design` first when the inputs come from a user)."""
-    lin = linearize(plant)
-    d = design_from_linear(lin, weights, plant.K, plant.Gamma)
-    return d, simulate(d, targets(plant.num_wheels), segments)
+    d = design_traced(plant, weights)
+    return d, simulate_regulation(d, targets(plant.num_wheels), segments)
 
 
 def _reported(r: Response) -> tuple[Array, Array]:
