@@ -275,7 +275,7 @@ def vehicle_weights(q_force: float = 1e-2, q_slip: float = 1e4, R: float = 1.0,
 
     ``Q_i = diag(q_force, q_force, q_slip, q_slip)``, ``R_i = R`` and all four global weights
     ``r_global``. On the D8 design plant they give torque gains of about 0.06 N m per N of force
-    error and 90 N m per unit of slip error; the design closed loop's fastest pole is ~1e3
+    error and 90 N m per unit of slip error; the design closed loop's fastest pole is ~1.6e3
     rad/s, so the closed-loop vehicle simulates at 2 ms steps. The Sec. V weights
     (:func:`paper_weights`) give gains near 6e5 N m per unit and poles near 5e4 rad/s: they
     need steps of ~30 us (docs/vehicle_model.md, ``closed_loop.MAX_STEP_RATIO``)."""

@@ -1,5 +1,5 @@
-"""Gradients of a surrogate Section V loss through CARE, gains and rollout (issue: 'What it
-must show', gradients) against central finite differences on log-weights."""
+"""Gradients of a surrogate Section V loss through CARE, gains and rollout, against central
+finite differences on log-weights (D13: wide steps)."""
 
 import jax
 import jax.numpy as jnp

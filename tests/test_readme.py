@@ -33,6 +33,18 @@ def test_readme_vehicle_example_runs():
     assert 0 < float(m.rms_path_error) < 1.0 and float(m.peak_torque) <= 6.0
 
 
+def test_readme_tuner_example_runs():
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+    tuner = next(b for b in blocks if "objectives.build" in b)
+    namespace: dict = {}
+    exec(compile(tuner, "README.md", "exec"), namespace)  # noqa: S102
+    result, evaluation, tuned = namespace["result"], namespace["evaluation"], namespace["tuned"]
+    assert result.steps_done == 3 and np.isfinite(result.best_loss)
+    assert {r["weights"] for r in evaluation.rows} == {"fig4", "fig5", "tuned"}
+    assert "tuned median" in evaluation.table
+    np.testing.assert_allclose(np.asarray(tuned.Q), np.asarray(evaluation.weights["tuned"].Q))
+
+
 def test_readme_quick_start_has_two_command_lines():
     text = README.read_text()
     quick = text.split("## Quick start", 1)[1].split("##", 1)[0]

@@ -1,4 +1,4 @@
-"""Rollouts: exact discretization, RK4 on the eq. (4) network, batching (issue item 6)."""
+"""Rollouts: exact discretization, RK4 on the eq. (4) network, batching."""
 
 import jax
 import jax.numpy as jnp
