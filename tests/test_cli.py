@@ -138,6 +138,7 @@ def test_run_writes_every_output(tiny_run):
     best = [float(r["best_loss"]) for r in rows]
     assert all(np.isfinite(float(r["loss"])) for r in rows)
     assert best == sorted(best, reverse=True)  # the best loss never grows
+    assert all(b <= float(r["loss"]) for b, r in zip(best, rows, strict=True))  # nor exceeds
     assert gains["training"]["best_loss"] == best[-1]
 
     assert load_config(out / "config.toml") == TINY  # the config round-trips
@@ -147,6 +148,67 @@ def test_run_writes_every_output(tiny_run):
     table = (out / "heldout_table.txt").read_text()
     assert "tuned median" in table and "fig4 worst" in table
     assert sum(line.split()[:1] in (["odd"], ["even"]) for line in table.splitlines()) == 12
+
+
+# --------------------------------------------------------------------- output-directory safety
+def test_out_refuses_a_directory_tune_gains_did_not_write(tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "gains.json").write_text("my own gains")
+    assert cli.main([*TINY_ARGS, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "not written by tune-gains" in err and str(out) in err
+    assert sorted(p.name for p in out.iterdir()) == ["gains.json"]
+    assert (out / "gains.json").read_text() == "my own gains"
+    # --force does not override that: it only replaces tune-gains' own outputs.
+    assert cli.main([*TINY_ARGS, "--out", str(out), "--quiet", "--force"]) == 2
+    assert (out / "gains.json").read_text() == "my own gains"
+
+
+def test_out_keeps_an_earlier_run_unless_forced(tiny_run, tmp_path, capsys):
+    out = tmp_path / "again"
+    shutil.copytree(tiny_run.out, out)
+    before = snapshot(out)
+    assert cli.main([*TINY_ARGS, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "checkpoint of an earlier tune-gains run" in err and f"--resume {out}" in err
+    assert snapshot(out) == before  # nothing touched, the checkpoint least of all
+
+
+def test_empty_or_new_out_and_forced_rerun_are_accepted(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for out in (empty, tmp_path / "new"):
+        cli.check_out_dir(out, resume=False, force=False)  # no error
+    marked = tmp_path / "marked"
+    marked.mkdir()
+    (marked / cli.MARKER).write_text("")
+    (marked / "checkpoint.npz").write_bytes(b"")
+    cli.check_out_dir(marked, resume=False, force=True)
+    cli.check_out_dir(marked, resume=True, force=False)
+    with pytest.raises(Exception, match="--force"):
+        cli.check_out_dir(marked, resume=False, force=False)
+
+
+def test_print_config_prints_the_full_default_toml(capsys, tmp_path):
+    assert cli.main(["--print-config"]) == 0
+    text = capsys.readouterr().out
+    import tomllib
+
+    from tuning.config import config_from_dict
+
+    assert config_from_dict(tomllib.loads(text)) == TunerConfig()
+    for section in ("[weights]", "[scenarios]", "[objective]", "[vehicle]", "[optimizer]"):
+        assert section in text
+    assert cli.main(["--print-config", "--steps", "7"]) == 0
+    assert "steps = 7" in capsys.readouterr().out
+
+
+def test_unknown_key_suggests_the_closest_known_one(tmp_path, capsys):
+    config = tmp_path / "typo.toml"
+    config.write_text("[optimizer]\nlearning_rat = 0.1\n")
+    assert cli.main(["--config", str(config), "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    assert "did you mean 'learning_rate'?" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------ bad configs

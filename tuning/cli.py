@@ -6,8 +6,12 @@ mixture with the named scenarios mixed in), Adam for 150 steps (about a minute o
 then an exact evaluation on 256 held-out scenarios of the paper's Fig. 4 and Fig. 5 weights and
 the tuned ones. Outputs go to ``--out`` (default ``results/tune-gains``).
 
-Exit codes: 0 done; 2 bad arguments or config (nothing written); 130 interrupted (a
-checkpoint was written: continue with ``--resume DIR``).
+Exit codes: 0 done; 2 bad arguments, config or output directory (nothing written); 130
+interrupted (a checkpoint was written: continue with ``--resume DIR``).
+
+``--out`` is protected: a directory that is not empty is used only if an earlier ``tune-gains``
+wrote it (the marker file ``.tune-gains``), and one that holds an earlier run's outputs is
+replaced only with ``--force`` (``--resume DIR`` continues it instead).
 """
 
 from __future__ import annotations
@@ -43,8 +47,40 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", type=Path, metavar="DIR",
                    help="continue the run whose checkpoint is in DIR (its config is used; "
                    "--steps may extend it); outputs go to DIR")
+    p.add_argument("--force", action="store_true",
+                   help="let --out replace an earlier tune-gains run's outputs and checkpoint")
+    p.add_argument("--print-config", action="store_true",
+                   help="print the full config (the embedded default, or --config with the "
+                   "flags applied) as TOML and exit")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     return p
+
+
+MARKER = ".tune-gains"  # written first into every output directory of a run
+
+
+def check_out_dir(out: Path, *, resume: bool, force: bool) -> None:
+    """Refuse (``ConfigError``) an ``--out`` that would lose somebody's files: a non-empty
+    directory that tune-gains did not write, or an earlier run's outputs without ``--force``."""
+    from tuning.config import ConfigError
+    from tuning.io import CHECKPOINT
+
+    if resume or not out.exists():
+        return
+    if not out.is_dir():
+        raise ConfigError(f"--out {out} exists and is not a directory")
+    entries = sorted(p.name for p in out.iterdir())
+    if not entries:
+        return
+    if MARKER not in entries:
+        raise ConfigError(f"--out {out} is not empty ({len(entries)} entries, e.g. "
+                          f"{entries[0]!r}) and was not written by tune-gains; choose another "
+                          "directory")
+    if not force:
+        what = "a checkpoint" if CHECKPOINT in entries else "outputs"
+        raise ConfigError(f"--out {out} holds {what} of an earlier tune-gains run; continue it "
+                          f"with --resume {out}, choose another directory, or pass --force to "
+                          "replace it")
 
 
 def resolve_config(args):
@@ -97,13 +133,19 @@ def main(argv=None) -> int:
 
     from tuning.config import ConfigError
 
+    out = Path(args.resume if args.resume is not None else (args.out or DEFAULT_OUT))
     try:
         cfg = resolve_config(args)
+        if args.print_config:
+            from tuning.config import dumps_toml
+
+            print(dumps_toml(cfg), end="")
+            return 0
+        check_out_dir(out, resume=args.resume is not None, force=args.force)
     except ConfigError as err:
         print(f"tune-gains: error: {err}", file=sys.stderr)
         return 2
-    out = args.resume if args.resume is not None else (args.out or DEFAULT_OUT)
-    return run(cfg, Path(out), resume=args.resume is not None, quiet=args.quiet)
+    return run(cfg, out, resume=args.resume is not None, quiet=args.quiet)
 
 
 def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=None) -> int:
@@ -119,6 +161,7 @@ def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=N
             print(msg, file=sys.stderr, flush=True)
 
     out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / MARKER, "This directory was written by tune-gains.\n")
     atomic_write_text(out / "config.toml", dumps_toml(cfg))
     say(f"tune-gains: {cfg.objective_kind} objective, {cfg.scenarios.count} scenarios, "
         f"{cfg.steps} steps, seed {cfg.seed}, {len(jax.devices())} "

@@ -290,6 +290,13 @@ def _check_values(cfg: TunerConfig) -> None:
         raise ConfigError(f"objective.cvar_alpha must be in (0, 1), got {cfg.objective.cvar_alpha}")
 
 
+def _did_you_mean(key: str, known) -> str:
+    import difflib
+
+    close = difflib.get_close_matches(key, sorted(known), n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
 def config_from_dict(data: dict) -> TunerConfig:
     """Build and validate a config from nested dicts (as parsed from TOML)."""
     if not isinstance(data, dict):
@@ -307,13 +314,16 @@ def config_from_dict(data: dict) -> TunerConfig:
             names = {f.name for f in dataclasses.fields(cls)}
             for sub, sub_value in value.items():
                 if sub not in names:
-                    raise ConfigError(f"unknown key {key}.{sub}; known: {sorted(names)}")
+                    raise ConfigError(f"unknown key {key}.{sub}{_did_you_mean(sub, names)}; "
+                                      f"known: {sorted(names)}")
                 kwargs[sub] = _coerce(f"{key}.{sub}", sub_value, getattr(default, sub))
             sections[key] = cls(**kwargs)
         else:
             names = {f.name for f in dataclasses.fields(TunerConfig)} - set(_SECTIONS)
             if key not in names:
-                raise ConfigError(f"unknown key {key}; known: {sorted(names | set(_SECTIONS))}")
+                known = names | set(_SECTIONS)
+                raise ConfigError(f"unknown key {key}{_did_you_mean(key, known)}; "
+                                  f"known: {sorted(known)}")
             top[key] = _coerce(key, value, getattr(base, key))
     cfg = TunerConfig(**top, **sections)
     _check_values(cfg)

@@ -244,14 +244,16 @@ def fit(
                 loss = float(metrics.loss)
                 tolerance = cfg.optimizer.min_delta * abs(
                     best_loss if math.isfinite(best_loss) else loss)
-                improved = bool(metrics.finite) and loss < best_loss - tolerance
+                # The best loss is the lowest finite one seen (never above the current loss);
+                # only an improvement by more than min_delta resets the plateau counter.
+                lower = bool(metrics.finite) and loss < best_loss
+                improved = lower and loss < best_loss - tolerance
                 # Commit the step in plain assignments (no blocking call in between), so that a
                 # Ctrl-C leaves state, best and history consistent with each other. The step's
                 # loss belongs to the parameters *before* its update.
-                if improved:
-                    best_loss, best_params, since_best = loss, state.params, 0
-                else:
-                    since_best += 1
+                since_best = 0 if improved else since_best + 1
+                if lower:
+                    best_loss, best_params = loss, state.params
                 state = new_state
                 row = _row(k + 1, metrics, best_loss, elapsed0 + time.perf_counter() - t_start)
                 history.append(row)
