@@ -262,16 +262,27 @@ def slip_ratio(v_w: Array, v_t: Array, v_eps) -> Array:
 
 
 def normal_loads(vehicle: Vehicle, road: Road, F: Array) -> Array:
-    """``[N]`` normal loads: static ``road.F_N``, moved by the body acceleration when
-    ``h_cg > 0``: wheel i carries ``F_N,i (1 - h a_x p_x,i / (g l_x) - h a_y p_y,i / (g l_y))``
-    (p: front/left signs), clipped at 0 (a wheel lifts rather than pulls down). The
-    acceleration is the tire forces' (states) over the mass, so nothing is implicit."""
+    """``[N]`` normal loads: the static ``road.F_N`` plus, when ``h_cg > 0``, the quasi-static
+    transfer of the body acceleration ``a`` (the tire forces' resultant over the mass, from the
+    force states, so nothing is implicit)::
+
+        F_N,i = road.F_N,i - m h (a_x p_x,i / (4 l_x) + a_y p_y,i / (4 l_y))
+
+    (p: the front/left signs of D10). The transfer is additive, so whatever the static loads
+    the total is theirs (the weight, for a road of ``m g / 4`` per wheel) and the load changes
+    balance the pitch and roll moments ``m a h`` exactly. A wheel whose load would go negative
+    lifts: its load is 0, and the others are scaled so that the total still equals the static
+    total (the moments are then only approximate: a lifted wheel is outside the quasi-static
+    model, D14)."""
     a_body = (force_map(vehicle)[:2] @ F) / vehicle.m
     P = jnp.asarray(friction.WHEEL_POSITIONS)
-    h = vehicle.h_cg
-    factor = 1.0 - h * a_body[0] * P[:, 0] / (GRAVITY * vehicle.l_x) \
-        - h * a_body[1] * P[:, 1] / (GRAVITY * vehicle.l_y)
-    return jnp.maximum(road.F_N * factor, 0.0)
+    mh = vehicle.m * vehicle.h_cg
+    loads = road.F_N - mh * (a_body[0] * P[:, 0] / (4.0 * vehicle.l_x)
+                             + a_body[1] * P[:, 1] / (4.0 * vehicle.l_y))
+    lifted = jnp.maximum(loads, 0.0)
+    total, kept = jnp.sum(road.F_N), jnp.sum(lifted)
+    scale = jnp.where(kept > 0, total / jnp.where(kept > 0, kept, 1.0), 0.0)
+    return jnp.where(jnp.any(loads < 0), lifted * scale, loads)
 
 
 class PlantOutputs(NamedTuple):

@@ -205,6 +205,45 @@ def test_load_transfer_balances_pitch_and_roll(setup):
     assert (right - left) * ch.l_y == pytest.approx(ch.m * a_body[1] * ch.h_cg, rel=1e-12)
 
 
+@pytest.mark.parametrize("static", [(122.625,) * 4, (100.0, 100.0, 145.25, 145.25)],
+                         ids=["equal", "unequal"])
+def test_load_transfer_conserves_the_total_for_any_static_loads(static):
+    """The transfer is additive: with unequal static loads (a rear-heavy robot) under a
+    5.66 m/s^2 acceleration the loads still sum to the static total (a multiplicative transfer
+    gave 521.8 N for a 490.5 N weight), and the pitch and roll moments balance m a h."""
+    ch = params.default_vehicle(h_cg=0.15)
+    road = vehicle.uniform_road("dry_concrete", ch)._replace(F_N=jnp.asarray(static))
+    M = np.asarray(vehicle.force_map(ch))
+    # Tire forces whose resultant gives a = (4, 4) m/s^2 (|a| = 5.66) in the body frame.
+    target = np.array([4.0, 4.0]) * ch.m
+    F = jnp.asarray(np.linalg.lstsq(M[:2], target, rcond=None)[0])
+    a_body = M[:2] @ np.asarray(F) / ch.m
+    np.testing.assert_allclose(a_body, [4.0, 4.0], rtol=1e-12)
+    load = np.asarray(vehicle.normal_loads(ch, road, F))
+    assert np.all(load > 0)
+    assert load.sum() == pytest.approx(sum(static), rel=1e-12)
+    delta = load - np.asarray(static)
+    P = np.asarray(friction.WHEEL_POSITIONS)
+    assert -(delta * P[:, 0]).sum() * ch.l_x == pytest.approx(ch.m * a_body[0] * ch.h_cg)
+    assert -(delta * P[:, 1]).sum() * ch.l_y == pytest.approx(ch.m * a_body[1] * ch.h_cg)
+
+
+def test_a_lifting_wheel_passes_its_load_to_the_others():
+    """Under a hard forward-left acceleration the rear-right wheel would pull the ground: it
+    lifts (load 0), and the other three carry the whole static total."""
+    ch = params.default_vehicle(h_cg=0.4)
+    road = vehicle.uniform_road("dry_concrete", ch)
+    M = np.asarray(vehicle.force_map(ch))
+    F = jnp.asarray(np.linalg.lstsq(M[:2], np.array([-12.0, -12.0]) * ch.m, rcond=None)[0])
+    unclipped = np.asarray(road.F_N) - ch.m * ch.h_cg * (
+        (M[:2] @ np.asarray(F) / ch.m) @ (np.asarray(friction.WHEEL_POSITIONS)
+                                          / (4 * np.array([ch.l_x, ch.l_y]))).T)
+    assert unclipped.min() < 0  # the case is real
+    load = np.asarray(vehicle.normal_loads(ch, road, F))
+    assert load[np.argmin(unclipped)] == 0.0 and np.all(np.delete(load, np.argmin(unclipped)) > 0)
+    assert load.sum() == pytest.approx(float(np.sum(road.F_N)), rel=1e-12)
+
+
 # ---------------------------------------------- 3. the Jacobian at the Sec. V operating point
 def test_operating_point(setup):
     """All wheels at 20 rad/s with slip 0.05, tire lag and wheel spin at rest; the body speed is
