@@ -4,20 +4,21 @@ Prints, each as a ratio against a baseline measured in the same run (machines ar
 
 1. batched CARE solves per second for 4x4 wheel systems (batch 1, 1024, 16384) against a
    Python loop over ``scipy.linalg.solve_continuous_are``;
-2. value-and-gradient of the Section V loss (14 log-weights) against the forward pass alone;
-   finite differences would cost 2 x 14 = 28 forward passes (central) for the same gradient.
+2. value-and-gradient of the Section V loss (14 log-weights of :mod:`tuning.parametrize`, paper
+   sharing) against the forward pass alone; finite differences would cost 2 x 14 = 28 forward
+   passes (central) for the same gradient.
+
+Writes the figures to ``--out`` as ``bench_core.json`` too.
 
 Usage::
 
-    python experiments/bench_core.py [--quick] [--json FILE]
+    python experiments/bench_core.py --out results/bench [--quick]
 
 Times are medians of repeated runs after a warm-up (compile time reported separately).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import sys
 import time
@@ -30,24 +31,17 @@ from jglocal import runtime  # noqa: E402
 
 runtime.configure()  # float64 for the design (D13) and the XLA CPU workaround
 
+import common  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from jax.flatten_util import ravel_pytree  # noqa: E402
 
 import jglocal  # noqa: E402
 from jglocal import regulation as reg  # noqa: E402
 from jglocal.linearize import linearize  # noqa: E402
-from jglocal.params import Weights  # noqa: E402
 from jglocal.riccati import solve_care  # noqa: E402
-
-
-def median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
+from tuning.parametrize import WeightSpec, init_params, to_weights  # noqa: E402
 
 
 def wheel_batch(batch: int, seed: int = 0):
@@ -55,9 +49,7 @@ def wheel_batch(batch: int, seed: int = 0):
     log-uniform Q in [1e1, 1e7] and R in [1, 100] (the range the paper and a tuner visit)."""
     rng = np.random.default_rng(seed)
     names = list(jglocal.friction.SURFACES)
-    base = jglocal.default_plant()
     plants = {name: linearize(jglocal.default_plant(name)) for name in names}
-    del base
     picks = rng.integers(0, len(names), size=batch)
     wheels = rng.integers(0, 4, size=batch)
     A = np.stack([np.asarray(plants[names[p]].a[w]) for p, w in zip(picks, wheels, strict=True)])
@@ -87,7 +79,7 @@ def bench_care(batches, scipy_samples: int, repeats: int):
         start = time.perf_counter()
         sol = jax.block_until_ready(solve(*args))
         compile_s = time.perf_counter() - start
-        t = median_time(lambda args=args: solve(*args), repeats)
+        t = common.median_time(lambda args=args: solve(*args), repeats)
         rate = batch / t
         ok = float(np.mean(np.asarray(sol.status) == 0))
         rows.append({"batch": batch, "solves_per_s": rate, "ratio_vs_scipy": rate / scipy_rate,
@@ -99,48 +91,30 @@ def bench_care(batches, scipy_samples: int, repeats: int):
     return {"scipy_solves_per_s": scipy_rate, "jglocal": rows}
 
 
-def log_weights(name: str):
-    w = jglocal.paper_weights(name)
-    return jnp.asarray(np.concatenate([
-        np.log(np.diag(w.Q[0])), np.log(np.diag(w.Q[1])), np.log([w.R[0, 0, 0], w.R[1, 0, 0]]),
-        np.log([w.r_g1, w.r_g2, w.r_pg1, w.r_pg2]),
-    ]))
-
-
-def weights_from_log(theta) -> Weights:
-    """14 log-weights in the paper's sharing pattern (odd/even wheels share Q and R)."""
-    Q = jnp.stack([jnp.diag(jnp.exp(theta[:4])), jnp.diag(jnp.exp(theta[4:8]))] * 2)
-    R = jnp.stack([jnp.exp(theta[8]), jnp.exp(theta[9])] * 2).reshape(4, 1, 1)
-    r = jnp.exp(theta[10:])
-    return Weights(Q=Q, R=R, r_g1=r[0], r_g2=r[1], r_pg1=r[2], r_pg2=r[3])
-
-
 def bench_gradient(segments, repeats: int):
     plant = jglocal.default_plant()
-    theta = log_weights("fig4")
+    spec = WeightSpec()  # paper sharing, diagonal Q: 14 log-weights
+    theta, unravel = ravel_pytree(init_params(jglocal.paper_weights("fig4"), spec))
 
     def loss(th):
-        return reg.loss(plant, weights_from_log(th), segments)
+        return reg.loss(plant, to_weights(unravel(th), spec), segments)
 
     forward = jax.jit(loss)
     value_and_grad = jax.jit(jax.value_and_grad(loss))
     jax.block_until_ready(forward(theta))
     jax.block_until_ready(value_and_grad(theta))
-    t_f = median_time(lambda: forward(theta), repeats)
-    t_g = median_time(lambda: value_and_grad(theta), repeats)
+    t_f = common.median_time(lambda: forward(theta), repeats)
+    t_g = common.median_time(lambda: value_and_grad(theta), repeats)
     steps = sum(n for _, n in segments)
-    print(f"Section V loss ({steps} time steps, 14 log-weights): forward {t_f * 1e3:.2f} ms, "
-          f"value-and-grad {t_g * 1e3:.2f} ms = {t_g / t_f:.2f} x forward "
+    print(f"Section V loss ({steps} time steps, {theta.size} log-weights): forward "
+          f"{t_f * 1e3:.2f} ms, value-and-grad {t_g * 1e3:.2f} ms = {t_g / t_f:.2f} x forward "
           f"(target <= 3 x; central finite differences: {2 * theta.size} x)")
     return {"forward_ms": t_f * 1e3, "value_and_grad_ms": t_g * 1e3, "ratio": t_g / t_f,
             "finite_difference_ratio": 2 * int(theta.size), "time_steps": steps}
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="smaller batches, fewer repeats")
-    parser.add_argument("--json", help="also write the figures to this JSON file")
-    args = parser.parse_args(argv)
+    args = common.parser(__doc__, "smaller batches, fewer repeats").parse_args(argv)
     batches = (1, 64, 256) if args.quick else (1, 1024, 16384)
     repeats = 3 if args.quick else 7
     print(f"jax {jax.__version__} on {jax.devices()[0].platform} "
@@ -150,9 +124,7 @@ def main(argv=None) -> int:
         "care": bench_care(batches, scipy_samples=100 if args.quick else 1000, repeats=repeats),
         "gradient": bench_gradient(reg.QUICK_GRID if args.quick else reg.DEFAULT_GRID, repeats),
     }
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(result, fh, indent=2)
+    print(f"wrote {common.write_json(args.out / 'bench_core.json', result)}")
     return 0
 
 

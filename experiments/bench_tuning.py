@@ -30,16 +30,15 @@ the same run (machines are noisy):
    held-out evaluation, report), from its ``gains.json``.
 
 The plant is the default plant (D8, an assumption: the paper gives no values). No test asserts
-these timings.
+these timings. The figures are written to ``--out`` as ``bench_tuning.json`` too.
 
 Usage::
 
-    python experiments/bench_tuning.py [--quick] [--with-cli] [--json FILE]
+    python experiments/bench_tuning.py --out results/bench [--quick] [--with-cli]
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -58,6 +57,7 @@ from jglocal import runtime  # noqa: E402
 
 runtime.configure()  # float64 for the design (D13) and the XLA CPU workaround
 
+import common  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
@@ -71,15 +71,6 @@ from tuning.config import ObjectiveConfig, ScenarioConfig, TunerConfig  # noqa: 
 from tuning.objectives.section5 import grid_of  # noqa: E402
 from tuning.parametrize import WeightSpec, group_of_wheel, init_params  # noqa: E402
 from tuning.scenarios import training_scenarios  # noqa: E402
-
-
-def median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
 
 
 # ------------------------------------------------------------------------------------ baseline
@@ -246,7 +237,7 @@ def bench_jglocal(nominal, batch, sizes, params0, spec: WeightSpec, cfg: Objecti
         start = time.perf_counter()
         (loss, aux), grads = jax.block_until_ready(call())
         first_s = time.perf_counter() - start
-        t = median_time(call, repeats if S <= 1024 else max(1, repeats // 2))
+        t = common.median_time(call, repeats if S <= 1024 else max(1, repeats // 2))
         compile_s = max(first_s - t, 0.0)
         rate = S / t
         finite = bool(np.isfinite(float(loss))) and all(
@@ -289,21 +280,28 @@ def bench_cli():
             "fit_s": wall["fit"], "training": training}
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="smaller batches, fewer repeats")
+def training_batch(nominal, count: int):
+    """The tuner's own training batch of ``count`` scenarios (seed 0)."""
+    return training_scenarios(ScenarioConfig(count=count), 0,
+                              static_normal_load(nominal.vehicle.m, nominal.num_wheels))
+
+
+def build_parser():
+    parser = common.parser(__doc__, "smaller batches, fewer repeats")
     parser.add_argument("--with-cli", action="store_true",
                         help="also time the default tune-gains run (about a minute)")
     parser.add_argument("--baseline-scenarios", type=int, default=None,
                         help="scenarios the baseline is timed on (default 4 quick, 8 full)")
     parser.add_argument("--chunk", type=int, default=1024,
                         help="largest batch per call; bigger S runs in chunks (memory)")
-    parser.add_argument("--json", help="also write the figures to this JSON file")
     parser.add_argument("--sizes", type=int, nargs="+", help="scenario batch sizes to time")
-    args = parser.parse_args(argv)
-    sizes = (16, 64, 256) if args.quick else (64, 1024, 8192)
-    if args.sizes:
-        sizes = tuple(args.sizes)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    sizes = tuple(args.sizes) if args.sizes else ((16, 64, 256) if args.quick
+                                                  else (64, 1024, 8192))
     repeats = 3 if args.quick else 5
     n_base = args.baseline_scenarios or (4 if args.quick else 8)
 
@@ -315,17 +313,14 @@ def main(argv=None) -> int:
     cfg = ObjectiveConfig()  # default objective and scoring grid
     params0 = init_params(jglocal.paper_weights("fig5"), spec)
     theta, _ = ravel_pytree(params0)
-    def batch(count: int):  # the tuner's own training batch of that size (seed 0)
-        F_N = static_normal_load(nominal.vehicle.m)
-        return training_scenarios(ScenarioConfig(count=count), 0, F_N)
-
     steps = sum(n for _, n in grid_of(cfg))
     print(f"objective: default ObjectiveConfig ({cfg.grid} grid, {steps} time steps), "
           f"{theta.size} log-weights from the Fig. 5 weights, paper sharing")
 
-    base = bench_baseline(nominal, batch(n_base), n_base, np.asarray(theta), spec, cfg)
-    ours = bench_jglocal(nominal, batch, sizes, params0, spec, cfg, repeats,
-                         base["scenario_gradients_per_s"], args.chunk)
+    base = bench_baseline(nominal, training_batch(nominal, n_base), n_base, np.asarray(theta),
+                          spec, cfg)
+    ours = bench_jglocal(nominal, lambda S: training_batch(nominal, S), sizes, params0, spec,
+                         cfg, repeats, base["scenario_gradients_per_s"], args.chunk)
     at = {row["scenarios"]: row["ratio_vs_baseline"] for row in ours}
     if 1024 in at:
         print(f"ratio at S = 1024: {at[1024]:.0f} x baseline (target >= 100 x, aim 1000 x)")
@@ -335,9 +330,7 @@ def main(argv=None) -> int:
               "jglocal": ours}
     if args.with_cli:
         result["tune_gains"] = bench_cli()
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(result, fh, indent=2)
+    print(f"wrote {common.write_json(args.out / 'bench_tuning.json', result)}")
     return 0
 
 

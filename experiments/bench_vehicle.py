@@ -10,7 +10,7 @@ machine is shared and noisy):
    ScenarioConfig`); the maneuver is ``diagonal`` (2 m at 45 degrees in 4 s, 1 s hold: 5
    vehicle-seconds) integrated by Rosenbrock steps of ``dt = 2 ms``, 2500 per scenario, from rest;
    the controller is ``make_controller(params.vehicle_weights(), dry concrete)`` (one belief for
-   all roads, as ``simulate_many`` takes it). Compile time is reported apart (the first call
+   all roads, ``simulate_many``'s default). Compile time is reported apart (the first call
    minus the steady-state time at the same chunk shape); steady-state times are medians of
    ``--repeats`` calls (1 for batches above a chunk, whose shape is already compiled). A batch
    that is not a multiple of the chunk pads its last chunk (10,000 runs 10 chunks, 10,240
@@ -49,9 +49,12 @@ machine is shared and noisy):
    the largest final-position difference, and the differences in the max and final path
    errors against ``simulate_many``'s metrics, must be within ``AGREEMENT_TOL_M``.
 
+Writes the figures (every one printed, and the settings) to ``--out`` as
+``bench_vehicle.json`` too.
+
 Usage::
 
-    python -u experiments/bench_vehicle.py [--quick] [--sizes 1 1024 10000] [--json FILE]
+    python -u experiments/bench_vehicle.py --out results/bench [--quick] [--sizes 1 1024 10000]
         [--baseline-scenarios N] [--compare-methods]
 
 The plant and chassis are the library's defaults (assumptions: the paper gives no values). No
@@ -60,8 +63,6 @@ test asserts these timings.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import sys
 import time
@@ -75,6 +76,7 @@ from jglocal import runtime  # noqa: E402
 
 runtime.configure()  # float64 for the design (D13) and the XLA CPU workaround
 
+import common  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -93,23 +95,11 @@ BASELINE_METHOD, BASELINE_RTOL, BASELINE_ATOL = "Radau", 1e-3, 1e-6
 QUICK_TIME_SCALE = 0.3
 
 
-def scaled_maneuver(name: str, time_scale: float) -> trajectory.Trajectory:
-    """Times scaled by ``s``, coordinates by ``s**2``: the same accelerations, shorter."""
-    traj = trajectory.maneuver(name)
-    if time_scale == 1.0:
-        return traj
-    return trajectory.Trajectory(t=jnp.asarray(traj.t) * time_scale,
-                                 pose=jnp.asarray(traj.pose) * time_scale ** 2)
-
-
 def timed(fn, repeats: int):
-    """``(median wall time over repeats, the last result)``."""
-    times, out = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        times.append(time.perf_counter() - start)
-    return float(np.median(times)), out
+    """``(median wall time over repeats, the last result)`` (:func:`common.median_time`)."""
+    results = []
+    seconds = common.median_time(lambda: results.append(fn()) or results[-1], repeats)
+    return seconds, results[-1]
 
 
 # ------------------------------------------------------------------------------------ baseline
@@ -293,10 +283,9 @@ def bench_jax(x0, traj, chassis, roads, ctrl, sizes, chunk: int, repeats: int,
     return rows, batch_metrics
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true",
-                        help=f"batches 1 and 16, maneuver time-scaled by {QUICK_TIME_SCALE}")
+def build_parser():
+    parser = common.parser(__doc__, f"batches 1 and 16, maneuver time-scaled by "
+                                    f"{QUICK_TIME_SCALE}")
     parser.add_argument("--sizes", type=int, nargs="+", help="scenario batch sizes")
     parser.add_argument("--maneuver", default="diagonal", choices=sorted(trajectory.MANEUVERS))
     parser.add_argument("--time-scale", type=float, default=None,
@@ -308,57 +297,20 @@ def main(argv=None) -> int:
     parser.add_argument("--compare-methods", action="store_true",
                         help="also time Radau/BDF/LSODA at two tolerances (minutes)")
     parser.add_argument("--seed", type=int, default=0, help="scenario seed")
-    parser.add_argument("--json", help="also write the figures to this JSON file")
-    args = parser.parse_args(argv)
-    sizes = tuple(args.sizes) if args.sizes else ((1, 16) if args.quick else (1, 1024, 10_000))
-    if min(sizes) < 1:
-        parser.error("--sizes must be positive")
-    time_scale = args.time_scale or (QUICK_TIME_SCALE if args.quick else 1.0)
-    n_base = args.baseline_scenarios or (1 if args.quick else 3)
-    repeats = args.repeats or 3
+    return parser
 
-    load_start = os.getloadavg()  # the machine may be shared: record how busy it was
-    print(f"jax {jax.__version__} on {jax.devices()[0].platform} "
-          f"({len(jax.devices())} device(s)), float64, {os.cpu_count()} CPUs, load average "
-          f"{load_start[0]:.1f}")
-    chassis = params.default_vehicle()
-    F_N = params.static_normal_load(chassis.m)
-    ctrl = closed_loop.make_controller(params.vehicle_weights(),
-                                       vehicle.uniform_road("dry_concrete", chassis))
-    traj = scaled_maneuver(args.maneuver, time_scale)
-    dt = closed_loop.DEFAULT_DT
-    num_steps = closed_loop.num_steps_for(traj, dt)
-    duration = num_steps * dt
-    x0 = vehicle.rest_state()
-    count = max(max(sizes), n_base)
+
+def draw_roads(seed: int, count: int, chassis):
+    """``count`` seeded friction scenarios as plant roads (numpy ``[count, 4]`` leaves)."""
     scenarios = jax.jit(sample_scenarios, static_argnums=(1, 2, 3))(
-        jax.random.PRNGKey(args.seed), count, ScenarioConfig(), F_N)
-    roads = jax.tree_util.tree_map(np.asarray, jax.vmap(vehicle.road_from_scenario)(scenarios))
-    print(f"maneuver {args.maneuver} (time scale {time_scale:g}): {duration:g} vehicle-s per "
-          f"scenario = {num_steps} Rosenbrock steps of dt = {dt * 1e3:g} ms; vehicle_weights, "
-          f"belief dry concrete; scenarios: sample_scenarios seed {args.seed}")
+        jax.random.PRNGKey(seed), count, ScenarioConfig(), params.static_normal_load(chassis.m))
+    return jax.tree_util.tree_map(np.asarray, jax.vmap(vehicle.road_from_scenario)(scenarios))
 
-    result = {"device": str(jax.devices()[0]), "quick": args.quick,
-              "cpu_count": os.cpu_count(), "load_average_start": load_start,
-              "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
-              "maneuver": args.maneuver, "time_scale": time_scale, "duration_s": duration,
-              "dt_s": dt, "num_steps": num_steps, "integrator": "rosenbrock2_step",
-              "controller": "make_controller(vehicle_weights(), uniform_road('dry_concrete'))",
-              "chunk": args.chunk}
-    if args.compare_methods:
-        road0 = jax.tree_util.tree_map(lambda a: a[0], roads)
-        result["method_comparison"] = compare_methods(traj, chassis, ctrl, x0, road0, dt,
-                                                      num_steps)
 
-    base = bench_baseline(Baseline(traj, chassis, ctrl), traj, x0, roads, n_base, dt,
-                          num_steps)
-    result["baseline"] = base["row"]
-
-    rate = base["row"]["vehicle_seconds_per_s"]
-    result["jglocal"], batch_metrics = bench_jax(x0, traj, chassis, roads, ctrl, sizes,
-                                                 args.chunk, repeats, rate, dt, num_steps)
-    # Agreement (untimed, after the timings so that no compile is cached for them): the
-    # baseline's scenarios through both JAX paths.
+def agreement(base: dict, batch_metrics: dict, sizes, n_base: int, x0, traj, chassis, roads,
+              ctrl, dt: float, num_steps: int) -> dict:
+    """The baseline's scenarios through both JAX paths (untimed, after the timings so that no
+    compile is cached for them): final positions and path-error metrics."""
     covering = [B for B in sizes if B >= n_base]
     if covering:  # the timed batches start with the baseline's scenarios
         metrics = batch_metrics[min(covering)]
@@ -376,32 +328,80 @@ def main(argv=None) -> int:
         d_max = max(d_max, abs(e_max - float(metrics.max_path_error[k])))
         d_fin_err = max(d_fin_err, abs(e_fin - float(metrics.final_error[k])))
     worst = max(d_final, d_max, d_fin_err)
-    result["agreement"] = {"max_final_position_diff_m": d_final,
-                           "max_abs_diff_max_path_error_m": d_max,
-                           "max_abs_diff_final_error_m": d_fin_err, "tol_m": AGREEMENT_TOL_M,
-                           "ok": worst <= AGREEMENT_TOL_M, "scenarios": n_base}
     print(f"agreement baseline vs JAX on {n_base} scenario(s): final position {d_final:.1e} m, "
           f"max path error {d_max:.1e} m, final error {d_fin_err:.1e} m "
           f"({'within' if worst <= AGREEMENT_TOL_M else 'OUTSIDE'} {AGREEMENT_TOL_M:g} m)")
+    return {"max_final_position_diff_m": d_final, "max_abs_diff_max_path_error_m": d_max,
+            "max_abs_diff_final_error_m": d_fin_err, "tol_m": AGREEMENT_TOL_M,
+            "ok": worst <= AGREEMENT_TOL_M, "scenarios": n_base}
 
-    result["load_average_end"] = os.getloadavg()
 
-    print(f"\n{'batch':>6} {'wall s':>9} {'vehicle-s/s':>12} {'x baseline':>11} {'compile s':>10}"
-          f" {'us/step':>8} {'baseline s (extrap.)':>21}")
-    print(f"{'base':>6} {base['row']['seconds_per_scenario']:9.2f} {rate:12.3f} {1.0:11.1f} "
-          f"{'':>10} {base['row']['us_per_interval']:8.0f} {'per scenario':>21}")
+def print_table(result: dict) -> None:
+    base, rate = result["baseline"], result["baseline"]["vehicle_seconds_per_s"]
+    print(f"\n{'batch':>6} {'wall s':>9} {'vehicle-s/s':>12} {'x baseline':>11} "
+          f"{'compile s':>10} {'us/step':>8} {'baseline s (extrap.)':>21}")
+    print(f"{'base':>6} {base['seconds_per_scenario']:9.2f} {rate:12.3f} {1.0:11.1f} "
+          f"{'':>10} {base['us_per_interval']:8.0f} {'per scenario':>21}")
     for row in result["jglocal"]:
         print(f"{row['batch']:6d} {row['seconds']:9.2f} {row['vehicle_seconds_per_s']:12.1f} "
               f"{row['ratio_vs_baseline']:11.1f} {row['compile_s']:10.1f} "
               f"{row['us_per_scenario_step']:8.2f} {row['baseline_seconds_extrapolated']:21.0f}")
-    print(f"dt = {dt * 1e3:g} ms, {num_steps} steps per scenario ({duration:g} vehicle-s); "
-          f"load average {load_start[0]:.1f} -> {result['load_average_end'][0]:.1f}")
+    print(f"dt = {result['dt_s'] * 1e3:g} ms, {result['num_steps']} steps per scenario "
+          f"({result['duration_s']:g} vehicle-s); load average "
+          f"{result['load_average_start'][0]:.1f} -> {result['load_average_end'][0]:.1f}")
     at = {row["batch"]: row["ratio_vs_baseline"] for row in result["jglocal"]}
     if 1024 in at:
         print(f"ratio at B = 1024: {at[1024]:.0f} x baseline (target >= 100 x)")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(result, fh, indent=2)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    sizes = tuple(args.sizes) if args.sizes else ((1, 16) if args.quick else (1, 1024, 10_000))
+    if min(sizes) < 1:
+        parser.error("--sizes must be positive")
+    time_scale = args.time_scale or (QUICK_TIME_SCALE if args.quick else 1.0)
+    n_base = args.baseline_scenarios or (1 if args.quick else 3)
+    repeats = args.repeats or 3
+
+    load_start = os.getloadavg()  # the machine may be shared: record how busy it was
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform} "
+          f"({len(jax.devices())} device(s)), float64, {os.cpu_count()} CPUs, load average "
+          f"{load_start[0]:.1f}")
+    chassis = params.default_vehicle()
+    ctrl = closed_loop.make_controller(params.vehicle_weights(),
+                                       vehicle.uniform_road("dry_concrete", chassis))
+    traj = trajectory.time_scaled(trajectory.maneuver(args.maneuver), time_scale)
+    dt = closed_loop.DEFAULT_DT
+    num_steps = closed_loop.num_steps_for(traj, dt)
+    x0 = vehicle.rest_state()
+    roads = draw_roads(args.seed, max(max(sizes), n_base), chassis)
+    print(f"maneuver {args.maneuver} (time scale {time_scale:g}): {num_steps * dt:g} vehicle-s "
+          f"per scenario = {num_steps} Rosenbrock steps of dt = {dt * 1e3:g} ms; "
+          f"vehicle_weights, belief dry concrete; scenarios: sample_scenarios seed {args.seed}")
+
+    result = {"device": str(jax.devices()[0]), "quick": args.quick,
+              "cpu_count": os.cpu_count(), "load_average_start": load_start,
+              "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
+              "maneuver": args.maneuver, "time_scale": time_scale, "duration_s": num_steps * dt,
+              "dt_s": dt, "num_steps": num_steps, "integrator": "rosenbrock2_step",
+              "controller": "make_controller(vehicle_weights(), uniform_road('dry_concrete'))",
+              "chunk": args.chunk}
+    if args.compare_methods:
+        road0 = jax.tree_util.tree_map(lambda a: a[0], roads)
+        result["method_comparison"] = compare_methods(traj, chassis, ctrl, x0, road0, dt,
+                                                      num_steps)
+    base = bench_baseline(Baseline(traj, chassis, ctrl), traj, x0, roads, n_base, dt,
+                          num_steps)
+    result["baseline"] = base["row"]
+    result["jglocal"], batch_metrics = bench_jax(
+        x0, traj, chassis, roads, ctrl, sizes, args.chunk, repeats,
+        base["row"]["vehicle_seconds_per_s"], dt, num_steps)
+    result["agreement"] = agreement(base, batch_metrics, sizes, n_base, x0, traj, chassis,
+                                    roads, ctrl, dt, num_steps)
+    result["load_average_end"] = os.getloadavg()
+    print_table(result)
+    print(f"wrote {common.write_json(args.out / 'bench_vehicle.json', result)}")
     return 0
 
 

@@ -17,8 +17,8 @@ Writes to ``--out``:
 
 * ``maneuvers_metrics.json`` / ``.csv``: one row per (maneuver, surface, controller,
   lower_layer) with every :class:`jglocal.closed_loop.RunMetrics` field, the fraction of samples
-  at the torque limit, torque sign reversals per second and per wheel, the duration and the
-  simulation status;
+  at the torque limit and torque sign reversals per second and per wheel
+  (:func:`jglocal.closed_loop.torque_stats`), the duration and the simulation status;
 * ``maneuvers_lower_layer.json``: scheduled vs fixed per (maneuver, surface): both values and
   the ratio scheduled / fixed of each metric (null where the fixed value is rounding noise);
 * ``maneuvers_paths_<surface>.png``: one panel per maneuver, reference dashed, actual solid
@@ -28,7 +28,7 @@ Writes to ``--out``:
 * ``maneuvers_dt_check.json``: straight on dry concrete, fixed lower layer, vehicle weights and
   Fig. 4 weights at the default step and finer ones (quick: dt / 4; full: down to dt / 256): the
   metrics at each step and whether the default step's path error is within 10 % (+ 0.1 mm) of
-  the finest one's (``converged``);
+  the finest one's (``converged``, :func:`jglocal.closed_loop.step_convergence`);
 * ``maneuvers_paper_fig4.png``: torque and slip of the vehicle weights and of the paper's Fig. 4
   weights at the default step and at the finest step of the check, straight on dry concrete;
 * with ``--gif``: ``maneuvers_square_dry_concrete.gif``, an animation of the square.
@@ -36,7 +36,8 @@ Writes to ``--out``:
 ``--quick`` runs the same maneuvers at about half the size and time (accelerations of the same
 order), the Fig. 4 controller on the straight run on dry concrete only, and one finer step.
 All runs share one simulation length (the longest maneuver; metrics cover each maneuver's own
-duration) and waypoint count, so each lower layer compiles once.
+duration) and waypoint count (:func:`jglocal.trajectory.padded`), so each lower layer compiles
+once.
 
 Usage::
 
@@ -45,9 +46,7 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import csv
-import json
 import sys
 import time
 from pathlib import Path
@@ -56,18 +55,16 @@ from jglocal import runtime
 
 runtime.configure()  # float64 and the XLA CPU workaround, before any JAX computation
 
+import common  # noqa: E402
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import matplotlib  # noqa: E402
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jglocal import closed_loop as cl  # noqa: E402
 from jglocal import params  # noqa: E402
 from jglocal import trajectory as tr  # noqa: E402
 from jglocal import vehicle as vh  # noqa: E402
+
+plt = common.pyplot()
 
 SURFACES = ("dry_concrete", "ice")
 LOWER_LAYERS = {"fixed": False, "scheduled": True}
@@ -78,6 +75,7 @@ WHEEL_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:red")  # wheels 1 FL
 #: heading error of a straight run, ~1e-16 rad): no ratio is given.
 RATIO_FLOOR = {"rms_path_error": 1e-6, "max_path_error": 1e-6, "final_error": 1e-6,
                "max_heading_error": 1e-6, "saturation_fraction": 0.0}
+METRIC_KEYS = (*cl.RunMetrics._fields, "saturation_fraction", "torque_reversals_per_s")
 CHASSIS_NOTE = "50 kg mecanum chassis (assumed), controller knows the road"
 
 #: Quick mode: the same maneuvers at about half the size and time.
@@ -94,21 +92,15 @@ def build_maneuvers(quick: bool) -> dict[str, tr.Trajectory]:
     return {name: builders[name]() for name in tr.MANEUVERS}
 
 
-def pad_waypoints(traj: tr.Trajectory, K: int) -> tr.Trajectory:
-    """The same reference with ``K`` waypoints: hold waypoints appended after the last one
-    (a trajectory holds its last pose anyway), so every maneuver shares one compiled shape."""
-    t = np.asarray(traj.t, dtype=float)
-    pose = np.asarray(traj.pose, dtype=float)
-    extra = K - t.shape[0]
-    t = np.concatenate([t, t[-1] + np.arange(1, extra + 1, dtype=float)])
-    pose = np.concatenate([pose, np.repeat(pose[-1:], extra, axis=0)])
-    return tr.Trajectory(t=jnp.asarray(t), pose=jnp.asarray(pose))
-
-
-def as_arrays(tree):
-    """Every leaf a float64 array: all controllers then share one compiled simulation (Python
-    float leaves would be weakly typed and retrace)."""
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.float64), tree)
+def build_jobs(maneuvers, quick: bool) -> list[tuple[str, str, str, str]]:
+    """(maneuver, surface, controller, lower layer) of every run: the vehicle weights
+    everywhere with both lower layers, the Fig. 4 weights with the fixed one (quick: only
+    straight on dry concrete)."""
+    jobs = [(name, s, "vehicle", lower) for name in maneuvers for s in SURFACES
+            for lower in LOWER_LAYERS]
+    fig4_cases = [("straight", "dry_concrete")] if quick else \
+        [(name, s) for name in maneuvers for s in SURFACES]
+    return jobs + [(name, s, "paper_fig4", "fixed") for name, s in fig4_cases]
 
 
 def truncate(run: cl.VehicleRun, num_steps: int) -> cl.VehicleRun:
@@ -117,64 +109,84 @@ def truncate(run: cl.VehicleRun, num_steps: int) -> cl.VehicleRun:
                            for f in cl.VehicleRun._fields if f != "status"})
 
 
-def torque_stats(run: cl.VehicleRun, torque_limit: float) -> dict:
-    """Fraction of (sample, wheel) pairs at the torque limit (within 0.1 %) and torque sign
-    reversals per second per wheel (a reversal: from above +5 % of the limit to below -5 %, or
-    back; the band ignores sign flicker near zero): both small for a smooth loop, large for
-    bang-bang."""
-    T = np.asarray(run.torque)
-    duration = float(run.t[-1] - run.t[0])
-    band = 0.05 * torque_limit
-    signs = np.where(T > band, 1, np.where(T < -band, -1, 0))
-    reversals = [np.count_nonzero(np.diff(col[col != 0])) for col in signs.T]
-    return {
-        "saturation_fraction": float(np.mean(np.abs(T) >= 0.999 * torque_limit)),
-        "torque_reversals_per_s": float(np.mean(reversals) / duration),
-    }
-
-
 def simulate(traj, road, weights, scheduled: bool, num_steps: int, steps_own: int,
              dt: float = cl.DEFAULT_DT):
     """One run on ``road`` (the controller believes it), cut to its own ``steps_own`` steps."""
-    chassis = params.default_vehicle()
-    ctrl = as_arrays(cl.make_controller(weights, road))
-    run = cl.simulate(vh.rest_state(), traj, chassis, road, ctrl, dt=dt, num_steps=num_steps,
-                      scheduled=scheduled, schedule_every=SCHEDULE_EVERY)
+    ctrl = cl.make_controller(weights, road)
+    run = cl.simulate(vh.rest_state(), traj, params.default_vehicle(), road, ctrl, dt=dt,
+                      num_steps=num_steps, scheduled=scheduled, schedule_every=SCHEDULE_EVERY)
     return truncate(jax.device_get(run), steps_own)
 
 
-def dt_check(traj, road, controllers: dict, dts: list[float]) -> tuple[list[dict], dict]:
-    """Each controller on ``traj`` (fixed lower layer) at every step in ``dts`` (coarsest
-    first). ``converged``: the coarsest step's RMS path error is within 10 % + 0.1 mm of the
+def simulate_jobs(maneuvers, roads, weights, jobs, dt: float) -> dict:
+    """Every job's run. All share the waypoint count and the simulation length (the longest
+    maneuver, rounded up to whole redesign blocks), so each lower layer compiles once; each
+    run is cut to its own maneuver's steps."""
+    K = max(int(np.shape(traj.t)[0]) for traj in maneuvers.values())
+    own_steps = {name: cl.num_steps_for(traj, dt) for name, traj in maneuvers.items()}
+    num_steps = -(-max(own_steps.values()) // SCHEDULE_EVERY) * SCHEDULE_EVERY
+    padded = {name: tr.padded(traj, K) for name, traj in maneuvers.items()}
+    return {(name, surface, controller, lower): simulate(
+        padded[name], roads[surface], weights[controller], LOWER_LAYERS[lower], num_steps,
+        own_steps[name]) for name, surface, controller, lower in jobs}
+
+
+def run_numbers(run: cl.VehicleRun) -> dict:
+    """Every :class:`~jglocal.closed_loop.RunMetrics` field and the torque statistics."""
+    stats = cl.torque_stats(run, cl.DEFAULT_TORQUE_LIMIT)
+    return {k: float(v) for k, v in {**cl.run_metrics(run)._asdict(),
+                                     **stats._asdict()}.items()}
+
+
+def step_check(traj, road, weights: dict, dts: list[float]) -> tuple[list[dict], dict]:
+    """Each controller on ``traj`` (fixed lower layer, believing ``road``) at every step in
+    ``dts``; ``converged``: the coarsest step's RMS path error is within 10 % + 0.1 mm of the
     finest step's (the same test as step halving in tests/test_vehicle.py, looser)."""
-    rows, finest_runs = [], {}
-    for name, weights in controllers.items():
-        per = []
-        for dt in dts:
-            n = cl.num_steps_for(traj, dt)
-            run = simulate(traj, road, weights, False, n, n, dt=dt)
-            m = cl.run_metrics(run)
-            per.append({"controller": name, "dt": dt, "final_X": float(run.x[-1, 0]),
-                        **{k: float(v) for k, v in m._asdict().items()},
-                        **torque_stats(run, cl.DEFAULT_TORQUE_LIMIT)})
-        coarse, fine = per[0]["rms_path_error"], per[-1]["rms_path_error"]
-        for row in per:
-            row["converged"] = bool(abs(coarse - fine) <= 0.1 * fine + 1e-4)
-        rows += per
-        finest_runs[name] = run
-    return rows, finest_runs
+    ctrls = {name: cl.make_controller(w, road) for name, w in weights.items()}
+    return cl.step_convergence(
+        vh.rest_state(), traj, params.default_vehicle(), road, ctrls, dts,
+        measure=lambda run: {"final_X": float(run.x[-1, 0]), **run_numbers(run)},
+        keys=("rms_path_error",), rtol=0.1, atol=1e-4)
 
 
 def row_for(maneuver, surface, controller, lower, run) -> dict:
-    m = cl.run_metrics(run)
-    return {
-        "maneuver": maneuver, "surface": surface, "controller": controller,
-        "lower_layer": lower,
-        **{k: float(v) for k, v in m._asdict().items()},
-        **torque_stats(run, cl.DEFAULT_TORQUE_LIMIT),
-        "duration_s": float(run.t[-1]),
-        "status": cl.RunStatus.describe(int(run.status)),
-    }
+    return {"maneuver": maneuver, "surface": surface, "controller": controller,
+            "lower_layer": lower, **run_numbers(run), "duration_s": float(run.t[-1]),
+            "status": cl.RunStatus.describe(int(run.status))}
+
+
+def compare_lower_layers(records: list[dict], maneuvers) -> list[dict]:
+    """Scheduled vs fixed per (maneuver, surface): both values and their ratio (None where the
+    fixed value is rounding noise, :data:`RATIO_FLOOR`)."""
+    by_key = {(r["maneuver"], r["surface"], r["controller"], r["lower_layer"]): r
+              for r in records}
+    comparison = []
+    for name in maneuvers:
+        for surface in SURFACES:
+            f = by_key[(name, surface, "vehicle", "fixed")]
+            s = by_key[(name, surface, "vehicle", "scheduled")]
+            entry = {"maneuver": name, "surface": surface}
+            for k in METRIC_KEYS:
+                entry[f"{k}_fixed"] = f[k]
+                entry[f"{k}_scheduled"] = s[k]
+                floor = RATIO_FLOOR.get(k, 0.0)
+                entry[f"{k}_ratio"] = s[k] / f[k] if f[k] > floor else None
+            comparison.append(entry)
+    return comparison
+
+
+def write_tables(out: Path, records, comparison, dt_rows, dt: float) -> None:
+    common.write_json(out / "maneuvers_metrics.json", records)
+    with open(out / "maneuvers_metrics.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(records[0]))
+        writer.writeheader()
+        writer.writerows(records)
+    common.write_json(out / "maneuvers_lower_layer.json", {
+        "note": "scheduled / fixed lower layer, same maneuver, surface and vehicle weights; "
+                f"scheduled redesigns every {SCHEDULE_EVERY} steps of {dt} s",
+        "rows": comparison,
+    })
+    common.write_json(out / "maneuvers_dt_check.json", dt_rows)
 
 
 # ------------------------------------------------------------------------------------ figures
@@ -213,8 +225,7 @@ def plot_paths(runs, surface: str, path: Path, dt: float) -> None:
     axes[0, 0].legend(loc="best", fontsize=8)
     fig.suptitle(f"Maneuvers on {surface} (heading arrows every {ARROW_EVERY_S} s; grey: "
                  f"reference). {CHASSIS_NOTE}", fontsize=10)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    common.save_figure(fig, path, dpi=100)
 
 
 def plot_timeseries(runs, surface: str, path: Path) -> None:
@@ -253,8 +264,7 @@ def plot_timeseries(runs, surface: str, path: Path) -> None:
         ax.set_xlabel("time [s]")
     fig.suptitle(f"Tracking error, per-wheel slip and torque on {surface} (slip and torque: "
                  f"fixed lower layer). {CHASSIS_NOTE}", fontsize=10)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
+    common.save_figure(fig, path, dpi=90)
 
 
 def plot_paper_fig4(runs, finest: dict, dt_rows: list[dict], path: Path) -> None:
@@ -272,9 +282,9 @@ def plot_paper_fig4(runs, finest: dict, dt_rows: list[dict], path: Path) -> None
             axes[0, col].plot(t, np.asarray(run.torque)[:, i], color=WHEEL_COLORS[i], lw=0.8,
                               label=f"wheel {i + 1}")
             axes[1, col].plot(t, np.asarray(run.slip)[:, i], color=WHEEL_COLORS[i], lw=0.8)
-        stats = torque_stats(run, cl.DEFAULT_TORQUE_LIMIT)
+        at_limit = 100 * float(cl.torque_stats(run, cl.DEFAULT_TORQUE_LIMIT).saturation_fraction)
         m = cl.run_metrics(run)
-        axes[0, col].set_title(f"{label}\n{100 * stats['saturation_fraction']:.0f} % of samples "
+        axes[0, col].set_title(f"{label}\n{at_limit:.0f} % of samples "
                                f"at the {cl.DEFAULT_TORQUE_LIMIT:g} N m limit, rms path error "
                                f"{1e3 * float(m.rms_path_error):.3g} mm", fontsize=9)
         axes[0, col].set_ylabel("torque [N m]")
@@ -287,8 +297,7 @@ def plot_paper_fig4(runs, finest: dict, dt_rows: list[dict], path: Path) -> None
     fig.suptitle("Straight on dry concrete, fixed lower layer. At the default step the vehicle "
                  f"weights are {verdict[converged['vehicle']]} in dt, the Fig. 4 weights "
                  f"{verdict[converged['paper_fig4']]} (maneuvers_dt_check.json)", fontsize=10)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    common.save_figure(fig, path, dpi=100)
 
 
 def write_gif(run: cl.VehicleRun, path: Path, fps: int = 12) -> None:
@@ -335,79 +344,8 @@ def write_gif(run: cl.VehicleRun, path: Path, fps: int = 12) -> None:
 
 
 # --------------------------------------------------------------------------------------- main
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, required=True, help="output directory")
-    parser.add_argument("--quick", action="store_true",
-                        help="shorter maneuvers, Fig. 4 weights on one run only (seconds)")
-    parser.add_argument("--gif", action="store_true", help="also animate the square (GIF)")
-    args = parser.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
-
-    dt = cl.DEFAULT_DT
-    start = time.perf_counter()
-    maneuvers = build_maneuvers(args.quick)
-    K = max(int(np.shape(traj.t)[0]) for traj in maneuvers.values())
-    own_steps = {name: cl.num_steps_for(traj, dt) for name, traj in maneuvers.items()}
-    num_steps = -(-max(own_steps.values()) // SCHEDULE_EVERY) * SCHEDULE_EVERY
-    padded = {name: pad_waypoints(traj, K) for name, traj in maneuvers.items()}
-    roads = {s: vh.uniform_road(s, params.default_vehicle()) for s in SURFACES}
-    controllers = {"vehicle": params.vehicle_weights(), "paper_fig4": params.paper_weights("fig4")}
-
-    jobs = [(name, s, "vehicle", lower) for name in maneuvers for s in SURFACES
-            for lower in LOWER_LAYERS]
-    fig4_cases = [("straight", "dry_concrete")] if args.quick else \
-        [(name, s) for name in maneuvers for s in SURFACES]
-    jobs += [(name, s, "paper_fig4", "fixed") for name, s in fig4_cases]
-
-    runs, records = {}, []
-    divisors = (4,) if args.quick else (4, 16, 64, 256)
-    dt_rows, finest = dt_check(maneuvers["straight"], roads["dry_concrete"], controllers,
-                               [dt, *(dt / k for k in divisors)])
-    for name, surface, controller, lower in jobs:
-        run = simulate(padded[name], roads[surface], controllers[controller],
-                       LOWER_LAYERS[lower], num_steps, own_steps[name])
-        runs[(name, surface, controller, lower)] = run
-        records.append(row_for(name, surface, controller, lower, run))
-    t_sim = time.perf_counter() - start
-
-    comparison = []
-    metric_keys = [*cl.RunMetrics._fields, "saturation_fraction", "torque_reversals_per_s"]
-    by_key = {(r["maneuver"], r["surface"], r["controller"], r["lower_layer"]): r
-              for r in records}
-    for name in maneuvers:
-        for surface in SURFACES:
-            f = by_key[(name, surface, "vehicle", "fixed")]
-            s = by_key[(name, surface, "vehicle", "scheduled")]
-            entry = {"maneuver": name, "surface": surface}
-            for k in metric_keys:
-                entry[f"{k}_fixed"] = f[k]
-                entry[f"{k}_scheduled"] = s[k]
-                floor = RATIO_FLOOR.get(k, 0.0)
-                entry[f"{k}_ratio"] = s[k] / f[k] if f[k] > floor else None
-            comparison.append(entry)
-
-    (args.out / "maneuvers_metrics.json").write_text(json.dumps(records, indent=2))
-    with open(args.out / "maneuvers_metrics.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(records[0]))
-        writer.writeheader()
-        writer.writerows(records)
-    (args.out / "maneuvers_lower_layer.json").write_text(json.dumps({
-        "note": "scheduled / fixed lower layer, same maneuver, surface and vehicle weights; "
-                f"scheduled redesigns every {SCHEDULE_EVERY} steps of {dt} s",
-        "rows": comparison,
-    }, indent=2))
-    for surface in SURFACES:
-        plot_paths(runs, surface, args.out / f"maneuvers_paths_{surface}.png", dt)
-        plot_timeseries(runs, surface, args.out / f"maneuvers_timeseries_{surface}.png")
-    (args.out / "maneuvers_dt_check.json").write_text(json.dumps(dt_rows, indent=2))
-    plot_paper_fig4(runs, finest, dt_rows, args.out / "maneuvers_paper_fig4.png")
-    if args.gif:
-        write_gif(runs[("square", "dry_concrete", "vehicle", "fixed")],
-                  args.out / "maneuvers_square_dry_concrete.gif")
-    elapsed = time.perf_counter() - start
-
-    print(f"Maneuvers ({'quick' if args.quick else 'full'}), {CHASSIS_NOTE}.")
+def print_report(records, comparison, dt_rows, quick: bool) -> None:
+    print(f"Maneuvers ({'quick' if quick else 'full'}), {CHASSIS_NOTE}.")
     print(f"{'maneuver':9} {'surface':13} {'controller':11} {'lower':9} {'rms mm':>8} "
           f"{'max mm':>8} {'final mm':>9} {'hdg deg':>8} {'slip':>7} {'T pk':>6} {'T rms':>6} "
           f"{'sat %':>6} status")
@@ -428,6 +366,37 @@ def main(argv=None) -> int:
               f"{1e3 * r['rms_path_error']:9.4f} mm, peak slip {r['peak_slip']:.4f}, rms torque "
               f"{r['rms_torque']:.3f} N m, at limit {100 * r['saturation_fraction']:5.1f} %"
               f" -> {'converged' if r['converged'] else 'NOT converged'}")
+
+
+def main(argv=None) -> int:
+    parser = common.parser(__doc__, "shorter maneuvers, Fig. 4 weights on one run only (seconds)")
+    parser.add_argument("--gif", action="store_true", help="also animate the square (GIF)")
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    dt = cl.DEFAULT_DT
+    start = time.perf_counter()
+    maneuvers = build_maneuvers(args.quick)
+    roads = {s: vh.uniform_road(s, params.default_vehicle()) for s in SURFACES}
+    weights = {"vehicle": params.vehicle_weights(), "paper_fig4": params.paper_weights("fig4")}
+    divisors = (4,) if args.quick else (4, 16, 64, 256)
+    dt_rows, finest = step_check(maneuvers["straight"], roads["dry_concrete"], weights,
+                                 [dt, *(dt / k for k in divisors)])
+    runs = simulate_jobs(maneuvers, roads, weights, build_jobs(maneuvers, args.quick), dt)
+    records = [row_for(*key, run) for key, run in runs.items()]
+    t_sim = time.perf_counter() - start
+
+    comparison = compare_lower_layers(records, maneuvers)
+    write_tables(args.out, records, comparison, dt_rows, dt)
+    for surface in SURFACES:
+        plot_paths(runs, surface, args.out / f"maneuvers_paths_{surface}.png", dt)
+        plot_timeseries(runs, surface, args.out / f"maneuvers_timeseries_{surface}.png")
+    plot_paper_fig4(runs, finest, dt_rows, args.out / "maneuvers_paper_fig4.png")
+    if args.gif:
+        write_gif(runs[("square", "dry_concrete", "vehicle", "fixed")],
+                  args.out / "maneuvers_square_dry_concrete.gif")
+    elapsed = time.perf_counter() - start
+    print_report(records, comparison, dt_rows, args.quick)
     print(f"wrote {args.out} in {elapsed:.1f} s ({t_sim:.1f} s simulating, incl. compile)")
     return 0
 

@@ -20,12 +20,11 @@ The closed loop is :mod:`jglocal.closed_loop` with the fixed lower layer of
   controller): the robustness of the lower layer to a wrong friction model;
 * ``both``: the two above, on the same scenarios.
 
-The belief follows the road inside the vmap (``closed_loop.simulate_many`` only vmaps the road),
-so the simulation is this script's own ``jax.jit(jax.vmap(...))`` of
-``closed_loop.simulate_core`` over (road, belief) pairs (the nominal belief broadcast), compiled
-once ahead of time for every belief and controller, run in chunks of ``--chunk`` scenarios (the
-last chunk is padded), metrics only (:func:`jglocal.closed_loop.run_metrics`), so memory stays
-flat.
+The simulation is :func:`jglocal.closed_loop.simulate_many` with a belief per scenario
+(``beliefs``: the scenarios' own roads, or the nominal road broadcast to the batch), compiled
+once ahead of time (:func:`jglocal.closed_loop.compile_many`) for every belief and controller,
+run in chunks of ``--chunk`` scenarios (the last chunk is padded), metrics only
+(:func:`jglocal.closed_loop.run_metrics`), so memory stays flat.
 
 Writes to ``--out``:
 
@@ -46,9 +45,10 @@ fixed): only wheels 2 and 4 can push along that direction, so the outcome hangs 
 wheels' grip (straight and square ask all four; square runs 12 s). At 5 s it costs 2500
 steps: 10,000 scenarios took 3 to 5 minutes per belief on the 2 shared cores (measured 308 s at
 a load average of 6 and 189 s as it fell; ``--belief both``: 8.6 minutes in all). ``--quick``
-runs 64 scenarios on the same maneuver compressed by ``--time-scale 0.3`` (times by 0.3, every
-coordinate by 0.09: the same accelerations, so the same friction demand, in 1.5 s): under a
-second of simulation after a compile of 5 to 10 s.
+runs 64 scenarios on the same maneuver compressed by ``--time-scale 0.3``
+(:func:`jglocal.trajectory.time_scaled`: times by 0.3, every coordinate by 0.09: the same
+accelerations, so the same friction demand, in 1.5 s): under a second of simulation after a
+compile of 5 to 10 s.
 
 Usage::
 
@@ -60,10 +60,8 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
-import json
 import sys
 import time
 from functools import partial
@@ -73,18 +71,17 @@ from jglocal import runtime
 
 runtime.configure()  # float64 for the design (D13) and the XLA CPU workaround
 
+import common  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import matplotlib  # noqa: E402
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from jglocal import closed_loop, friction, params, trajectory, vehicle  # noqa: E402
 from jglocal.closed_loop import RunMetrics  # noqa: E402
 from tuning.config import ScenarioConfig  # noqa: E402
 from tuning.scenarios import named_batch, sample_scenarios  # noqa: E402
+
+plt = common.pyplot()
 
 METRICS = RunMetrics._fields
 BELIEFS = ("true", "nominal")
@@ -94,68 +91,89 @@ FRICTION_BINS = ((0.0, 0.2, "a wheel on ice/snow"), (0.2, 0.6, "a wheel on wet g
                  (0.6, np.inf, "every wheel grippy"))
 QUICK_COUNT = 64
 QUICK_TIME_SCALE = 0.3
+#: Metrics of the printed table (every one goes to the files).
+PRINTED = ("max_path_error", "rms_path_error", "final_error", "max_heading_error", "peak_slip",
+           "peak_torque")
+CSV_FIELDS = ("median", "p90", "p99", "max", "mean")
+CSV_FRACTIONS = ("fraction_within_tol", "fraction_within_pose_tol", "fraction_status_nonzero",
+                 "count")
 
 
-def scaled_maneuver(name: str, time_scale: float = 1.0) -> trajectory.Trajectory:
-    """The named maneuver with waypoint times scaled by ``s`` and every coordinate (headings
-    too) by ``s**2``: velocities scale by ``s``, accelerations (the friction demand) do not."""
-    traj = trajectory.maneuver(name)
-    if time_scale == 1.0:
-        return traj
-    s = float(time_scale)
-    return trajectory.Trajectory(t=jnp.asarray(traj.t) * s, pose=jnp.asarray(traj.pose) * s * s)
+def build_parser():
+    parser = common.parser(__doc__, f"{QUICK_COUNT} scenarios, maneuver time-scaled by "
+                                    f"{QUICK_TIME_SCALE} (seconds after the compile)")
+    parser.add_argument("--count", type=int, default=None,
+                        help="Monte Carlo scenarios (default 10000, --quick 64)")
+    parser.add_argument("--seed", type=int, default=0, help="scenario seed")
+    parser.add_argument("--maneuver", default="diagonal", choices=sorted(trajectory.MANEUVERS))
+    parser.add_argument("--time-scale", type=float, default=None,
+                        help="maneuver time scale s (coordinates by s^2; default 1, --quick 0.3)")
+    parser.add_argument("--belief", default="true", choices=(*BELIEFS, "both"),
+                        help="the road the controller assumes (module docstring)")
+    parser.add_argument("--tol", type=float, default=0.05,
+                        help="tracking tolerance on the max path error [m]")
+    parser.add_argument("--tol-heading", type=float, default=0.1,
+                        help="heading tolerance [rad] of the pose fraction (with --tol)")
+    parser.add_argument("--gains", type=Path, default=None,
+                        help="a tune-gains gains.json: also run its tuned weights")
+    parser.add_argument("--chunk", type=int, default=1024, help="scenarios per vmapped call")
+    return parser
 
 
-@partial(jax.jit, static_argnums=(7,))
-def _batch(x0, traj, chassis, roads, beliefs, ctrl, dt, num_steps: int):
-    """``(RunMetrics [B], status [B])`` of the fixed-gain closed loop on roads ``[B, N]``,
-    scenario b's controller believing in road ``beliefs[b]`` (one compiled function serves
-    every belief and every controller of the same shapes)."""
-
-    def one(road, belief):
-        run = closed_loop.simulate_core(x0, traj, chassis, road, ctrl._replace(belief=belief),
-                                        dt, 1, num_steps, False)
-        return closed_loop.run_metrics(run), run.status
-
-    return jax.vmap(one)(roads, beliefs)
-
-
-def compile_batch(x0, traj, chassis, roads, ctrl, *, dt: float, num_steps: int, chunk: int):
-    """The simulation of one chunk of ``min(chunk, B)`` scenarios, compiled ahead of time."""
-    part = jax.tree_util.tree_map(lambda a: a[:min(chunk, int(roads.F_N.shape[0]))], roads)
-    return _batch.lower(x0, traj, chassis, part, part, ctrl, jnp.asarray(dt, dtype=float),
-                        num_steps).compile()
+def parse_args(argv):
+    """The arguments, with ``count`` and ``time_scale`` resolved for ``--quick``."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.count is None:
+        args.count = QUICK_COUNT if args.quick else 10_000
+    if args.time_scale is None:
+        args.time_scale = QUICK_TIME_SCALE if args.quick else 1.0
+    for name in ("count", "chunk", "tol", "tol_heading", "time_scale"):
+        if not getattr(args, name) > 0:
+            parser.error(f"--{name.replace('_', '-')} must be positive, got "
+                         f"{getattr(args, name)}")
+    return args
 
 
-def run_batch(compiled, x0, traj, chassis, roads, beliefs, ctrl, *, dt: float, chunk: int,
-              label: str) -> dict:
-    """Metrics of every road in chunks of ``chunk`` (the compiled shape; the last chunk is
-    padded with copies of its first scenario). ``beliefs`` has the leading axis of ``roads``.
-    Returns numpy ``[B]`` arrays per metric and ``status``, and the wall time."""
-    B = int(roads.F_N.shape[0])
-    chunk = min(chunk, B)
-    dt_arr = jnp.asarray(dt, dtype=float)
-    outs, statuses = [], []
+def draw_roads(seed: int, count: int, cfg: ScenarioConfig, chassis):
+    """``count`` seeded draws and the named scenarios after them: the scenarios, their plant
+    roads (numpy), the named scenarios' names and every wheel's peak friction coefficient."""
+    F_N = params.static_normal_load(chassis.m)
+    random = jax.jit(sample_scenarios, static_argnums=(1, 2, 3))(
+        jax.random.PRNGKey(seed), count, cfg, F_N)
+    named_names, named = named_batch(cfg, F_N)
+    scenarios = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), random, named)
+    roads = jax.tree_util.tree_map(np.asarray, jax.vmap(vehicle.road_from_scenario)(scenarios))
+    mu_peak = np.asarray(friction.mu(scenarios.coeffs, friction.peak_slip(scenarios.coeffs)))
+    return scenarios, roads, named_names, mu_peak
+
+
+def controllers(gains: Path | None, belief) -> dict:
+    """The fixed-gain controllers compared (``vehicle_weights``, and ``tuned`` with
+    ``--gains``), each believing ``belief`` until a run gives it its own."""
+    weights = {"vehicle_weights": params.vehicle_weights()}
+    if gains is not None:
+        from tuning.report import load_weights
+
+        weights["tuned"] = load_weights(gains)
+    return {name: closed_loop.make_controller(w, belief) for name, w in weights.items()}
+
+
+def run_batch(simulate, roads, beliefs, ctrl, label: str) -> dict:
+    """Metrics of every road (``simulate``: :func:`jglocal.closed_loop.simulate_many` with the
+    maneuver bound), scenario b believing ``beliefs[b]``: numpy ``[B]`` arrays per metric and
+    ``status``, and the wall time."""
     start = time.perf_counter()
-    for lo in range(0, B, chunk):
-        part, bel = (jax.tree_util.tree_map(lambda a, lo=lo: np.asarray(a)[lo:lo + chunk], t)
-                     for t in (roads, beliefs))
-        n = int(part.F_N.shape[0])
-        if n < chunk:
-            part, bel = (jax.tree_util.tree_map(
-                lambda a, n=n: np.concatenate([a, np.repeat(a[:1], chunk - n, axis=0)]), t)
-                for t in (part, bel))
-        m, st = compiled(x0, traj, chassis, part, bel, ctrl, dt_arr)
-        outs.append(jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[:n], m))
-        statuses.append(np.asarray(st)[:n])
-        done, elapsed = lo + n, time.perf_counter() - start
-        print(f"  {label}: {done:6d}/{B} scenarios, {elapsed:6.1f} s, "
-              f"ETA {elapsed / done * (B - done):6.1f} s", flush=True)
-    wall_s = time.perf_counter() - start
-    merged = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *outs)
-    result = {k: getattr(merged, k) for k in METRICS}
-    result["status"] = np.concatenate(statuses)
-    return {"per_scenario": result, "wall_s": wall_s, "padded_scenarios": -(-B // chunk) * chunk}
+
+    def progress(done: int, total: int) -> None:
+        elapsed = time.perf_counter() - start
+        print(f"  {label}: {done:6d}/{total} scenarios, {elapsed:6.1f} s, "
+              f"ETA {elapsed / done * (total - done):6.1f} s", flush=True)
+
+    metrics, status = simulate(roads, ctrl, beliefs=beliefs, progress=progress)
+    per = {k: getattr(metrics, k) for k in METRICS}
+    per["status"] = status
+    return {"per_scenario": per, "wall_s": time.perf_counter() - start}
 
 
 def quantiles(values: np.ndarray) -> dict:
@@ -211,6 +229,71 @@ def summarize(per: dict, count: int, mu_peak: np.ndarray, named_names: list[str]
     }
 
 
+def run_config(args, cfg, named_names, beliefs, ctrls, duration, num_steps, dt) -> dict:
+    """The ``config`` record of ``mc_summary.json``."""
+    return {"count": args.count, "seed": args.seed, "maneuver": args.maneuver,
+            "time_scale": args.time_scale, "duration_s": duration, "dt": dt,
+            "num_steps": num_steps, "tol_max_path_error_m": args.tol,
+            "tol_max_heading_error_rad": args.tol_heading,
+            "beliefs": list(beliefs), "controllers": list(ctrls),
+            "gains": None if args.gains is None else str(args.gains),
+            "chunk": args.chunk, "quick": args.quick,
+            "scenario_config": dataclasses.asdict(cfg),
+            "named_scenarios": named_names,
+            "chassis": "default_vehicle() (h_cg = 0: static loads)",
+            "initial_state": "rest at the origin"}
+
+
+# -------------------------------------------------------------------------------- outputs
+def write_npz(path: Path, scenarios, mu_peak, named_names, runs, count: int) -> None:
+    """Per scenario every metric of every run and the scenarios themselves."""
+    c = scenarios.coeffs
+    arrays = {"c1": c.c1, "c2": c.c2, "c3": c.c3, "F_N": scenarios.F_N,
+              "tau_scale": scenarios.tau_scale, "lam0": scenarios.lam0}
+    arrays = {k: np.asarray(v)[:count] for k, v in arrays.items()}
+    arrays["mu_peak"] = mu_peak[:count]
+    arrays["named_scenarios"] = np.asarray(named_names)
+    for r in runs:
+        for k, v in r["per"].items():
+            arrays[f"{r['key']}__{k}"] = v[:count]
+            arrays[f"{r['key']}__named__{k}"] = v[count:]
+    np.savez_compressed(path, **arrays)
+
+
+def write_csv(path: Path, summaries: list[dict]) -> None:
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["controller", "belief", "metric", *CSV_FIELDS, *CSV_FRACTIONS])
+        for s in summaries:
+            for k in METRICS:
+                writer.writerow([s["controller"], s["belief"], k,
+                                 *(s["metrics"][k][f] for f in CSV_FIELDS),
+                                 *(s[f] for f in CSV_FRACTIONS)])
+
+
+def print_table(summaries: list[dict], tol: float, tol_heading: float) -> None:
+    print(f"\n{'run':34} {'metric':18} {'median':>10} {'p90':>10} {'p99':>10} {'max':>10}")
+    for s in summaries:
+        name = f"{s['controller']}, belief {s['belief']}"
+        for k in PRINTED:
+            q = s["metrics"][k]
+            print(f"{name:34} {k:18} {q['median']:10.4g} {q['p90']:10.4g} {q['p99']:10.4g} "
+                  f"{q['max']:10.4g}")
+        print(f"{name:34} within {tol:g} m: {s['fraction_within_tol']:.1%} (and heading "
+              f"within {tol_heading:g} rad: {s['fraction_within_pose_tol']:.1%}), "
+              f"status != 0: {s['fraction_status_nonzero']:.1%}, Spearman(mu_min, max path "
+              f"error) {s['spearman_mu_min_vs_max_path_error']:+.2f}")
+        for row in s["by_friction"]:
+            if row["count"]:
+                print(f"{'':34}   {row['what']:22} n = {row['count']:5d}: median max path "
+                      f"error {row['median_max_path_error']:.3g} m, within tol "
+                      f"{row['fraction_within_tol']:.1%}")
+        named = {k: v["max_path_error"] for k, v in s["named"].items()}
+        print(f"{'':34}   named: dry concrete {named['uniform_dry_concrete']:.3g} m, ice "
+              f"{named['uniform_ice']:.3g} m, split left ice {named['split_left_ice']:.3g} m "
+              "(max path error)")
+
+
 def plot_distributions(runs: list[dict], tol: float, path: Path) -> None:
     panels = (("max_path_error", "max path error [m]", True),
               ("peak_slip", "peak |slip| [-]", True),
@@ -238,8 +321,7 @@ def plot_distributions(runs: list[dict], tol: float, path: Path) -> None:
     axes[0, 0].legend(fontsize=8)
     axes[1, 0].legend(fontsize=8, loc="lower right")
     fig.suptitle(runs[0]["title"], fontsize=10)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    common.save_figure(fig, path)
 
 
 def plot_friction(runs: list[dict], mu_peak: np.ndarray, tol: float, path: Path) -> None:
@@ -252,178 +334,67 @@ def plot_friction(runs: list[dict], mu_peak: np.ndarray, tol: float, path: Path)
         ax.scatter(mu_min, err, s=3, alpha=0.35, color="tab:blue")
         ax.axhline(tol, color="k", ls=":", lw=1.2, label=f"tol {tol:g} m")
         ax.set_yscale("log")
-        ax.set_xlabel("lowest per-wheel peak friction coefficient, min_i mu_peak,i")
+        ax.set_xlabel("lowest per-wheel peak friction coefficient, min_i mu_peak,i [-]")
         ax.set_title(f"{r['label']}: {np.mean(r['mc']['max_path_error'] <= tol):.1%} within tol",
                      fontsize=9)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8, loc="upper right")
     axes[0, 0].set_ylabel("max path error [m]")
     fig.suptitle(runs[0]["title"], fontsize=9)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    common.save_figure(fig, path)
 
 
+# ----------------------------------------------------------------------------------- main
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, required=True, help="output directory")
-    parser.add_argument("--quick", action="store_true",
-                        help=f"{QUICK_COUNT} scenarios, maneuver time-scaled by "
-                             f"{QUICK_TIME_SCALE} (seconds after the compile)")
-    parser.add_argument("--count", type=int, default=None,
-                        help="Monte Carlo scenarios (default 10000, --quick 64)")
-    parser.add_argument("--seed", type=int, default=0, help="scenario seed")
-    parser.add_argument("--maneuver", default="diagonal", choices=sorted(trajectory.MANEUVERS))
-    parser.add_argument("--time-scale", type=float, default=None,
-                        help="maneuver time scale s (coordinates by s^2; default 1, --quick 0.3)")
-    parser.add_argument("--belief", default="true", choices=(*BELIEFS, "both"),
-                        help="the road the controller assumes (module docstring)")
-    parser.add_argument("--tol", type=float, default=0.05,
-                        help="tracking tolerance on the max path error [m]")
-    parser.add_argument("--tol-heading", type=float, default=0.1,
-                        help="heading tolerance [rad] of the pose fraction (with --tol)")
-    parser.add_argument("--gains", type=Path, default=None,
-                        help="a tune-gains gains.json: also run its tuned weights")
-    parser.add_argument("--chunk", type=int, default=1024, help="scenarios per vmapped call")
-    args = parser.parse_args(argv)
-    count = args.count if args.count is not None else (QUICK_COUNT if args.quick else 10_000)
-    time_scale = args.time_scale if args.time_scale is not None else (
-        QUICK_TIME_SCALE if args.quick else 1.0)
-    for name, value, ok in (("--count", count, count >= 1), ("--chunk", args.chunk,
-                            args.chunk >= 1), ("--tol", args.tol, args.tol > 0),
-                            ("--tol-heading", args.tol_heading, args.tol_heading > 0),
-                            ("--time-scale", time_scale, time_scale > 0)):
-        if not ok:
-            parser.error(f"{name} must be positive, got {value}")
+    args = parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
-
-    chassis = params.default_vehicle()
-    F_N = params.static_normal_load(chassis.m)
-    cfg = ScenarioConfig()
-    random = jax.jit(sample_scenarios, static_argnums=(1, 2, 3))(
-        jax.random.PRNGKey(args.seed), count, cfg, F_N)
-    named_names, named = named_batch(cfg, F_N)
-    scenarios = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), random, named)
-    roads = jax.vmap(vehicle.road_from_scenario)(scenarios)
-    roads = jax.tree_util.tree_map(np.asarray, roads)
-    for k, leaf in enumerate(jax.tree_util.tree_leaves(roads)):
-        if not np.all(np.isfinite(leaf)):
-            raise ValueError(f"road leaf {k} has non-finite values")
-    mu_peak = np.asarray(friction.mu(scenarios.coeffs, friction.peak_slip(scenarios.coeffs)))
-    traj = scaled_maneuver(args.maneuver, time_scale)
-    trajectory.check_trajectory(traj)
-    dt = closed_loop.DEFAULT_DT
+    count, chassis, cfg = args.count, params.default_vehicle(), ScenarioConfig()
+    scenarios, roads, named_names, mu_peak = draw_roads(args.seed, count, cfg, chassis)
+    traj = trajectory.time_scaled(trajectory.maneuver(args.maneuver), args.time_scale)
+    dt, duration = closed_loop.DEFAULT_DT, trajectory.duration(traj)
     num_steps = closed_loop.num_steps_for(traj, dt)
-    x0 = vehicle.rest_state()
     nominal_road = vehicle.uniform_road("dry_concrete", chassis)
-
-    controllers = {"vehicle_weights": params.vehicle_weights()}
-    if args.gains is not None:
-        from tuning.report import load_weights
-
-        controllers["tuned"] = load_weights(args.gains)
+    ctrls = controllers(args.gains, nominal_road)
     beliefs = BELIEFS if args.belief == "both" else (args.belief,)
-    duration = trajectory.duration(traj)
-    title = (f"{args.maneuver} (time scale {time_scale:g}, {duration:g} s, {num_steps} steps of "
-             f"{dt * 1e3:g} ms), {count} friction scenarios (seed {args.seed}); "
+    title = (f"{args.maneuver} (time scale {args.time_scale:g}, {duration:g} s, {num_steps} "
+             f"steps of {dt * 1e3:g} ms), {count} friction scenarios (seed {args.seed}); "
              "default chassis, fixed lower layer")
     print(f"Monte Carlo: {title}; {len(named_names)} named scenarios alongside")
 
     B = count + len(named_names)
     belief_roads = {"true": roads, "nominal": jax.tree_util.tree_map(
         lambda a: np.broadcast_to(np.asarray(a), (B, *np.shape(a))), nominal_road)}
-    ctrls = {cname: closed_loop.make_controller(w, nominal_road)
-             for cname, w in controllers.items()}
-    start = time.perf_counter()
-    compiled = compile_batch(x0, traj, chassis, roads, next(iter(ctrls.values())), dt=dt,
-                             num_steps=num_steps, chunk=args.chunk)
-    compile_s = time.perf_counter() - start
+    bound = {"dt": dt, "num_steps": num_steps, "chunk_size": args.chunk}
+    simulate = partial(closed_loop.simulate_many, vehicle.rest_state(), traj, chassis, **bound)
+    compile_s = closed_loop.compile_many(vehicle.rest_state(), traj, chassis, roads,
+                                         next(iter(ctrls.values())), beliefs=roads, **bound)
     print(f"  compiled the vmapped simulation of {min(args.chunk, B)} scenarios in "
           f"{compile_s:.1f} s", flush=True)
     runs, summaries = [], []
-    for cname, ctrl in ctrls.items():
-        for belief in beliefs:
-            label = f"{cname}, belief {belief}"
-            r = run_batch(compiled, x0, traj, chassis, roads, belief_roads[belief], ctrl, dt=dt,
-                          chunk=args.chunk, label=label)
-            s = summarize(r["per_scenario"], count, mu_peak, named_names, args.tol,
-                          args.tol_heading)
-            s.update(controller=cname, belief=belief, wall_s=r["wall_s"],
-                     padded_scenarios=r["padded_scenarios"],
-                     vehicle_seconds_per_s=B * duration / r["wall_s"])
-            summaries.append(s)
-            runs.append({"label": label, "title": title, "per": r["per_scenario"],
-                         "mc": {k: v[:count] for k, v in r["per_scenario"].items()},
-                         "key": f"{cname}__{belief}"})
-            print(f"  {label}: simulated in {r['wall_s']:.1f} s "
-                  f"({s['vehicle_seconds_per_s']:.0f} vehicle-s/s)", flush=True)
+    for (cname, ctrl), belief in ((c, b) for c in ctrls.items() for b in beliefs):
+        label = f"{cname}, belief {belief}"
+        r = run_batch(simulate, roads, belief_roads[belief], ctrl, label)
+        s = summarize(r["per_scenario"], count, mu_peak, named_names, args.tol, args.tol_heading)
+        s.update(controller=cname, belief=belief, wall_s=r["wall_s"],
+                 padded_scenarios=-(-B // min(args.chunk, B)) * min(args.chunk, B),
+                 vehicle_seconds_per_s=B * duration / r["wall_s"])
+        summaries.append(s)
+        runs.append({"label": label, "title": title, "per": r["per_scenario"],
+                     "mc": {k: v[:count] for k, v in r["per_scenario"].items()},
+                     "key": f"{cname}__{belief}"})
+        print(f"  {label}: simulated in {r['wall_s']:.1f} s "
+              f"({s['vehicle_seconds_per_s']:.0f} vehicle-s/s)", flush=True)
 
-    arrays = {"c1": scenarios.coeffs.c1, "c2": scenarios.coeffs.c2, "c3": scenarios.coeffs.c3,
-              "F_N": scenarios.F_N, "tau_scale": scenarios.tau_scale, "lam0": scenarios.lam0}
-    arrays = {k: np.asarray(v)[:count] for k, v in arrays.items()}
-    arrays["mu_peak"] = mu_peak[:count]
-    arrays["named_scenarios"] = np.asarray(named_names)
-    for r in runs:
-        for k, v in r["per"].items():
-            arrays[f"{r['key']}__{k}"] = v[:count]
-            arrays[f"{r['key']}__named__{k}"] = v[count:]
-    np.savez_compressed(args.out / "mc_metrics.npz", **arrays)
-
+    write_npz(args.out / "mc_metrics.npz", scenarios, mu_peak, named_names, runs, count)
     total_s = time.perf_counter() - t_start
-    summary = {
-        "config": {"count": count, "seed": args.seed, "maneuver": args.maneuver,
-                   "time_scale": time_scale, "duration_s": duration, "dt": dt,
-                   "num_steps": num_steps, "tol_max_path_error_m": args.tol,
-                   "tol_max_heading_error_rad": args.tol_heading,
-                   "beliefs": list(beliefs), "controllers": list(controllers),
-                   "gains": None if args.gains is None else str(args.gains),
-                   "chunk": args.chunk, "quick": args.quick,
-                   "scenario_config": dataclasses.asdict(cfg),
-                   "named_scenarios": named_names,
-                   "chassis": "default_vehicle() (h_cg = 0: static loads)",
-                   "initial_state": "rest at the origin"},
-        "wall_time_s": total_s,
-        "compile_s": compile_s,
-        "runs": summaries,
-    }
-    (args.out / "mc_summary.json").write_text(json.dumps(summary, indent=2))
-    with open(args.out / "mc_summary.csv", "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["controller", "belief", "metric", "median", "p90", "p99", "max", "mean",
-                         "fraction_within_tol", "fraction_within_pose_tol",
-                         "fraction_status_nonzero", "count"])
-        for s in summaries:
-            for k in METRICS:
-                q = s["metrics"][k]
-                writer.writerow([s["controller"], s["belief"], k, q["median"], q["p90"],
-                                 q["p99"], q["max"], q["mean"], s["fraction_within_tol"],
-                                 s["fraction_within_pose_tol"], s["fraction_status_nonzero"],
-                                 s["count"]])
+    common.write_json(args.out / "mc_summary.json", {
+        "config": run_config(args, cfg, named_names, beliefs, ctrls, duration, num_steps, dt),
+        "wall_time_s": total_s, "compile_s": compile_s, "runs": summaries})
+    write_csv(args.out / "mc_summary.csv", summaries)
     plot_distributions(runs, args.tol, args.out / "mc_distributions.png")
     plot_friction(runs, mu_peak[:count], args.tol, args.out / "mc_friction.png")
-
-    print(f"\n{'run':34} {'metric':18} {'median':>10} {'p90':>10} {'p99':>10} {'max':>10}")
-    for s in summaries:
-        name = f"{s['controller']}, belief {s['belief']}"
-        for k in ("max_path_error", "rms_path_error", "final_error", "max_heading_error",
-                  "peak_slip", "peak_torque"):
-            q = s["metrics"][k]
-            print(f"{name:34} {k:18} {q['median']:10.4g} {q['p90']:10.4g} {q['p99']:10.4g} "
-                  f"{q['max']:10.4g}")
-        print(f"{name:34} within {args.tol:g} m: {s['fraction_within_tol']:.1%} (and heading "
-              f"within {args.tol_heading:g} rad: {s['fraction_within_pose_tol']:.1%}), "
-              f"status != 0: "
-              f"{s['fraction_status_nonzero']:.1%}, Spearman(mu_min, max path error) "
-              f"{s['spearman_mu_min_vs_max_path_error']:+.2f}")
-        for row in s["by_friction"]:
-            if row["count"]:
-                print(f"{'':34}   {row['what']:22} n = {row['count']:5d}: median max path "
-                      f"error {row['median_max_path_error']:.3g} m, within tol "
-                      f"{row['fraction_within_tol']:.1%}")
-        dry, ice = s["named"]["uniform_dry_concrete"], s["named"]["uniform_ice"]
-        print(f"{'':34}   named: dry concrete {dry['max_path_error']:.3g} m, ice "
-              f"{ice['max_path_error']:.3g} m, split left ice "
-              f"{s['named']['split_left_ice']['max_path_error']:.3g} m (max path error)")
+    print_table(summaries, args.tol, args.tol_heading)
     print(f"wrote {args.out} in {total_s:.1f} s")
     return 0
 

@@ -19,9 +19,7 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import csv
-import json
 import sys
 import time
 from pathlib import Path
@@ -30,35 +28,40 @@ from jglocal import runtime
 
 runtime.configure()  # float64 for the design (D13) and the XLA CPU workaround
 
-import jax  # noqa: E402
-import matplotlib  # noqa: E402
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import common  # noqa: E402
 
 import jglocal  # noqa: E402
 from jglocal import regulation as reg  # noqa: E402
 from jglocal.hlqr import DesignStatus  # noqa: E402
+from tuning.objectives.section5 import nominal_run  # noqa: E402
 
+FIGURES = ("fig4", "fig5")
 X_COLOR, Y_COLOR = "tab:blue", "tab:red"
 X_REF_COLOR, Y_REF_COLOR = "gold", "tab:purple"
+PLANT_NOTE = ("default plant (D8, assumed: m = 50 kg, r = 0.05 m, omega = 20 rad/s, "
+              "dry concrete)")
 
 
-def run_figure(plant, name: str, segments):
-    weights = jglocal.paper_weights(name)
-    d = jglocal.design(plant, weights)  # validates; raises naming the quantity on bad input
-    simulate = jax.jit(reg.simulate_regulation, static_argnums=2)
-    r = simulate(d, reg.targets(plant.num_wheels), segments)
-    m = jax.jit(reg.step_metrics)(r)
-    return d, r, m
+def run_figure(plant, name: str, segments) -> tuple[list[dict], dict, object]:
+    """Sec. V with the paper's ``name`` weights (validated design, D7 regulation, exact
+    metrics): the metric records next to the paper's values, the D6 diagnostics and the
+    response."""
+    run = nominal_run(jglocal.paper_weights(name), plant, segments)
+    records = []
+    for rec in run.records:
+        paper_rise, paper_os = reg.PAPER_METRICS[(name, rec["wheel"], rec["signal"])]
+        records.append({"figure": name, **rec, "paper_rise_time_ms": paper_rise,
+                        "paper_overshoot_pct": paper_os})
+    diag = run.design.diagnostics._asdict()
+    diagnostics = {k: float(v) for k, v in diag.items() if k not in ("local_status", "status")}
+    diagnostics["status"] = DesignStatus.describe(diag["status"])
+    return records, diagnostics, run.response
 
 
 def plot_figure(r, name: str, path: Path, zoom_ms: float) -> None:
-    t_ms = np.asarray(r.t) * 1e3
-    x = np.asarray(r.x)
-    x_star = np.asarray(r.x_star)
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7), constrained_layout=True)
+    t_ms = r.t * 1e3
+    x, x_star = r.x, r.x_star
+    fig, axes = common.pyplot().subplots(2, 2, figsize=(11, 7), constrained_layout=True)
     panels = [
         ("(a) driving force, odd wheel", 0, 0, "F [N]"),
         ("(b) driving force, even wheel", 1, 0, "F [N]"),
@@ -81,61 +84,20 @@ def plot_figure(r, name: str, path: Path, zoom_ms: float) -> None:
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
     axes[0, 0].legend(loc="best", fontsize=8)
-    fig.suptitle(
-        f"Section V, {name} weights, default plant (D8, assumed: m = 50 kg, r = 0.05 m, "
-        "omega = 20 rad/s, dry concrete)",
-        fontsize=10,
-    )
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    fig.suptitle(f"Section V, {name} weights, {PLANT_NOTE}", fontsize=10)
+    common.save_figure(fig, path)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, required=True, help="output directory")
-    parser.add_argument("--quick", action="store_true", help="coarser time grid (seconds)")
-    parser.add_argument("--zoom-ms", type=float, default=60.0, help="time axis of the plots")
-    args = parser.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
-
-    segments = reg.QUICK_GRID if args.quick else reg.DEFAULT_GRID
-    plant = jglocal.default_plant()
-    records, diagnostics = [], {}
-    start = time.perf_counter()
-    for name in ("fig4", "fig5"):
-        d, r, m = run_figure(plant, name, segments)
-        plot_figure(r, name, args.out / f"section5_{name}.png", args.zoom_ms)
-        diag = d.diagnostics
-        diagnostics[name] = {
-            "global_residual": float(diag.global_residual),
-            "min_eig_Q_total": float(diag.min_eig_Q_total),
-            "min_eig_R_total": float(diag.min_eig_R_total),
-            "spectral_abscissa": float(diag.spectral_abscissa),
-            "local_residual": float(diag.local_residual),
-            "status": DesignStatus.describe(int(diag.status)),
-        }
-        for wheel, wi in reg.REPORTED_WHEELS.items():
-            for signal, si in reg.SIGNALS.items():
-                paper_rise, paper_os = reg.PAPER_METRICS[(name, wheel, signal)]
-                records.append({
-                    "figure": name,
-                    "wheel": wheel,
-                    "signal": signal,
-                    "rise_time_ms": float(m.rise_time[wi, si]) * 1e3,
-                    "overshoot_pct": float(m.overshoot[wi, si]),
-                    "settling_time_ms": float(m.settling_time[wi, si]) * 1e3,
-                    "paper_rise_time_ms": paper_rise,
-                    "paper_overshoot_pct": paper_os,
-                })
-    elapsed = time.perf_counter() - start
-
-    (args.out / "section5_metrics.json").write_text(json.dumps(records, indent=2))
-    (args.out / "section5_diagnostics.json").write_text(json.dumps(diagnostics, indent=2))
-    with open(args.out / "section5_metrics.csv", "w", newline="") as fh:
+def write_outputs(out: Path, records: list[dict], diagnostics: dict) -> None:
+    common.write_json(out / "section5_metrics.json", records)
+    common.write_json(out / "section5_diagnostics.json", diagnostics)
+    with open(out / "section5_metrics.csv", "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(records[0]))
         writer.writeheader()
         writer.writerows(records)
 
+
+def print_table(records: list[dict], diagnostics: dict) -> None:
     print("Section V on the default plant (D8, assumed). Rise time 10-90 % [ms], overshoot [%].")
     print(f"{'fig':5} {'wheel':5} {'sig':3} {'rise':>8} {'paper':>8} {'OS %':>8} {'paper':>8}"
           f" {'settle':>8}")
@@ -147,6 +109,26 @@ def main(argv=None) -> int:
         print(f"{name}: global residual {diag['global_residual']:.2e}, min eig Q_total "
               f"{diag['min_eig_Q_total']:.3g}, spectral abscissa "
               f"{diag['spectral_abscissa']:.2f} rad/s, status {diag['status']}")
+
+
+def main(argv=None) -> int:
+    parser = common.parser(__doc__, "coarser time grid (seconds)")
+    parser.add_argument("--zoom-ms", type=float, default=60.0, help="time axis of the plots")
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+
+    segments = reg.QUICK_GRID if args.quick else reg.DEFAULT_GRID
+    plant = jglocal.default_plant()
+    records, diagnostics = [], {}
+    start = time.perf_counter()
+    for name in FIGURES:
+        recs, diagnostics[name], r = run_figure(plant, name, segments)
+        records += recs
+        plot_figure(r, name, args.out / f"section5_{name}.png", args.zoom_ms)
+    elapsed = time.perf_counter() - start
+
+    write_outputs(args.out, records, diagnostics)
+    print_table(records, diagnostics)
     print(f"wrote {args.out} in {elapsed:.1f} s")
     return 0
 

@@ -40,9 +40,7 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import csv
-import json
 import sys
 import time
 from pathlib import Path
@@ -51,12 +49,9 @@ from jglocal import runtime
 
 runtime.configure()  # float64 for the design and its gradients (D13)
 
+import common  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import matplotlib  # noqa: E402
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
 
@@ -117,7 +112,7 @@ def fd_column(values_at, theta, j: int, h: float) -> tuple[np.ndarray, np.ndarra
 def plot_heatmap(S: np.ndarray, rows: list[str], cols: list[str], title: str,
                  path: Path) -> None:
     vmax = float(np.nanmax(np.abs(S))) or 1.0
-    fig, ax = plt.subplots(figsize=(15, 7.5), constrained_layout=True)
+    fig, ax = common.pyplot().subplots(figsize=(15, 7.5), constrained_layout=True)
     im = ax.imshow(S, cmap="RdBu_r", vmin=-vmax, vmax=vmax, aspect="auto")
     for i in range(S.shape[0]):
         for j in range(S.shape[1]):
@@ -132,14 +127,87 @@ def plot_heatmap(S: np.ndarray, rows: list[str], cols: list[str], title: str,
         ax.axvline(k - 0.5, color="k", lw=0.6)
     fig.colorbar(im, ax=ax, label="d log(metric) / d log(weight)")
     ax.set_title(title, fontsize=10)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    common.save_figure(fig, path)
+
+
+def analyse(jac, weights, spec: WeightSpec, cols: list[str], rows: list[str],
+            fd_weight: str | None) -> dict:
+    """The relative sensitivity matrix at ``weights``, its finite-difference check on one
+    column (``fd_weight``, default the column with the largest norm), the wider secants and
+    the three largest entries of each row: the JSON record of one figure."""
+    theta0, _ = ravel_pytree(init_params(weights, spec))
+    J, (values, exact) = jac(theta0)
+    J, values, exact = np.asarray(J), np.asarray(values), np.asarray(exact)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        S = np.where(np.abs(values)[:, None] > 1e-12, J / values[:, None], np.nan)
+    j = cols.index(fd_weight) if fd_weight else int(np.argmax(
+        np.linalg.norm(np.nan_to_num(S), axis=0)))
+
+    def values_at(theta):
+        # The FD check reuses the compiled jacrev (its aux is the forward value): one compile
+        # instead of two; the extra backward passes cost less than compiling a forward.
+        return jac(theta)[1]
+
+    theta_np = np.asarray(theta0)
+    fd, _ = fd_column(values_at, theta_np, j, FD_STEP)
+    secant, secant_exact = fd_column(values_at, theta_np, j, SECANT_STEP)
+    fd_err = float(np.max(np.abs(fd / values - S[:, j])))
+    top = {}
+    for i, row in enumerate(rows):
+        order = np.argsort(-np.abs(np.nan_to_num(S[i])))[:3]
+        top[row] = [{"weight": cols[k], "sensitivity": float(S[i, k])} for k in order]
+    return {
+        "theta": theta_np.tolist(),
+        "matrix": S.tolist(),
+        "jacobian": J.tolist(),
+        "surrogate_values": values.tolist(),
+        "exact_values": exact.tolist(),
+        "fd_check": {
+            "weight": cols[j], "column": j, "step": FD_STEP, "stencil": "5-point",
+            "jacrev": S[:, j].tolist(), "finite_difference": (fd / values).tolist(),
+            "max_abs_error": fd_err, "tolerance": FD_TOLERANCE,
+            "passed": bool(fd_err < FD_TOLERANCE),
+            "units": "matrix units, d log m / d log w",
+            "secant_step": SECANT_STEP,
+            "surrogate_secant": (secant / values).tolist(),
+            "exact_secant": (secant_exact / exact).tolist(),
+        },
+        "top3": top,
+    }
+
+
+def write_csv(path: Path, out: dict) -> None:
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["figure", "metric", *out["columns"]])
+        for name, fig in out["figures"].items():
+            for row, vals in zip(out["rows"], fig["matrix"], strict=True):
+                writer.writerow([name, row, *vals])
+
+
+def print_summary(out: dict) -> None:
+    rows = out["rows"]
+    print(f"Relative sensitivity d log(metric) / d log(weight), surrogate temperature "
+          f"{out['temperature']:g}, {out['grid']} grid, {PLANT_NOTE}.")
+    for name, fig in out["figures"].items():
+        print(f"\n{name}: {'metric':22} {'surrogate':>10} {'exact':>10}   top 3 weights")
+        for i, row in enumerate(rows):
+            scale = 1e3 if "overshoot" not in row else 1.0
+            tops = ", ".join(f"{t['weight']} {t['sensitivity']:+.3f}" for t in fig["top3"][row])
+            print(f"      {row:22} {scale * fig['surrogate_values'][i]:10.3f} "
+                  f"{scale * fig['exact_values'][i]:10.3f}   {tops}")
+        chk = fig["fd_check"]
+        gap = np.abs(np.subtract(chk["surrogate_secant"], chk["jacrev"]))
+        gap_exact = np.abs(np.subtract(chk["exact_secant"], chk["jacrev"]))
+        print(f"  FD check of column '{chk['weight']}' (h = {FD_STEP:g}): max |error| "
+              f"{chk['max_abs_error']:.2e} ({'ok' if chk['passed'] else 'FAILED'}); largest gap "
+              f"to the h = {SECANT_STEP:g} secant of the surrogates {np.max(gap):.3f}, of the "
+              f"exact metrics {np.nanmax(gap_exact):.3f} "
+              f"(row {rows[int(np.nanargmax(gap_exact))]})")
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, required=True, help="output directory")
-    parser.add_argument("--quick", action="store_true", help="coarser time grid (seconds)")
+    parser = common.parser(__doc__, "coarser time grid (seconds)")
     parser.add_argument("--temperature", type=float, default=1e-3,
                         help="surrogate temperature (normalized response units)")
     parser.add_argument("--fd-weight", default=None,
@@ -161,82 +229,23 @@ def main(argv=None) -> int:
     fn = make_metric_fn(plant, spec, unravel, segments, args.temperature)
     jac = jax.jit(jax.jacrev(fn, has_aux=True))
 
-    def values_at(theta):
-        # The FD check reuses the compiled jacrev (its aux is the forward value): one compile
-        # instead of two; the extra backward passes cost less than compiling a forward.
-        return jac(theta)[1]
-
     out = {"plant": PLANT_NOTE, "grid": "quick" if args.quick else "default",
            "temperature": args.temperature, "rows": rows, "columns": cols,
            "units": "rise and settling in s, overshoot in %; matrix = (dm/dtheta) / m",
            "figures": {}}
     start = time.perf_counter()
     for name in ("fig4", "fig5"):
-        weights = jglocal.paper_weights(name)
-        theta0, _ = ravel_pytree(init_params(weights, spec))
-        J, (values, exact) = jac(theta0)
-        J, values, exact = np.asarray(J), np.asarray(values), np.asarray(exact)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            S = np.where(np.abs(values)[:, None] > 1e-12, J / values[:, None], np.nan)
-        j = cols.index(args.fd_weight) if args.fd_weight else int(np.argmax(
-            np.linalg.norm(np.nan_to_num(S), axis=0)))
-        theta_np = np.asarray(theta0)
-        fd, _ = fd_column(values_at, theta_np, j, FD_STEP)
-        secant, secant_exact = fd_column(values_at, theta_np, j, SECANT_STEP)
-        fd_err = float(np.max(np.abs(fd / values - S[:, j])))
-        top = {}
-        for i, row in enumerate(rows):
-            order = np.argsort(-np.abs(np.nan_to_num(S[i])))[:3]
-            top[row] = [{"weight": cols[k], "sensitivity": float(S[i, k])} for k in order]
-        out["figures"][name] = {
-            "theta": np.asarray(theta0).tolist(),
-            "matrix": S.tolist(),
-            "jacobian": J.tolist(),
-            "surrogate_values": values.tolist(),
-            "exact_values": exact.tolist(),
-            "fd_check": {
-                "weight": cols[j], "column": j, "step": FD_STEP, "stencil": "5-point",
-                "jacrev": S[:, j].tolist(), "finite_difference": (fd / values).tolist(),
-                "max_abs_error": fd_err, "tolerance": FD_TOLERANCE,
-                "passed": bool(fd_err < FD_TOLERANCE),
-                "units": "matrix units, d log m / d log w",
-                "secant_step": SECANT_STEP,
-                "surrogate_secant": (secant / values).tolist(),
-                "exact_secant": (secant_exact / exact).tolist(),
-            },
-            "top3": top,
-        }
-        plot_heatmap(S, rows, cols,
+        out["figures"][name] = fig = analyse(jac, jglocal.paper_weights(name), spec, cols, rows,
+                                             args.fd_weight)
+        plot_heatmap(np.asarray(fig["matrix"], dtype=float), rows, cols,
                      f"{name} weights: relative sensitivity d log m / d log w of Sec. V "
                      f"surrogates (T = {args.temperature:g}), {PLANT_NOTE}",
                      args.out / f"sensitivity_{name}.png")
     elapsed = time.perf_counter() - start
 
-    (args.out / "sensitivity.json").write_text(json.dumps(out, indent=2, allow_nan=True))
-    with open(args.out / "sensitivity.csv", "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["figure", "metric", *cols])
-        for name, fig in out["figures"].items():
-            for row, vals in zip(rows, fig["matrix"], strict=True):
-                writer.writerow([name, row, *vals])
-
-    print(f"Relative sensitivity d log(metric) / d log(weight), surrogate temperature "
-          f"{args.temperature:g}, {out['grid']} grid, {PLANT_NOTE}.")
-    for name, fig in out["figures"].items():
-        print(f"\n{name}: {'metric':22} {'surrogate':>10} {'exact':>10}   top 3 weights")
-        for i, row in enumerate(rows):
-            scale = 1e3 if "overshoot" not in row else 1.0
-            tops = ", ".join(f"{t['weight']} {t['sensitivity']:+.3f}" for t in fig["top3"][row])
-            print(f"      {row:22} {scale * fig['surrogate_values'][i]:10.3f} "
-                  f"{scale * fig['exact_values'][i]:10.3f}   {tops}")
-        chk = fig["fd_check"]
-        gap = np.abs(np.subtract(chk["surrogate_secant"], chk["jacrev"]))
-        gap_exact = np.abs(np.subtract(chk["exact_secant"], chk["jacrev"]))
-        print(f"  FD check of column '{chk['weight']}' (h = {FD_STEP:g}): max |error| "
-              f"{chk['max_abs_error']:.2e} ({'ok' if chk['passed'] else 'FAILED'}); largest gap "
-              f"to the h = {SECANT_STEP:g} secant of the surrogates {np.max(gap):.3f}, of the "
-              f"exact metrics {np.nanmax(gap_exact):.3f} "
-              f"(row {rows[int(np.nanargmax(gap_exact))]})")
+    common.write_json(args.out / "sensitivity.json", out, allow_nan=True)
+    write_csv(args.out / "sensitivity.csv", out)
+    print_summary(out)
     print(f"(times in ms, overshoot in %) wrote {args.out} in {elapsed:.1f} s")
     failed = [n for n, f in out["figures"].items() if not f["fd_check"]["passed"]]
     if failed:

@@ -1,6 +1,6 @@
 """Gradient-based tuning against gradient-free baselines at equal wall-clock budget.
 
-Three tuners minimize the SAME objective (:func:`tuning.objective.objective`, default
+Three tuners minimize the SAME objective (the loss of :func:`tuning.objectives.build`, default
 :class:`tuning.config.ObjectiveConfig`) over the SAME training scenarios
 (:func:`tuning.scenarios.training_scenarios`, seed ``--seed``) from the SAME start (the paper's
 Fig. 5 weights, 14 log-weights of :mod:`tuning.parametrize`, ``sharing="paper"``,
@@ -34,24 +34,20 @@ Usage::
 
 from __future__ import annotations
 
-import argparse
 import csv
-import json
 import math
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 from jglocal import runtime
 
 runtime.configure()  # float64 for the design and its gradients (D13)
 
+import common  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
-import matplotlib  # noqa: E402
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
@@ -160,7 +156,7 @@ def time_call(fn, *args, repeats: int = 2) -> tuple[float, float]:
 
 
 def plot_curves(curves: dict[str, dict], S: int, budget: float, path: Path) -> None:
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.6), constrained_layout=True)
+    fig, axes = common.pyplot().subplots(1, 2, figsize=(12, 4.6), constrained_layout=True)
     for k, (name, c) in enumerate(curves.items()):
         axes[0].step(c["wall_s"], c["best_loss"], where="post", color=f"C{k}", label=name)
         axes[1].step(np.maximum(c["rollouts"], 1), c["best_loss"], where="post", color=f"C{k}",
@@ -174,15 +170,12 @@ def plot_curves(curves: dict[str, dict], S: int, budget: float, path: Path) -> N
         ax.legend(fontsize=8)
     fig.suptitle(f"Tuners at equal wall-clock budget ({budget:g} s each, same objective and "
                  f"{S} training scenarios), {PLANT_NOTE}", fontsize=10)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    common.save_figure(fig, path)
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, required=True, help="output directory")
-    parser.add_argument("--quick", action="store_true",
-                        help="small run: 8 scenarios, 4 s per method")
+# ------------------------------------------------------------------------------------- setup
+def build_parser():
+    parser = common.parser(__doc__, "small run: 8 scenarios, 4 s per method")
     parser.add_argument("--budget-s", type=float, help="wall-clock seconds per method "
                         "(default 30, quick 4)")
     parser.add_argument("--count", type=int, help="training scenarios (default 32, quick 8)")
@@ -191,57 +184,115 @@ def main(argv=None) -> int:
                         help="Adam learning rate on log-weights (Adam and FD descent)")
     parser.add_argument("--sigma", type=float, default=1.0,
                         help="random-search spread on each log-weight")
-    args = parser.parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
-    budget = args.budget_s if args.budget_s is not None else (4.0 if args.quick else 30.0)
-    count = args.count if args.count is not None else (8 if args.quick else 32)
+    return parser
 
+
+def run_config(args, parser) -> tuple[TunerConfig, float]:
+    """The default objective and scenario distribution with this run's seed, scenario count
+    and a constant learning rate (a wall-clock budget fixes no step count for a schedule), and
+    the budget per method (s)."""
+    budget = args.budget_s if args.budget_s is not None else (4.0 if args.quick else 30.0)
     if not budget > 0:
         parser.error(f"--budget-s must be > 0, got {budget}")
     data = config_to_dict(TunerConfig())  # default distribution and objective
     data["seed"] = args.seed
-    data["scenarios"]["count"] = count
-    # A wall-clock budget fixes no step count, so no schedule: a constant learning rate.
+    data["scenarios"]["count"] = args.count if args.count is not None else (
+        8 if args.quick else 32)
     data["optimizer"].update(learning_rate=args.learning_rate, schedule="constant")
     try:
-        cfg = config_from_dict(data)  # validates, naming the key
+        return config_from_dict(data), budget  # validates, naming the key
     except ConfigError as err:
         parser.error(str(err))
-    opt_cfg = cfg.optimizer
+
+
+class Tuners(NamedTuple):
+    """The compiled pieces every method uses, from one objective."""
+
+    params0: object
+    theta0: jax.Array
+    scenarios: object
+    optimizer: object
+    fwd: object  # theta -> loss (jitted)
+    step: object  # Adam step (tuning.train.make_step)
+    fd_step: object  # central-difference step (make_fd_step)
+
+
+def make_tuners(cfg: TunerConfig) -> Tuners:
     obj = objectives.build(cfg)
     params0, scenarios = obj.problem.initial_params, obj.problem.training
-    optimizer = make_optimizer(opt_cfg, total_steps=1)
+    optimizer = make_optimizer(cfg.optimizer, total_steps=1)
     theta0, unravel = ravel_pytree(params0)
-    S, P = count, theta0.shape[0]
 
     def loss_of_theta(theta):
         return obj.loss(unravel(theta), scenarios)[0]
 
     fwd = jax.jit(loss_of_theta)
-    step = make_step(obj, optimizer)
-    fd_step = make_fd_step(fwd, optimizer, unravel, FD_STEP)
+    return Tuners(params0, theta0, scenarios, optimizer, fwd, make_step(obj, optimizer),
+                  make_fd_step(fwd, optimizer, unravel, FD_STEP))
 
-    # Warm-up: the first call of each jitted function compiles it; it and the timing calls
-    # happen before any clock starts (compile time is not budgeted).
-    state0 = init_state(params0, optimizer)
-    first_fwd, forward_s = time_call(fwd, theta0)
-    loss0 = float(fwd(theta0))
-    first_step, step_s = time_call(step, state0, scenarios)
-    first_fd, fd_s = time_call(fd_step, theta0, optimizer.init(params0), repeats=1)
-    compile_s = first_fwd + first_step + first_fd
+
+def warm_up(t: Tuners) -> tuple[float, float, dict]:
+    """Compile every jitted function and time one call of each, before any clock starts
+    (compile time is not budgeted): the start's loss, the compile time (s) and the costs."""
+    first_fwd, forward_s = time_call(t.fwd, t.theta0)
+    loss0 = float(t.fwd(t.theta0))
+    first_step, step_s = time_call(t.step, init_state(t.params0, t.optimizer), t.scenarios)
+    first_fd, fd_s = time_call(t.fd_step, t.theta0, t.optimizer.init(t.params0), repeats=1)
     # The Adam step is one value_and_grad plus a negligible optimizer update.
     cost = {"forward_s": forward_s, "value_and_grad_s": step_s, "fd_step_s": fd_s,
             "grad_over_forward": step_s / forward_s}
+    return loss0, first_fwd + first_step + first_fd, cost
 
+
+def run_methods(t: Tuners, S: int, budget: float, sigma: float, seed: int,
+                loss0: float) -> tuple[dict, dict]:
+    """Each method for ``budget`` s of wall clock: its best-loss curve and iteration count."""
+    runs = {
+        "adam": lambda: run_adam(init_state(t.params0, t.optimizer), t.step, t.scenarios, S,
+                                 budget, loss0),
+        "random_search": lambda: run_random_search(t.fwd, np.asarray(t.theta0), S, budget,
+                                                   sigma, seed, loss0),
+        "fd_descent": lambda: run_fd(t.fd_step, t.theta0, t.optimizer.init(t.params0), S,
+                                     budget, loss0),
+    }
     curves, iterations = {}, {}
-    c, iterations["adam"] = run_adam(state0, step, scenarios, S, budget, loss0)
-    curves["adam"] = c.as_dict()
-    c, iterations["random_search"] = run_random_search(fwd, np.asarray(theta0), S, budget,
-                                                       args.sigma, args.seed, loss0)
-    curves["random_search"] = c.as_dict()
-    c, iterations["fd_descent"] = run_fd(fd_step, theta0, optimizer.init(params0), S,
-                                         budget, loss0)
-    curves["fd_descent"] = c.as_dict()
+    for name in METHODS:
+        curve, iterations[name] = runs[name]()
+        curves[name] = curve.as_dict()
+    return curves, iterations
+
+
+# ------------------------------------------------------------------------------------ output
+def write_csv(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def print_summary(rows: list[dict], cost: dict, budget: float, compile_s: float, S: int,
+                  P: int, loss0: float, out: Path) -> None:
+    print(f"Tuners at equal wall clock ({budget:g} s each, compile excluded: {compile_s:.1f} s "
+          f"spent compiling first), {S} training scenarios, {P} log-weights, {PLANT_NOTE}.")
+    print(f"cost: forward {1e3 * cost['forward_s']:.1f} ms, value_and_grad "
+          f"{1e3 * cost['value_and_grad_s']:.1f} ms ({cost['grad_over_forward']:.1f}x forward)")
+    print(f"{'method':14} {'iters':>6} {'rollouts':>9} {'best loss':>10}   (initial {loss0:.4g})")
+    for r in rows:
+        print(f"{r['method']:14} {r['iterations']:6d} {r['rollouts']:9d} "
+              f"{r['final_best_loss']:10.4g}")
+    print(f"wrote {out}")
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    cfg, budget = run_config(args, parser)
+    opt_cfg = cfg.optimizer
+    tuners = make_tuners(cfg)
+    S, P = cfg.scenarios.count, tuners.theta0.shape[0]
+    loss0, compile_s, cost = warm_up(tuners)
+    curves, iterations = run_methods(tuners, S, budget, args.sigma, args.seed, loss0)
 
     rows = [{"method": m, "iterations": iterations[m], "rollouts": curves[m]["rollouts"][-1],
              "wall_s": curves[m]["wall_s"][-1], "initial_loss": loss0,
@@ -265,22 +316,10 @@ def main(argv=None) -> int:
         "curves": curves,
         "final": rows,
     }
-    (args.out / "tuner_baselines.json").write_text(json.dumps(data, indent=2, allow_nan=True))
-    with open(args.out / "tuner_baselines.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    common.write_json(args.out / "tuner_baselines.json", data, allow_nan=True)
+    write_csv(args.out / "tuner_baselines.csv", rows)
     plot_curves(curves, S, budget, args.out / "tuner_baselines.png")
-
-    print(f"Tuners at equal wall clock ({budget:g} s each, compile excluded: {compile_s:.1f} s "
-          f"spent compiling first), {S} training scenarios, {P} log-weights, {PLANT_NOTE}.")
-    print(f"cost: forward {1e3 * cost['forward_s']:.1f} ms, value_and_grad "
-          f"{1e3 * cost['value_and_grad_s']:.1f} ms ({cost['grad_over_forward']:.1f}x forward)")
-    print(f"{'method':14} {'iters':>6} {'rollouts':>9} {'best loss':>10}   (initial {loss0:.4g})")
-    for r in rows:
-        print(f"{r['method']:14} {r['iterations']:6d} {r['rollouts']:9d} "
-              f"{r['final_best_loss']:10.4g}")
-    print(f"wrote {args.out}")
+    print_summary(rows, cost, budget, compile_s, S, P, loss0, args.out)
     return 0
 
 

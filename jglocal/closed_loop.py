@@ -17,6 +17,7 @@ not taken (the state keeps its last finite value, time moves on) and ``status`` 
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
 from functools import partial
 from typing import NamedTuple
 
@@ -56,6 +57,10 @@ __all__ = [
     "step_ratio",
     "MAX_STEP_RATIO",
     "simulate_many",
+    "compile_many",
+    "TorqueStats",
+    "torque_stats",
+    "step_convergence",
 ]
 
 DEFAULT_DT = 2e-3  # s; see the module docstring and tests/test_vehicle.py (step halving)
@@ -220,7 +225,7 @@ def simulate(x0: Array, traj: Trajectory, vehicle: Vehicle, road: Road, ctrl: Co
     every ``schedule_every`` steps at :func:`jglocal.lower.schedule_point` of the current state
     (``num_steps`` is rounded up to a multiple of it); otherwise ``ctrl.gain`` is used
     throughout. Inputs are validated in Python (errors name the quantity); vmap over scenarios
-    by calling :func:`simulate_batch` or ``jax.vmap`` of the jitted core.
+    with :func:`simulate_many` (metrics only) or ``jax.vmap`` of :func:`simulate_core`.
     """
     _check_time(traj, dt)
     if num_steps is None:
@@ -338,83 +343,249 @@ def run_metrics(run: VehicleRun) -> RunMetrics:
 DEFAULT_TORQUE_LIMIT = 6.0
 
 
+class TorqueStats(NamedTuple):
+    """Torque summaries of a run: peak ``|T|`` and RMS ``T`` over samples and wheels (N m, as
+    in :class:`RunMetrics`), the fraction of (sample, wheel) pairs at the torque limit, and
+    torque sign reversals per second (mean over wheels)."""
+
+    peak_torque: Array
+    rms_torque: Array
+    saturation_fraction: Array
+    torque_reversals_per_s: Array
+
+
+def torque_stats(run: VehicleRun, torque_limit: Array | float = DEFAULT_TORQUE_LIMIT, *,
+                 at_limit: float = 0.999, band: float = 0.05) -> TorqueStats:
+    """Torque statistics of a run against ``torque_limit`` (scalar or ``[N]``); vmappable.
+
+    A sample is at the limit when ``|T| >= at_limit * T_max``. A reversal is a change of sign
+    between a wheel's successive samples outside the band ``|T| <= band * T_max`` (from above
+    ``+band T_max`` to below ``-band T_max`` or back; flicker near zero is ignored), counted
+    per wheel and divided by the run's duration: both small for a smooth loop, large for
+    bang-bang."""
+    return _torque_stats(jnp.asarray(run.torque), jnp.asarray(run.t), torque_limit, at_limit,
+                         band)
+
+
+@jax.jit
+def _torque_stats(T, t, torque_limit, at_limit, band) -> TorqueStats:
+    T_max = jnp.asarray(torque_limit, T.dtype)
+    sign = jnp.where(T > band * T_max, 1, jnp.where(T < -band * T_max, -1, 0))
+    # For each sample, the index of the wheel's latest signed sample before it (-1: none).
+    index = jnp.where(sign != 0, jnp.arange(T.shape[0])[:, None], -1)
+    before = jnp.concatenate([jnp.full_like(index[:1], -1),
+                              jax.lax.cummax(index, axis=0)[:-1]])
+    previous = jnp.take_along_axis(sign, jnp.maximum(before, 0), axis=0)
+    flips = (sign != 0) & (before >= 0) & (previous != sign)
+    return TorqueStats(
+        peak_torque=jnp.max(jnp.abs(T)),
+        rms_torque=jnp.sqrt(jnp.mean(T ** 2)),
+        saturation_fraction=jnp.mean((jnp.abs(T) >= at_limit * T_max).astype(T.dtype)),
+        torque_reversals_per_s=jnp.mean(jnp.sum(flips, axis=0).astype(T.dtype))
+        / (t[-1] - t[0]),
+    )
+
+
+def _metric_floats(run: VehicleRun) -> dict:
+    return {k: float(v) for k, v in run_metrics(run)._asdict().items()}
+
+
+def step_convergence(x0: Array, traj: Trajectory, vehicle: Vehicle, road: Road,
+                     controllers: Mapping[str, Controller], dts: Sequence[float], *,
+                     measure: Callable[[VehicleRun], Mapping[str, float]] | None = None,
+                     keys: Sequence[str] = ("rms_path_error",), rtol: float = 0.1,
+                     atol: float = 1e-4, scheduled: bool = False, schedule_every: int = 20,
+                     limits: ScheduleLimits = DEFAULT_LIMITS,
+                     ) -> tuple[list[dict], dict[str, VehicleRun]]:
+    """Whether runs have converged in the step ``dt`` (D13): each controller simulated on
+    ``traj`` (its whole duration) at every step of ``dts``, coarsest first.
+
+    Returns rows, per controller and step in order, ``{"controller", "dt", **measure(run),
+    "converged"}`` (``measure`` defaults to the :func:`run_metrics` fields as floats), and each
+    controller's run at the finest step (numpy). ``converged``, the same on every row of a
+    controller: for every key in ``keys``, ``|coarsest - finest| <= rtol * |finest| + atol``.
+    Runs above :data:`MAX_STEP_RATIO` warn and carry ``STEP_TOO_LONG`` as in :func:`simulate`.
+    """
+    dts = [float(dt) for dt in dts]
+    if len(dts) < 2 or not all(a > b > 0 for a, b in zip(dts[:-1], dts[1:], strict=False)):
+        raise ValueError(f"dts must be >= 2 positive steps, strictly decreasing; got {dts}")
+    measure = _metric_floats if measure is None else measure
+    rows, finest = [], {}
+    for name, ctrl in controllers.items():
+        per = []
+        for dt in dts:
+            run = jax.device_get(simulate(x0, traj, vehicle, road, ctrl, dt=dt,
+                                          scheduled=scheduled, schedule_every=schedule_every,
+                                          limits=limits))
+            per.append({"controller": name, "dt": dt, **measure(run)})
+        missing = [k for k in keys if k not in per[0]]
+        if missing:
+            raise KeyError(f"step_convergence: measure gives no {missing} (it gives "
+                           f"{list(per[0])[2:]})")
+        converged = all(abs(per[0][k] - per[-1][k]) <= rtol * abs(per[-1][k]) + atol
+                        for k in keys)
+        rows += [{**row, "converged": bool(converged)} for row in per]
+        finest[name] = run
+    return rows, finest
+
+
 def make_controller(weights: Weights, belief: Road, *, design_plant: Plant | None = None,
                     tracking: TrackingGains | None = None,
                     torque_limit: float = DEFAULT_TORQUE_LIMIT) -> Controller:
     """A controller with the fixed lower layer designed once on ``design_plant`` (default: the
     default plant (D8) at the Sec. V operating point, omega_i = 20 rad/s, phi = phi_dot = 0).
-    Raises if that design fails (:func:`jglocal.hlqr.design` names the wheel)."""
+    Raises if that design fails (:func:`jglocal.hlqr.design` names the wheel).
+
+    Python float leaves (of the weights, gains and plant) become float arrays, so that
+    controllers of the same shapes share one compiled simulation (a Python float is weakly
+    typed: mixing it with an array leaf would retrace)."""
     from jglocal.hlqr import design
     from jglocal.params import default_plant
     from jglocal.upper import default_tracking
 
     design_plant = default_plant() if design_plant is None else design_plant
     d = design(design_plant, weights)
-    return Controller(
-        tracking=default_tracking() if tracking is None else tracking,
-        gain=d.F, weights=weights, design_plant=design_plant,
-        torque_limit=jnp.asarray(torque_limit, dtype=float), belief=belief,
-    )
+    return jax.tree_util.tree_map(
+        lambda a: jnp.asarray(a, dtype=float) if isinstance(a, float) else a,
+        Controller(tracking=default_tracking() if tracking is None else tracking,
+                   gain=d.F, weights=weights, design_plant=design_plant,
+                   torque_limit=jnp.asarray(torque_limit, dtype=float), belief=belief))
 
 
-@partial(jax.jit, static_argnums=(6, 7, 8, 9, 10))
-def _many(x0, traj, vehicle, roads, ctrl, dt, num_blocks, block_len, scheduled, limits,
-          belief_is_road):
-    def one(road):
-        c = ctrl._replace(belief=road) if belief_is_road else ctrl
+@partial(jax.jit, static_argnums=(7, 8, 9, 10))
+def _many(x0, traj, vehicle, roads, beliefs, ctrl, dt, num_blocks, block_len, scheduled, limits):
+    """``(RunMetrics [B], status [B])`` over roads ``[B, N]``; with ``beliefs`` (also
+    ``[B, N]``) scenario b's controller believes in ``beliefs[b]``, else in ``ctrl.belief``."""
+    def one(road, belief=None):
+        c = ctrl if belief is None else ctrl._replace(belief=belief)
         run = simulate_core(x0, traj, vehicle, road, c, dt, num_blocks, block_len, scheduled,
                             limits)
         return run_metrics(run), run.status
-    return jax.vmap(one)(roads)
+
+    if beliefs is None:
+        return jax.vmap(one)(roads)
+    return jax.vmap(one)(roads, beliefs)
 
 
-def simulate_many(x0: Array, traj: Trajectory, vehicle: Vehicle, roads: Road, ctrl: Controller,
-                  *, dt: float = DEFAULT_DT, num_steps: int | None = None,
-                  scheduled: bool = False, schedule_every: int = 20,
-                  limits: ScheduleLimits = DEFAULT_LIMITS, chunk_size: int = 1024,
-                  belief_is_road: bool = False, progress=None) -> tuple[RunMetrics, np.ndarray]:
-    """Metrics of one maneuver on a batch of roads (every leaf of ``roads`` is ``[B, N]``).
-
-    ``belief_is_road``: the controller knows each scenario's road (its allocation limits and
-    slip references use it; a friction estimator is assumed); otherwise it keeps
-    ``ctrl.belief`` for every scenario.
-
-    One vmapped, jitted simulation per chunk of ``chunk_size`` roads (the last chunk is padded,
-    so one compilation serves all); only :class:`RunMetrics` and the status come back, so
-    10,000 scenarios fit in memory. ``progress(done, total)`` is called after each chunk.
-    Returns ``(RunMetrics with [B] leaves, status [B])`` as numpy arrays.
-    """
+def _batch_size(roads: Road, name: str) -> int:
     B = int(np.shape(roads.F_N)[0]) if np.ndim(roads.F_N) == 2 else -1
     if B < 1:
-        raise ValueError(f"roads.F_N must be [B, N] (a batch of roads), got {np.shape(roads.F_N)}")
+        raise ValueError(f"{name}.F_N must be [B, N] (a batch of roads), got "
+                         f"{np.shape(roads.F_N)}")
+    for k, leaf in enumerate(jax.tree_util.tree_leaves(roads)):
+        if not np.all(np.isfinite(np.asarray(leaf))):
+            raise ValueError(f"{name} leaf {k} contains non-finite values (scenario "
+                             f"{int(np.argwhere(~np.isfinite(np.asarray(leaf)))[0, 0])})")
+    if np.any(np.asarray(roads.F_N) < 0) or np.any(np.asarray(roads.tau) <= 0):
+        raise ValueError(f"{name}: normal loads must be >= 0 and relaxation times > 0")
+    return B
+
+
+class _Batch(NamedTuple):
+    """What :func:`simulate_many` and :func:`compile_many` derive from their arguments."""
+
+    size: int
+    chunk: int
+    beliefs: Road | None
+    static: tuple  # num_blocks, block_len, scheduled, limits
+
+
+def _prepare(x0, traj, vehicle, roads, ctrl, beliefs, dt, num_steps, scheduled,
+             schedule_every, limits, chunk_size, belief_is_road) -> _Batch:
+    """Validate a batch call; the chunk size and the static arguments of :func:`_many`."""
+    B = _batch_size(roads, "roads")
+    if belief_is_road:
+        if beliefs is not None:
+            raise ValueError("pass beliefs or belief_is_road=True, not both")
+        beliefs = roads
+    elif beliefs is not None:
+        if _batch_size(beliefs, "beliefs") != B:
+            raise ValueError(f"beliefs must have the batch size of roads ({B}), got "
+                             f"{np.shape(beliefs.F_N)[0]}")
+        check_road(jax.tree_util.tree_map(lambda a: a[0], beliefs), np.shape(roads.F_N)[1],
+                   name="beliefs[0]")
     first = jax.tree_util.tree_map(lambda a: a[0], roads)
     _check_time(traj, dt)
     if num_steps is None:
         num_steps = num_steps_for(traj, dt)
     _check(x0, traj, vehicle, first, ctrl, dt, num_steps, schedule_every)
-    for k, leaf in enumerate(jax.tree_util.tree_leaves(roads)):
-        if not np.all(np.isfinite(np.asarray(leaf))):
-            raise ValueError(f"roads leaf {k} contains non-finite values (scenario "
-                             f"{int(np.argwhere(~np.isfinite(np.asarray(leaf)))[0, 0])})")
-    if np.any(np.asarray(roads.F_N) < 0) or np.any(np.asarray(roads.tau) <= 0):
-        raise ValueError("roads: normal loads must be >= 0 and relaxation times > 0")
+    if int(chunk_size) < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size!r}")
     if not scheduled:
         schedule_every = num_steps
     num_blocks = -(-num_steps // schedule_every)
-    chunk = min(int(chunk_size), B)
+    return _Batch(B, min(int(chunk_size), B), beliefs,
+                  (num_blocks, schedule_every, bool(scheduled), limits))
+
+
+def _chunk(tree, start: int, chunk: int):
+    """Leaves ``[start:start + chunk]``, the last chunk padded with copies of its first road
+    (one compiled shape serves every chunk); ``None`` stays ``None``."""
+    if tree is None:
+        return None
+    part = jax.tree_util.tree_map(lambda a: np.asarray(a)[start:start + chunk], tree)
+    n = int(np.shape(jax.tree_util.tree_leaves(part)[0])[0])
+    if n == chunk:
+        return part
+    return jax.tree_util.tree_map(
+        lambda a: np.concatenate([a, np.repeat(a[:1], chunk - n, axis=0)]), part)
+
+
+def simulate_many(x0: Array, traj: Trajectory, vehicle: Vehicle, roads: Road, ctrl: Controller,
+                  *, beliefs: Road | None = None, dt: float = DEFAULT_DT,
+                  num_steps: int | None = None, scheduled: bool = False,
+                  schedule_every: int = 20, limits: ScheduleLimits = DEFAULT_LIMITS,
+                  chunk_size: int = 1024, belief_is_road: bool = False,
+                  progress=None) -> tuple[RunMetrics, np.ndarray]:
+    """Metrics of one maneuver on a batch of roads (every leaf of ``roads`` is ``[B, N]``).
+
+    What the controller believes about the road (its allocation limits and slip references):
+    ``beliefs``, a batch of roads like ``roads``, gives scenario b the belief ``beliefs[b]``
+    (e.g. a nominal road broadcast to ``[B, N]``, or an estimate per scenario);
+    ``belief_is_road`` is ``beliefs=roads`` (each scenario's own road: a friction estimator is
+    assumed); with neither, every scenario keeps ``ctrl.belief``.
+
+    One vmapped, jitted simulation per chunk of ``chunk_size`` roads (the last chunk is padded,
+    so one compilation serves all; :func:`compile_many` compiles it ahead of time); only
+    :class:`RunMetrics` and the status come back, so 10,000 scenarios fit in memory.
+    ``progress(done, total)`` is called after each chunk. Returns ``(RunMetrics with [B]
+    leaves, status [B])`` as numpy arrays.
+    """
+    batch = _prepare(x0, traj, vehicle, roads, ctrl, beliefs, dt, num_steps, scheduled,
+                     schedule_every, limits, chunk_size, belief_is_road)
+    B, chunk = batch.size, batch.chunk
     metrics, status = [], []
     for start in range(0, B, chunk):
-        part = jax.tree_util.tree_map(lambda a, s=start: np.asarray(a)[s:s + chunk], roads)
-        n = int(np.shape(part.F_N)[0])
-        if n < chunk:  # pad with copies of the first road: one compiled shape
-            part = jax.tree_util.tree_map(
-                lambda a, n=n: np.concatenate([a, np.repeat(a[:1], chunk - n, axis=0)]), part)
-        m, st = _many(jnp.asarray(x0, dtype=float), traj, vehicle, part, ctrl,
-                      jnp.asarray(dt, dtype=float), num_blocks, schedule_every, scheduled,
-                      limits, bool(belief_is_road))
+        n = min(chunk, B - start)
+        m, st = _many(jnp.asarray(x0, dtype=float), traj, vehicle, _chunk(roads, start, chunk),
+                      _chunk(batch.beliefs, start, chunk), ctrl, jnp.asarray(dt, dtype=float),
+                      *batch.static)
         metrics.append(jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[:n], m))
         status.append(np.asarray(st)[:n])
         if progress is not None:
-            progress(min(start + chunk, B), B)
+            progress(start + n, B)
     merged = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *metrics)
     return merged, _flag_step(np.concatenate(status), ctrl, dt)
+
+
+def compile_many(x0: Array, traj: Trajectory, vehicle: Vehicle, roads: Road, ctrl: Controller,
+                 *, beliefs: Road | None = None, dt: float = DEFAULT_DT,
+                 num_steps: int | None = None, scheduled: bool = False,
+                 schedule_every: int = 20, limits: ScheduleLimits = DEFAULT_LIMITS,
+                 chunk_size: int = 1024, belief_is_road: bool = False) -> float:
+    """Compile, ahead of time, what :func:`simulate_many` runs for the same arguments (the
+    chunk simulation and the eager step-ratio check) and return the seconds it took; nothing
+    is simulated. A later :func:`simulate_many` call whose arguments have the same shapes and
+    dtypes (any roads, beliefs and controller values) and the same options reuses the
+    executable: compile time can be reported apart from run time."""
+    import time
+
+    batch = _prepare(x0, traj, vehicle, roads, ctrl, beliefs, dt, num_steps, scheduled,
+                     schedule_every, limits, chunk_size, belief_is_road)
+    start = time.perf_counter()
+    _many.lower(jnp.asarray(x0, dtype=float), traj, vehicle, _chunk(roads, 0, batch.chunk),
+                _chunk(batch.beliefs, 0, batch.chunk), ctrl, jnp.asarray(dt, dtype=float),
+                *batch.static).compile()
+    if is_concrete(ctrl, dt):
+        step_ratio(ctrl, dt)  # its first (eager) call compiles the design linearization
+    return time.perf_counter() - start

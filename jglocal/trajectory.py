@@ -26,6 +26,10 @@ __all__ = [
     "reference_at",
     "check_trajectory",
     "mirror",
+    "time_scaled",
+    "with_hold",
+    "padded",
+    "duration",
     "straight",
     "diagonal",
     "rotate_in_place",
@@ -94,6 +98,47 @@ def check_trajectory(traj: Trajectory) -> None:
 def mirror(traj: Trajectory) -> Trajectory:
     """Mirror image in the x axis: ``(x, y, phi) -> (x, -y, -phi)``."""
     return traj._replace(pose=jnp.asarray(traj.pose) * jnp.asarray([1.0, -1.0, -1.0]))
+
+
+def time_scaled(traj: Trajectory, factor: float) -> Trajectory:
+    """The same maneuver ``factor`` times as long: waypoint times scaled by ``s = factor`` and
+    every coordinate (headings too) by ``s**2``. Velocities scale by ``s`` and accelerations not
+    at all, so the friction the reference asks for is unchanged (a short stand-in for a long
+    run). ``factor = 1`` returns ``traj`` as it is."""
+    s = float(factor)
+    if not (np.isfinite(s) and s > 0):
+        raise ValueError(f"time scale factor must be finite and > 0, got {factor}")
+    if s == 1.0:
+        return traj
+    return Trajectory(t=jnp.asarray(traj.t) * s, pose=jnp.asarray(traj.pose) * s * s)
+
+
+def with_hold(traj: Trajectory, seconds: float, waypoints: int = 1) -> Trajectory:
+    """``traj`` with ``waypoints`` hold waypoints (the last pose) appended, evenly spaced over
+    ``seconds`` after the last one: the same reference (a trajectory holds its last pose
+    anyway), now defined ``seconds`` longer and with more waypoints."""
+    if not (np.isfinite(seconds) and seconds > 0):
+        raise ValueError(f"hold seconds must be finite and > 0, got {seconds}")
+    if not (isinstance(waypoints, int) and waypoints >= 1):
+        raise ValueError(f"waypoints must be a positive int, got {waypoints!r}")
+    t = jnp.asarray(traj.t)
+    pose = jnp.asarray(traj.pose)
+    extra = t[-1] + float(seconds) * jnp.arange(1, waypoints + 1, dtype=t.dtype) / waypoints
+    return Trajectory(t=jnp.concatenate([t, extra]),
+                      pose=jnp.concatenate([pose, jnp.repeat(pose[-1:], waypoints, axis=0)]))
+
+
+def padded(traj: Trajectory, num_waypoints: int, spacing: float = 1.0) -> Trajectory:
+    """The same reference with exactly ``num_waypoints`` waypoints: hold waypoints ``spacing``
+    seconds apart appended after the last one (:func:`with_hold`), so that trajectories of
+    different lengths share one shape (one compiled simulation)."""
+    K = int(np.shape(traj.t)[0])
+    if num_waypoints < K:
+        raise ValueError(f"cannot pad a trajectory of {K} waypoints to {num_waypoints}")
+    if num_waypoints == K:
+        return traj
+    extra = num_waypoints - K
+    return with_hold(traj, spacing * extra, waypoints=extra)
 
 
 def _traj(times, poses) -> Trajectory:

@@ -61,7 +61,7 @@ def test_design_reports_d6_diagnostics(executed):
     out = text(cell(executed[0], "design"))
     residual = float(re.search(r"global CARE residual \(relative\): (\S+)", out).group(1))
     assert residual < 1e-10
-    assert "status                         : ['OK']" in out
+    assert "status                         : OK" in out
     assert float(re.search(r"spectral abscissa of A_cl\s*: (\S+)", out).group(1)) < 0
 
 

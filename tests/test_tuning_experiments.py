@@ -37,8 +37,8 @@ def test_tune_paper_quick(tmp_path):
     rows = json.loads((tmp_path / "tune_paper_table.json").read_text())
     keys = {(r["weights"], r["wheel"], r["signal"], r["metric"]) for r in rows}
     assert keys == {(n, w, s, m) for n in WEIGHT_SETS for w in WHEELS for s in SIGNALS
-                    for m in METRICS}
-    assert len(rows) == 3 * 2 * 2 * 3
+                    for m in METRICS} | {(n, "all", "-", "peak_torque_Nm") for n in WEIGHT_SETS}
+    assert len(rows) == 3 * (2 * 2 * 3 + 1)
     for r in rows:
         assert math.isfinite(r["median"]) and r["median"] >= 0, r
         assert r["worst"] >= r["median"], r
@@ -64,6 +64,9 @@ def test_tune_paper_quick(tmp_path):
     run = json.loads((tmp_path / "tune_paper_run.json").read_text())
     assert run["training"]["tuned"]["steps_done"] >= 1
     assert set(run["nominal_metrics"]) == set(WEIGHT_SETS)
+    assert all(set(run["nominal_metrics"][n]) == {"odd_Fx", "odd_Fy", "even_Fx", "even_Fy",
+                                                  "peak_torque_Nm"} for n in WEIGHT_SETS)
+    assert run["nominal_designs"]["fig4"]["diagnostics"]["status"] == "OK"  # in words
     assert "D8" in run["plant"]
     for name in ("tune_paper_heldout.png", "tune_paper_responses.png", "tune_paper_loss.png"):
         assert_png(tmp_path / name)

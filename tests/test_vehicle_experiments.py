@@ -248,8 +248,9 @@ def test_split_friction_verdict_matches_table(split):
 
 @pytest.mark.slow
 def test_split_friction_tunes_or_says_why(tmp_path):
-    """Without --gains the script tunes with the vehicle objective (a child process); where
-    that is unavailable it still finishes and records why."""
+    """Without --gains the script tunes with the vehicle objective (in-process, as tune-gains:
+    fit, evaluation, report into tune_vehicle/); where that fails it still finishes and
+    records why."""
     proc = run_script("split_friction.py", "--out", str(tmp_path), "--quick", timeout=1800)
     assert proc.returncode == 0, proc.stderr[-3000:]
     verdict = json.loads((tmp_path / "split_friction_verdict.json").read_text())

@@ -149,10 +149,10 @@ def test_monte_carlo_rejects_bad_count(tmp_path):
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    path = tmp_path_factory.mktemp("bench") / "bench_vehicle.json"
-    proc = run_script("bench_vehicle.py", "--quick", "--json", str(path))
+    out = tmp_path_factory.mktemp("bench")
+    proc = run_script("bench_vehicle.py", "--quick", "--out", str(out))
     assert proc.returncode == 0, proc.stderr[-3000:]
-    return json.loads(path.read_text()), proc
+    return json.loads((out / "bench_vehicle.json").read_text()), proc
 
 
 def test_bench_vehicle_reports_throughputs(bench):
