@@ -33,7 +33,9 @@ __all__ = [
     "Scenario",
     "scenario",
     "named_scenarios",
+    "NAMED_SURFACES",
     "peak_slip",
+    "peak_friction",
     "mix",
     "load_transfer",
     "WHEEL_POSITIONS",
@@ -144,6 +146,12 @@ def peak_slip(coeffs: Burckhardt) -> Array:
     return jnp.where(c3 > 0, jnp.log(c1 * c2 / safe_c3) / c2, jnp.log(20.0) / c2)
 
 
+def peak_friction(coeffs: Burckhardt) -> Array:
+    """The friction limit ``mu_peak = mu(peak_slip)`` (1.09 on dry concrete, 0.80 on wet
+    asphalt, 0.05 on ice): times the normal load, the largest force a wheel can push."""
+    return mu(coeffs, peak_slip(coeffs))
+
+
 def mix(a: Burckhardt, b: Burckhardt, w) -> Burckhardt:
     """Coefficients interpolated between two surfaces, ``(1 - w) a + w b`` (w in [0, 1])."""
     return Burckhardt(*((1.0 - w) * jnp.asarray(x) + w * jnp.asarray(y)
@@ -178,19 +186,20 @@ def scenario(surfaces, *, F_N, slip_fraction=DEFAULT_SLIP_FRACTION, lam0=None,
     )
 
 
+#: The surface of each wheel (1..4) in each named scenario.
+NAMED_SURFACES: dict[str, tuple[str, ...]] = {
+    **{f"uniform_{name}": (name,) * 4 for name in SURFACES},
+    "split_left_ice": tuple("ice" if i in LEFT_WHEELS else "dry_concrete" for i in range(4)),
+    "split_right_ice": tuple("dry_concrete" if i in LEFT_WHEELS else "ice" for i in range(4)),
+    "one_wheel_ice": ("ice", "dry_concrete", "dry_concrete", "dry_concrete"),
+}
+
+
 def named_scenarios(F_N: float) -> dict[str, Scenario]:
-    """The named scenarios: every wheel on each surface (``uniform_<surface>``); split friction
-    (left wheels on ice, right on dry concrete, and the mirror); one wheel (wheel 1) on ice."""
-    out = {f"uniform_{name}": scenario(name, F_N=F_N) for name in SURFACES}
-    split = ["dry_concrete"] * 4
-    for i in LEFT_WHEELS:
-        split[i] = "ice"
-    out["split_left_ice"] = scenario(split, F_N=F_N)
-    mirror = ["ice" if s == "dry_concrete" else "dry_concrete" for s in split]
-    out["split_right_ice"] = scenario(mirror, F_N=F_N)
-    out["one_wheel_ice"] = scenario(["ice", "dry_concrete", "dry_concrete", "dry_concrete"],
-                                    F_N=F_N)
-    return out
+    """The named scenarios (:data:`NAMED_SURFACES`): every wheel on each surface
+    (``uniform_<surface>``); split friction (left wheels on ice, right on dry concrete, and the
+    mirror); one wheel (wheel 1) on ice."""
+    return {name: scenario(list(wheels), F_N=F_N) for name, wheels in NAMED_SURFACES.items()}
 
 
 def load_transfer(F_N_static, ax_frac, ay_frac) -> Array:

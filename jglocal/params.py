@@ -35,6 +35,8 @@ __all__ = [
     "tire_from_friction",
     "with_scenario",
     "default_vehicle",
+    "Robot",
+    "design_plant",
     "default_plant",
     "symmetric_plant",
     "paper_weights",
@@ -45,6 +47,8 @@ __all__ = [
     "is_concrete",
     "check_plant",
     "check_weights",
+    "check_robot",
+    "plate_yaw_inertia",
 ]
 
 GRAVITY = 9.81  # m/s^2 (D8)
@@ -213,6 +217,103 @@ def default_vehicle(*, h_cg: float = 0.0) -> Vehicle:
                    h_cg=float(h_cg), v_eps=0.05)
 
 
+class Robot(NamedTuple):
+    """A mecanum robot as its owner describes it (SI units; the keys of ``[robot]`` in a
+    ``tune-gains`` config). One description serves every layer: :func:`design_plant` makes the
+    eq. (4) design plant from it (with a road), :meth:`vehicle` the body of the nonlinear plant,
+    and ``torque_limit`` bounds the motors in closed loop. The defaults are the default plant
+    (D8) and vehicle (D14): a 50 kg platform, an assumption.
+
+    mass [kg]; yaw_inertia [kg m^2]; wheel_radius [m]; wheel_inertia [kg m^2] (wheel and what
+    spins with it, about the axle); half_length, half_width [m] (wheel contact points at
+    ``(+-half_length, +-half_width)``); cg_height [m] (0: no load transfer); roller_angle [rad];
+    tire_lag ``(tau_x, tau_y)`` [s] (eq. 3's relaxation times in the design model; the nonlinear
+    plant has one force per wheel and uses ``tau_x``); wheel_speed [rad/s] (the design
+    operating point, omega_i of eq. 4); torque_limit [N m] per wheel.
+    """
+
+    mass: float = 50.0
+    yaw_inertia: float = 50.0 * (0.5 ** 2 + 0.4 ** 2) / 12.0
+    wheel_radius: float = 0.05
+    wheel_inertia: float = 0.005
+    half_length: float = 0.25
+    half_width: float = 0.20
+    cg_height: float = 0.0
+    roller_angle: float = float(np.pi / 4)
+    tire_lag: tuple[float, float] = (0.01, 0.02)
+    wheel_speed: float = 20.0
+    torque_limit: float = 6.0
+
+    def vehicle(self) -> Vehicle:
+        """The body constants in the maths names the models use."""
+        return Vehicle(m=float(self.mass), r=float(self.wheel_radius),
+                       I_w=float(self.wheel_inertia), alpha=float(self.roller_angle),
+                       I_z=float(self.yaw_inertia), l_x=float(self.half_length),
+                       l_y=float(self.half_width), h_cg=float(self.cg_height), v_eps=0.05)
+
+    def static_load(self, num_wheels: int = 4) -> float:
+        """Static normal load per wheel, ``m g / N`` [N]."""
+        return static_normal_load(self.mass, num_wheels)
+
+
+def plate_yaw_inertia(mass: float, half_length: float, half_width: float) -> float:
+    """Yaw inertia of a uniform plate spanning the wheel contact points,
+    ``m ((2 l_x)^2 + (2 l_y)^2) / 12`` [kg m^2]: the estimate used when a robot's own is not
+    given (1.708 kg m^2 for the default robot)."""
+    return float(mass) * ((2 * half_length) ** 2 + (2 * half_width) ** 2) / 12.0
+
+
+def check_robot(robot: Robot) -> None:
+    """``ValueError`` naming the ``[robot]`` key of a value no robot can have."""
+    positive = ("mass", "yaw_inertia", "wheel_radius", "wheel_inertia", "half_length",
+                "half_width", "wheel_speed")
+    for key in positive:
+        value = float(getattr(robot, key))
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"robot.{key} must be > 0, got {value}")
+    for key in ("cg_height", "torque_limit"):
+        value = float(getattr(robot, key))
+        if not (np.isfinite(value) and value >= 0):
+            raise ValueError(f"robot.{key} must be >= 0, got {value}")
+    if not 0 < float(robot.roller_angle) < np.pi / 2:
+        raise ValueError(f"robot.roller_angle must be in (0, pi/2) rad, got {robot.roller_angle}")
+    lag = tuple(robot.tire_lag)
+    if len(lag) != 2 or not all(np.isfinite(t) and t > 0 for t in lag):
+        raise ValueError(f"robot.tire_lag must be [tau_x, tau_y] with both > 0 s, got {lag}")
+
+
+def design_plant(robot: Robot | None = None, surface: str = "dry_concrete", slip: float = 0.05,
+                 *, num_wheels: int = 4, K=None, Gamma=None) -> Plant:
+    """The eq. (4) design plant of ``robot`` on ``surface`` at the operating slip ``slip``.
+
+    Operating point: omega_i = ``robot.wheel_speed``, omega_dot_i = 0, phi = phi_dot = 0 (the
+    Sec. V point). Tires: tau = ``robot.tire_lag`` per axis; ``S_t`` and ``b`` on both axes are
+    the tangent of ``F_N mu`` at ``slip`` (D12) with the static load ``F_N = m g / N``. ``K``
+    defaults to the complete graph (D3), ``Gamma`` to all-ones (D1). The plant is validated
+    (:func:`check_plant`, errors name the plant quantity); :func:`check_robot` names the
+    ``[robot]`` key instead, and ``tune-gains`` runs it on its config.
+    """
+    robot = Robot() if robot is None else robot
+    if not (np.isfinite(slip) and 0 <= slip < 1):
+        raise ValueError(f"road.slip (the design operating slip) must be in [0, 1), got {slip}")
+    vehicle = robot.vehicle()
+    F_N = static_normal_load(vehicle.m, num_wheels)
+    coeffs = friction.surface(surface)
+    tau_arr = np.broadcast_to(np.asarray(robot.tire_lag, dtype=float), (num_wheels, 2))
+    tire = tire_from_friction(coeffs, slip, F_N, tau_arr)
+    op = OperatingPoint(
+        omega=jnp.full((num_wheels,), float(robot.wheel_speed)),
+        omega_dot=jnp.zeros((num_wheels,)),
+        phi=jnp.asarray(0.0),
+        phi_dot=jnp.asarray(0.0),
+    )
+    K = complete_graph(num_wheels) if K is None else jnp.asarray(K, dtype=float)
+    Gamma = jnp.ones((num_wheels, num_wheels)) if Gamma is None else jnp.asarray(Gamma, float)
+    plant = Plant(vehicle=vehicle, tire=tire, op=op, K=K, Gamma=Gamma)
+    check_plant(plant)
+    return plant
+
+
 def default_plant(
     surface: str = "dry_concrete",
     *,
@@ -223,29 +324,17 @@ def default_plant(
     K=None,
     Gamma=None,
 ) -> Plant:
-    """The default plant (D8, an assumption: the paper gives no values).
+    """The default plant (D8, an assumption: the paper gives no values): :func:`design_plant`
+    of the default :class:`Robot` with the given tire lags and wheel speed.
 
     m = 50 kg, r = 0.05 m, I_w = 0.005 kg m^2, alpha = pi/4; omega_i = 20 rad/s,
     omega_dot_i = 0, phi = phi_dot = 0; tau_x = 0.01 s, tau_y = 0.02 s; S_t and b on both axes
     from ``surface`` at slip ``lam0`` with F_N = m g / 4 (dry concrete: S_t = 983.9, b = 52.6).
     ``K`` defaults to the complete graph, ``Gamma`` to all-ones (D1).
     """
-    vehicle = default_vehicle()
-    F_N = static_normal_load(vehicle.m, num_wheels)
-    coeffs = friction.surface(surface)
-    tau_arr = np.broadcast_to(np.asarray(tau, dtype=float), (num_wheels, 2))
-    tire = tire_from_friction(coeffs, lam0, F_N, tau_arr)
-    op = OperatingPoint(
-        omega=jnp.full((num_wheels,), float(omega)),
-        omega_dot=jnp.zeros((num_wheels,)),
-        phi=jnp.asarray(0.0),
-        phi_dot=jnp.asarray(0.0),
-    )
-    K = complete_graph(num_wheels) if K is None else jnp.asarray(K, dtype=float)
-    Gamma = jnp.ones((num_wheels, num_wheels)) if Gamma is None else jnp.asarray(Gamma, float)
-    plant = Plant(vehicle=vehicle, tire=tire, op=op, K=K, Gamma=Gamma)
-    check_plant(plant)
-    return plant
+    tau = tuple(float(t) for t in np.broadcast_to(np.asarray(tau, dtype=float), (2,)))
+    robot = Robot(tire_lag=tau, wheel_speed=float(omega))
+    return design_plant(robot, surface, lam0, num_wheels=num_wheels, K=K, Gamma=Gamma)
 
 
 def symmetric_plant(surface: str = "dry_concrete", **kwargs) -> Plant:

@@ -26,9 +26,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jglocal import metrics
+from jglocal import friction, metrics
 from jglocal.hlqr import HlqrDesign, design_traced
-from jglocal.params import Plant, Weights, wheel_signs
+from jglocal.params import GRAVITY, Plant, Weights, wheel_signs
 from jglocal.rollout import discretize, rollout_linear
 
 __all__ = [
@@ -37,6 +37,9 @@ __all__ = [
     "COARSE_GRID",
     "PAPER_METRICS",
     "Response",
+    "PAPER_FORCE",
+    "PAPER_TARGET_FRACTION",
+    "friction_limit",
     "targets",
     "time_grid",
     "simulate_regulation",
@@ -83,10 +86,35 @@ class Response(NamedTuple):
     x_star: Array
 
 
-def targets(num_wheels: int = 4) -> Array:
-    """``x*: [N, 4]``, ``[-200, 200, 1, 0]`` for odd and ``[200, 200, 1, 0]`` for even wheels."""
+#: The paper's force reference (N) on both axes (D7).
+PAPER_FORCE = 200.0
+
+
+def friction_limit(plant: Plant, surface: str = "dry_concrete") -> float:
+    """The largest force a wheel of ``plant`` can push on ``surface``: its static load
+    ``m g / N`` times the surface's peak friction coefficient (N)."""
+    F_N = float(plant.vehicle.m) * GRAVITY / plant.num_wheels
+    return F_N * float(friction.peak_friction(friction.surface(surface)))
+
+
+#: The paper's 200 N as a fraction of the default plant's friction limit on dry concrete
+#: (122.6 N x 1.090 = 133.7 N): 1.496. The references lie past what the tires can give (the
+#: experiment is a linear regulation, D7); scaling them by this fraction gives any robot the
+#: same relative demand (docs/design.md#D7).
+def _peak_mu_dry_concrete() -> float:  # numpy, at import: no JAX computation (and no float32)
+    c1, c2, c3 = friction.surface("dry_concrete")
+    lam = np.log(c1 * c2 / c3) / c2
+    return float(c1 * (1.0 - np.exp(-c2 * lam)) - c3 * lam)
+
+
+PAPER_TARGET_FRACTION = PAPER_FORCE / (50.0 * GRAVITY / 4 * _peak_mu_dry_concrete())
+
+
+def targets(num_wheels: int = 4, force: float = PAPER_FORCE, slip: float = 1.0) -> Array:
+    """``x*: [N, 4]``: ``[-force, force, slip, 0]`` for odd and ``[force, force, slip, 0]`` for
+    even wheels (the paper's ``force = 200`` N, ``slip = 1``, D7)."""
     s = wheel_signs(num_wheels)
-    return jnp.asarray(np.stack([200.0 * s, np.full_like(s, 200.0), np.ones_like(s),
+    return jnp.asarray(np.stack([force * s, np.full_like(s, force), np.full_like(s, slip),
                                  np.zeros_like(s)], axis=1))
 
 

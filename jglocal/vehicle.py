@@ -45,7 +45,6 @@ from jax import Array
 
 from jglocal import friction
 from jglocal.params import (
-    GRAVITY,
     Vehicle,
     default_vehicle,
     is_concrete,

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 import jglocal
-from tuning import cli, train
+from tuning import cli, objectives, train
 from tuning import io as tio
 from tuning.config import (
     OptimizerConfig,
@@ -44,7 +44,8 @@ TINY_ARGS = ["--steps", "3", "--scenarios", "4", "--heldout", "8"]
 #: The Ctrl-C / resume pair: 6 steps, interrupted after 3.
 RESUMED = TunerConfig(steps=6, scenarios=ScenarioConfig(count=4, heldout=8))
 OUTPUTS = ("gains.json", "history.csv", "config.toml", "checkpoint.npz", "heldout_table.txt",
-           "heldout_summary.json", "loss.png", "responses.png", "heldout_distributions.png")
+           "heldout_summary.json", "loss.png", "responses.png", "heldout_distributions.png",
+           "requirements.json", "requirements.png")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 SIGINT_TEST = "test_sigint_writes_a_checkpoint_and_says_how_to_resume"
 
@@ -79,7 +80,10 @@ def shared_steps():
 
     def cached_make_step(objective, optimizer):
         cfg = objective.problem.config
-        key = (objective.name, objective.problem.spec, cfg.objective, cfg.optimizer, cfg.steps)
+        structure = tuple((r.metric, r.sense, r.wheel, r.signal, r.kind, r.over)
+                          for r in objective.problem.requirements)  # bounds are data
+        key = (objective.name, objective.problem.spec, cfg.objective, cfg.optimizer, cfg.steps,
+               structure)
         if key not in cache:
             cache[key] = make_step(objective, optimizer)
         return cache[key]
@@ -118,7 +122,15 @@ def test_run_writes_every_output(tiny_run):
     assert diag["min_eig_R_total"] > 0 and diag["global_riccati_residual"] < 1e-8
     assert set(gains["nominal_metrics"]) == {"fig4", "fig5", "tuned"}
     assert set(gains["nominal_metrics"]["tuned"]) == {"odd_Fx", "odd_Fy", "even_Fx", "even_Fy"}
-    assert {r["weights"] for r in gains["heldout_summary"]} == {"fig4", "fig5", "tuned"}
+    assert {r["weights"] for r in gains["heldout_summary"]} == {"initial", "fig4", "fig5", "tuned"}
+    assert gains["robot"]["mass"] == 50.0 and gains["robot"]["tire_lag"] == [0.01, 0.02]
+    assert gains["plant"]["S_t_N"][0] == pytest.approx([983.93, 983.93], rel=1e-4)
+    assert gains["plant"]["surface"] == "dry_concrete" and gains["plant"]["slip"] == 0.05
+    torque = [r for r in gains["heldout_summary"] if r["metric"] == "peak_torque_Nm"]
+    assert len(torque) == 4 and all(r["median"] > 0 for r in torque)
+    verdict = json.loads((out / "requirements.json").read_text())
+    assert verdict["no_regret_default"] and verdict["all_hard_met"]
+    assert len(verdict["rows"]) >= 20 and all(r["met"] for r in verdict["rows"])
     assert all(r["scenarios"] + r["failed_designs"] == 8 for r in gains["heldout_summary"])
     assert gains["config"] == config_to_dict(TINY)
     assert {"jglocal", "jax", "numpy", "optax", "python"} <= set(gains["versions"])
@@ -148,6 +160,68 @@ def test_run_writes_every_output(tiny_run):
     table = (out / "heldout_table.txt").read_text()
     assert "tuned median" in table and "fig4 worst" in table
     assert sum(line.split()[:1] in (["odd"], ["even"]) for line in table.splitlines()) == 12
+
+
+# ------------------------------------------------------------------- requirements and verdict
+REQUIRED = """
+[[requirements]]
+metric = "overshoot_pct"
+wheel = "even"
+signal = "Fx"
+max = {even_fx}
+over = "median"
+
+[[requirements]]
+metric = "rise_time_ms"
+max = {rise}
+over = "nominal"
+"""
+
+
+@pytest.mark.parametrize("case", ["met", "not met"])
+def test_requirements_give_exit_0_or_3_and_the_verdict_rows(tmp_path, capsys, case):
+    """Both runs share one compiled step (the same requirement structure; bounds are data):
+    a loose pair of bounds is met (exit 0), an impossible rise time is not (exit 3), and every
+    output is written either way."""
+    rise = 1000.0 if case == "met" else 1e-3
+    config = tmp_path / "req.toml"
+    config.write_text("steps = 3\n[scenarios]\ncount = 4\nheldout = 8\n"
+                      + REQUIRED.format(even_fx=500.0, rise=rise))
+    out = tmp_path / "run"
+    rc = cli.main(["--config", str(config), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == (0 if case == "met" else 3)
+    data = json.loads((out / "requirements.json").read_text())
+    assert not data["no_regret_default"] and data["all_hard_met"] == (case == "met")
+    rows = data["rows"]
+    assert [r["metric"] for r in rows] == ["overshoot_pct", "rise_time_ms"]
+    assert rows[0]["max"] == 500.0 and rows[0]["wheel"] == "even" and rows[0]["met"]
+    assert rows[1]["met"] == (case == "met") and rows[1]["over"] == "nominal"
+    for r in rows:
+        assert {"initial", "tuned", "met", "fraction", "kind", "signal"} <= set(r)
+        assert np.isfinite(r["initial"]) and np.isfinite(r["tuned"])
+    summary = data["summary"]
+    assert summary in err
+    if case == "met":
+        assert summary.startswith("2 of 2 hard requirements met")
+    else:
+        assert summary.startswith("1 of 2 hard requirements met") and "rise_time_ms" in summary
+    for name in ("gains.json", "requirements.png", "heldout_table.txt"):
+        assert (out / name).stat().st_size > 500, name
+
+
+def test_multi_start_keeps_the_best_start(tmp_path):
+    cfg = TINY.replace(starts=2)
+    objective = objectives.build(cfg)
+    result = train.fit(cfg, objective, tmp_path / "ms", progress=False)
+    assert len(result.candidates) == 2
+    losses = [c[0] for c in result.candidates]
+    assert result.best_loss == min(losses)
+    assert (tmp_path / "ms" / "start0" / "checkpoint.npz").is_file()
+    assert (tmp_path / "ms" / "start1" / "checkpoint.npz").is_file()
+    start1 = train.start_params(objective.problem, 1)
+    assert not np.allclose(np.asarray(start1.q), np.asarray(objective.problem.initial_params.q))
+    assert tio.read_checkpoint_config(tmp_path / "ms") == cfg
 
 
 # --------------------------------------------------------------------- output-directory safety
@@ -292,7 +366,7 @@ def interrupt_while_waiting(monkeypatch):
         def step_fn(state, scenarios):
             new_state, metrics = step(state, scenarios)
             calls.append(1)
-            if len(calls) == 4:
+            if len(calls) == 5:  # call 1 measures the no-regret bounds, then steps 1-4
                 metrics = metrics._replace(loss=InterruptOnFetch(metrics.loss))
             return new_state, metrics
 

@@ -40,7 +40,7 @@ def test_readme_tuner_example_runs():
     exec(compile(tuner, "README.md", "exec"), namespace)  # noqa: S102
     result, evaluation, tuned = namespace["result"], namespace["evaluation"], namespace["tuned"]
     assert result.steps_done == 3 and np.isfinite(result.best_loss)
-    assert {r["weights"] for r in evaluation.rows} == {"fig4", "fig5", "tuned"}
+    assert {r["weights"] for r in evaluation.rows} == {"initial", "fig4", "fig5", "tuned"}
     assert "tuned median" in evaluation.table
     np.testing.assert_allclose(np.asarray(tuned.Q), np.asarray(evaluation.weights["tuned"].Q))
 

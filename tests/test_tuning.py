@@ -29,7 +29,13 @@ from jglocal import friction, runtime
 from jglocal import regulation as reg
 from jglocal.params import GRAVITY, static_normal_load, with_scenario
 from tuning import objectives, train
-from tuning.config import ObjectiveConfig, OptimizerConfig, ScenarioConfig, TunerConfig
+from tuning.config import (
+    DEFAULT_SURFACES,
+    ObjectiveConfig,
+    OptimizerConfig,
+    ScenarioConfig,
+    TunerConfig,
+)
 from tuning.objectives import aggregate
 from tuning.objectives.section5 import scenario_terms, section5_loss
 from tuning.parametrize import TunableParams, WeightSpec, init_params, param_names, to_weights
@@ -86,9 +92,9 @@ def counted_step(problem, section5_objective):
     optimizer = problem[-1]
     traces = []
 
-    def counting_loss(params, scenarios):
+    def counting_loss(params, scenarios, bounds=None):
         traces.append(1)
-        return section5_objective.loss(params, scenarios)
+        return section5_objective.loss(params, scenarios, bounds)
 
     yield train.make_step(section5_objective._replace(loss=counting_loss), optimizer), traces
 
@@ -188,7 +194,7 @@ def test_sampled_scenarios_respect_the_configured_ranges(nominal, seed):
     tau = np.asarray(s.tau_scale)
     assert tau.min() >= cfg.tau_scale[0] - 1e-12 and tau.max() <= cfg.tau_scale[1] + 1e-12
     # Coefficients are mixtures of the configured surfaces: within their range.
-    table = np.array([tuple(friction.surface(n)) for n in cfg.surfaces])
+    table = np.array([tuple(friction.surface(n)) for n in DEFAULT_SURFACES])
     for k, c in enumerate(s.coeffs):
         c = np.asarray(c)
         assert c.min() >= table[:, k].min() - 1e-12 and c.max() <= table[:, k].max() + 1e-12
@@ -198,7 +204,7 @@ def test_training_scenarios_start_with_the_named_ones(nominal):
     F_N = static_load(nominal)
     cfg = ScenarioConfig(count=16, named_fraction=0.75)  # 12 named: more than there are (cycled)
     names, named = named_batch(cfg, F_N)
-    assert "uniform_dry_cobblestone" not in names  # not among cfg.surfaces
+    assert "uniform_dry_cobblestone" not in names  # not among the default surfaces
     assert {"uniform_ice", "split_left_ice", "split_right_ice", "one_wheel_ice"} <= set(names)
     batch = training_scenarios(cfg, seed=5, F_N_static=F_N)
     n_named = round(cfg.named_fraction * cfg.count)
@@ -296,7 +302,7 @@ def objective_value_and_grad(section5_objective):
         problem = base._replace(config=SMALL.replace(objective=cfg))
         fn = jax.jit(jax.value_and_grad(
             lambda p, s, pr=problem: section5_loss(p, s, pr), has_aux=True))
-        (loss, aux), grad = fn(params0, scenarios)
+        (loss, (aux, _)), grad = fn(params0, scenarios)
         out[how] = (float(loss), aux, grad)
     return out
 

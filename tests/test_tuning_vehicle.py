@@ -49,7 +49,8 @@ def vehicle_objective(params, scenarios, nominal, spec, cfg, setup):
     if cfg not in _PROBLEMS:
         with jax.ensure_compile_time_eval():  # may be first called while jit traces
             _PROBLEMS[cfg] = objectives.build_problem(cfg, nominal, default_init="vehicle")
-    return vehicle_loss(params, scenarios, _PROBLEMS[cfg], setup)
+    loss, (aux, _) = vehicle_loss(params, scenarios, _PROBLEMS[cfg], setup)
+    return loss, aux
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +77,8 @@ def test_vehicle_config_defaults_and_auto_init():
     ("vehicle", "maneuver", "figure_eight", "vehicle.maneuver"),
     ("vehicle", "belief", "psychic", "vehicle.belief"),
     ("vehicle", "dt", -1e-3, "vehicle.dt"),
-    ("vehicle", "torque_limit", -1.0, "vehicle.torque_limit"),
+    ("robot", "torque_limit", -1.0, "robot.torque_limit"),
+    ("vehicle", "torque_limit", 3.0, "robot.torque_limit"),  # moved: the message says where
     ("vehicle", "path_scale_m", 0.0, "vehicle.path_scale_m"),
     ("vehicle", "wheels", 3, "vehicle.wheels"),
     ("weights", "init", "fig6", "weights.init"),
@@ -115,7 +117,7 @@ def test_objective_is_finite_and_its_summaries_are_consistent(problem, value_and
     w = initial_weights(cfg)
     road = jax.tree_util.tree_map(lambda a: a[0], jax.vmap(jglocal.vehicle.road_from_scenario)(
         scenarios))
-    ctrl = closed_loop.make_controller(w, road, torque_limit=cfg.vehicle.torque_limit)
+    ctrl = closed_loop.make_controller(w, road, torque_limit=cfg.robot.torque_limit)
     run = closed_loop.simulate(setup.x0, setup.traj, setup.vehicle, road, ctrl,
                                num_steps=setup.num_steps)
     e = np.linalg.norm(np.asarray(run.x[:, :2] - run.ref[:, :2]), axis=1)
@@ -205,7 +207,7 @@ def test_cli_vehicle_objective_end_to_end(tmp_path):
     # The paper's Fig. 4 weights saturate the motors on the vehicle (bang-bang torque).
     peak = next(r for r in gains["heldout_summary"]
                 if r["weights"] == "fig4" and r["metric"] == "peak |T|")
-    assert peak["median"] == pytest.approx(gains["config"]["vehicle"]["torque_limit"])
+    assert peak["median"] == pytest.approx(gains["config"]["robot"]["torque_limit"])
     assert "vehicle" in (out / "config.toml").read_text()
 
 

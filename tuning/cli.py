@@ -6,8 +6,10 @@ mixture with the named scenarios mixed in), Adam for 150 steps (about a minute o
 then an exact evaluation on 256 held-out scenarios of the paper's Fig. 4 and Fig. 5 weights and
 the tuned ones. Outputs go to ``--out`` (default ``results/tune-gains``).
 
-Exit codes: 0 done; 2 bad arguments, config or output directory (nothing written); 130
-interrupted (a checkpoint was written: continue with ``--resume DIR``).
+Exit codes: 0 done, every hard requirement met on the held-out evaluation; 3 done, but a hard
+requirement is not met (every output is still written; ``requirements.json`` says which);
+2 bad arguments, config or output directory (nothing written); 130 interrupted (a checkpoint
+was written: continue with ``--resume DIR``).
 
 ``--out`` is protected: a directory that is not empty is used only if an earlier ``tune-gains``
 wrote it (the marker file ``.tune-gains``), and one that holds an earlier run's outputs is
@@ -22,7 +24,7 @@ import time
 from pathlib import Path
 
 from jglocal import runtime
-from tuning import objectives
+from tuning import objectives, requirements
 
 DEFAULT_OUT = Path("results/tune-gains")
 
@@ -40,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenarios", type=int, help="training scenarios (overrides the config)")
     p.add_argument("--heldout", type=int, help="held-out evaluation scenarios")
     p.add_argument("--seed", type=int, help="seed of the training scenarios")
+    p.add_argument("--starts", type=int, help="independent optimizer starts (the first from "
+                   "the initial weights, the others from seeded perturbations)")
     p.add_argument("--objective", choices=objectives.names(),
                    help="objective kind: section5 (the paper's wheel responses, default) or "
                    "vehicle (a closed-loop maneuver of the whole vehicle, section [vehicle])")
@@ -97,7 +101,7 @@ def resolve_config(args):
     if args.resume is not None:
         if args.config is not None:
             raise ConfigError("--resume uses the checkpoint's config; do not pass --config")
-        for flag in ("scenarios", "seed", "heldout", "objective"):
+        for flag in ("scenarios", "seed", "heldout", "objective", "starts"):
             if getattr(args, flag) is not None:
                 raise ConfigError(f"--{flag} cannot change on --resume (the run must stay the "
                                   "same run); only --steps may extend it")
@@ -112,6 +116,8 @@ def resolve_config(args):
         data["steps"] = args.steps
     if args.seed is not None:
         data["seed"] = args.seed
+    if args.starts is not None:
+        data["starts"] = args.starts
     if args.objective is not None:
         data["objective_kind"] = args.objective
     if args.scenarios is not None:
@@ -179,12 +185,18 @@ def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=N
         + (", stopped early on a plateau" if result.stopped_early else "")
         + (f", {result.skipped} non-finite steps skipped" if result.skipped else ""))
     evaluation = objective.evaluate(result, say)
+    judgement = requirements.judge(objective, result, evaluation, say)
+    result, evaluation = judgement.result, judgement.evaluation
     written = objective.report(out, result, evaluation)
+    written += requirements.write_verdict(out, judgement)
     if not quiet:
         print(evaluation.table)
+        print()
+        print(requirements.format_verdict(judgement.verdict))
+    print(f"tune-gains: {requirements.summary_line(judgement.verdict)}", file=sys.stderr)
     say(f"tune-gains: wrote {', '.join(written)} to {out} "
         f"({time.perf_counter() - t0:.1f} s in all)")
-    return 0
+    return 0 if judgement.verdict.all_hard_met else 3
 
 
 if __name__ == "__main__":

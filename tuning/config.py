@@ -1,7 +1,8 @@
 """Tuner configuration: frozen dataclasses that round-trip through TOML.
 
 A config file has top-level keys (``seed``, ``steps``, ``checkpoint_every``, ``objective_kind``)
-and one table per section, ``[weights]``, ``[scenarios]``, ``[objective]``, ``[optimizer]``;
+and one table per section, ``[robot]``, ``[road]``, ``[targets]``, ``[weights]``,
+``[scenarios]``, ``[objective]``, ``[vehicle]``, ``[optimizer]``;
 every key is optional and defaults to the embedded default below. Unknown keys and bad values
 raise :class:`ConfigError` naming the key (``scenarios.count``), before anything runs.
 """
@@ -17,6 +18,10 @@ from typing import Any
 
 __all__ = [
     "VehicleConfig",
+    "RobotConfig",
+    "RoadConfig",
+    "TargetsConfig",
+    "DEFAULT_SURFACES",
     "initial_weights",
     "ConfigError",
     "WeightsConfig",
@@ -51,25 +56,90 @@ class WeightsConfig:
     q_form: str = "diag"
 
 
+#: The default training and held-out surfaces: dry concrete to ice (docs/design.md#D12).
+DEFAULT_SURFACES = ("dry_concrete", "dry_asphalt", "wet_asphalt", "wet_cobblestone", "snow", "ice")
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """The robot (:class:`jglocal.params.Robot`; SI units). Every key is optional; the defaults
+    are the default plant and vehicle (docs/design.md#D8, D14), a 50 kg platform.
+
+    mass (kg); yaw_inertia (kg m^2; when not given, a uniform plate over the wheel contact
+    points of the given mass and size, ``m ((2 l_x)^2 + (2 l_y)^2) / 12``); wheel_radius (m);
+    wheel_inertia (kg m^2); half_length, half_width (m: wheels at +-half_length,
+    +-half_width); cg_height (m, 0: no load transfer); roller_angle (rad); tire_lag
+    ``[tau_x, tau_y]`` (s); wheel_speed (rad/s, the design operating point); torque_limit
+    (N m per wheel).
+    """
+
+    mass: float = 50.0
+    yaw_inertia: float = 50.0 * (0.5 ** 2 + 0.4 ** 2) / 12.0
+    wheel_radius: float = 0.05
+    wheel_inertia: float = 0.005
+    half_length: float = 0.25
+    half_width: float = 0.20
+    cg_height: float = 0.0
+    roller_angle: float = 0.7853981633974483
+    tire_lag: tuple[float, float] = (0.01, 0.02)
+    wheel_speed: float = 20.0
+    torque_limit: float = 6.0
+
+    def robot(self):
+        """As a :class:`jglocal.params.Robot`."""
+        from jglocal.params import Robot
+
+        return Robot(**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+
+
+@dataclass(frozen=True)
+class RoadConfig:
+    """The road. surface, slip: the design's nominal surface and operating slip (the design
+    plant is the tangent of that surface's curve there, D12); surfaces: the surfaces the
+    training and held-out scenarios are drawn from, obeyed exactly (named scenarios too: a
+    split-friction scenario needs both of its surfaces listed); named: names of further named
+    scenarios to train on although their surfaces are not listed (e.g. ``["split_left_ice"]``).
+    """
+
+    surface: str = "dry_concrete"
+    slip: float = 0.05
+    surfaces: tuple[str, ...] = DEFAULT_SURFACES
+    named: tuple[str, ...] = ()
+
+
+#: The paper's 200 N over the default plant's friction limit on dry concrete (docs/design.md#D7).
+PAPER_TARGET_FRACTION = 1.4963415494674543
+
+
+@dataclass(frozen=True)
+class TargetsConfig:
+    """The Sec. V references (D7): ``x* = [-+F, F, slip, 0]`` per wheel. ``F`` is ``force_N``
+    when > 0, else ``fraction`` times the robot's friction limit on ``road.surface`` (static
+    load times peak friction); the default fraction, 1.496, is the paper's 200 N on the default
+    plant (200 / (122.6 N x 1.090)), so every robot gets the paper's relative demand."""
+
+    fraction: float = PAPER_TARGET_FRACTION
+    force_N: float = 0.0
+    slip: float = 1.0
+
+
 @dataclass(frozen=True)
 class ScenarioConfig:
     """The friction scenario distribution (see :mod:`tuning.scenarios`).
 
     count: training scenarios (a multiple of the device count when sharded);
     heldout: held-out evaluation scenarios, drawn with ``seed + heldout_seed_offset``;
-    surfaces: surfaces mixed per wheel (coefficients interpolated between two random picks);
     load_transfer: largest longitudinal/lateral load-transfer fraction (+/-);
     slip_fraction: range of the operating slip as a fraction of each surface's peak slip;
     tau_scale: range of the relaxation-time multiplier;
     named_fraction: share of training scenarios replaced by the named ones (uniform
-    surfaces, split friction, one wheel on ice), so they are always covered.
+    surfaces, split friction, one wheel on ice; only those on ``road.surfaces``), so they are
+    always covered. The surfaces themselves are ``[road] surfaces``.
     """
 
     count: int = 32
     heldout: int = 256
     heldout_seed_offset: int = 1000
-    surfaces: tuple[str, ...] = ("dry_concrete", "dry_asphalt", "wet_asphalt", "wet_cobblestone",
-                                 "snow", "ice")
     load_transfer: float = 0.2
     slip_fraction: tuple[float, float] = (0.2, 0.8)
     tau_scale: tuple[float, float] = (0.8, 1.25)
@@ -128,7 +198,6 @@ class VehicleConfig:
     maneuver: str = "diagonal"
     dt: float = 0.002
     belief: str = "true"
-    torque_limit: float = 6.0
     path_weight: float = 1.0
     path_scale_m: float = 0.01
     heading_weight: float = 0.5
@@ -165,17 +234,30 @@ class TunerConfig:
     steps: int = 150
     checkpoint_every: int = 25
     objective_kind: str = "section5"
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    road: RoadConfig = field(default_factory=RoadConfig)
+    targets: TargetsConfig = field(default_factory=TargetsConfig)
     weights: WeightsConfig = field(default_factory=WeightsConfig)
     scenarios: ScenarioConfig = field(default_factory=ScenarioConfig)
     objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
+    #: ``[[requirements]]`` (:class:`tuning.requirements.Requirement`); none: the no-regret
+    #: default (no metric ends worse than with the initial weights).
+    requirements: tuple = ()
+    #: Independent starts of the optimizer (``--starts``): the first from the initial weights,
+    #: the others from seeded perturbations of them (log-weights +- ``start_spread``).
+    starts: int = 1
+    start_spread: float = 1.0
 
     def replace(self, **changes) -> TunerConfig:
         return dataclasses.replace(self, **changes)
 
 
 _SECTIONS = {
+    "robot": RobotConfig,
+    "road": RoadConfig,
+    "targets": TargetsConfig,
     "weights": WeightsConfig,
     "scenarios": ScenarioConfig,
     "objective": ObjectiveConfig,
@@ -196,21 +278,21 @@ _CHOICES = {
 }
 
 _POSITIVE = {
-    "steps", "checkpoint_every", "scenarios.count", "scenarios.heldout",
+    "steps", "starts", "start_spread", "checkpoint_every", "scenarios.count", "scenarios.heldout",
     "objective.rise_scale_ms", "objective.overshoot_scale_pct", "objective.settling_scale_ms",
     "objective.torque_scale", "objective.temperature", "objective.worst_temperature",
     "objective.settling_temperature",
     "objective.overshoot_cap_pct", "optimizer.learning_rate", "optimizer.clip_norm",
     "optimizer.patience",
     "vehicle.dt", "vehicle.path_scale_m", "vehicle.heading_scale_rad", "vehicle.torque_scale",
-    "vehicle.slip_limit", "vehicle.slip_temperature",
+    "vehicle.slip_limit", "vehicle.slip_temperature", "targets.fraction", "targets.slip",
 }
 _NON_NEGATIVE = {
     "seed", "scenarios.load_transfer", "scenarios.named_fraction", "scenarios.heldout_seed_offset",
     "objective.rise_weight", "objective.overshoot_weight", "objective.settling_weight",
     "objective.torque_weight", "objective.margin", "objective.penalty_weight",
-    "optimizer.warmup_steps", "optimizer.min_delta",
-    "vehicle.torque_limit", "vehicle.path_weight", "vehicle.heading_weight",
+    "optimizer.warmup_steps", "optimizer.min_delta", "targets.force_N",
+    "vehicle.path_weight", "vehicle.heading_weight",
     "vehicle.torque_weight", "vehicle.slip_weight",
 }
 
@@ -238,9 +320,10 @@ def _coerce(key: str, value: Any, default: Any) -> Any:
     if isinstance(default, tuple):
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{key} must be a list, got {value!r}")
-        if default and isinstance(default[0], str):
-            if not all(isinstance(v, str) for v in value) or not value:
-                raise ConfigError(f"{key} must be a non-empty list of strings, got {value!r}")
+        if not default or isinstance(default[0], str):  # a list of names
+            if not all(isinstance(v, str) for v in value) or (default and not value):
+                what = "a non-empty list" if default else "a list"
+                raise ConfigError(f"{key} must be {what} of strings, got {value!r}")
             return tuple(value)
         if len(value) != len(default):
             raise ConfigError(f"{key} must have {len(default)} entries, got {value!r}")
@@ -271,11 +354,24 @@ def _check_values(cfg: TunerConfig) -> None:
             raise ConfigError(f"{key} must be >= 0, got {get(key)!r}")
     from jglocal import friction  # surface names are the library's
 
-    for name in cfg.scenarios.surfaces:
+    for name in (cfg.road.surface, *cfg.road.surfaces):
         if name not in friction.SURFACES:
-            raise ConfigError(
-                f"scenarios.surfaces: unknown surface {name!r}; known: {list(friction.SURFACES)}"
-            )
+            key = "road.surface" if name == cfg.road.surface else "road.surfaces"
+            raise ConfigError(f"{key}: unknown surface {name!r}; known: {list(friction.SURFACES)}")
+    named = friction.named_scenarios(1.0)
+    for name in cfg.road.named:
+        if name not in named:
+            raise ConfigError(f"road.named: unknown named scenario {name!r}; known: "
+                              f"{sorted(named)}")
+    from jglocal.params import check_robot
+
+    try:
+        check_robot(cfg.robot.robot())
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    if not 0 <= cfg.road.slip < 1:
+        raise ConfigError(f"road.slip (the design operating slip) must be in [0, 1), got "
+                          f"{cfg.road.slip}")
     lo, hi = cfg.scenarios.slip_fraction
     if not 0 < lo <= hi:
         raise ConfigError(f"scenarios.slip_fraction must satisfy 0 < low <= high, got {[lo, hi]}")
@@ -288,6 +384,10 @@ def _check_values(cfg: TunerConfig) -> None:
         raise ConfigError("scenarios.named_fraction must be <= 1")
     if not 0 < cfg.objective.cvar_alpha < 1:
         raise ConfigError(f"objective.cvar_alpha must be in (0, 1), got {cfg.objective.cvar_alpha}")
+
+
+#: Keys that moved to another section (the message says where).
+_MOVED = {"scenarios.surfaces": "road.surfaces", "vehicle.torque_limit": "robot.torque_limit"}
 
 
 def _did_you_mean(key: str, known) -> str:
@@ -304,6 +404,7 @@ def config_from_dict(data: dict) -> TunerConfig:
     base = TunerConfig()
     top = {}
     sections = {}
+    requirement_tables = []
     for key, value in data.items():
         if key in _SECTIONS:
             if not isinstance(value, dict):
@@ -313,11 +414,24 @@ def config_from_dict(data: dict) -> TunerConfig:
             kwargs = {}
             names = {f.name for f in dataclasses.fields(cls)}
             for sub, sub_value in value.items():
+                if f"{key}.{sub}" in _MOVED:
+                    raise ConfigError(f"{key}.{sub} is now {_MOVED[f'{key}.{sub}']}")
                 if sub not in names:
                     raise ConfigError(f"unknown key {key}.{sub}{_did_you_mean(sub, names)}; "
                                       f"known: {sorted(names)}")
                 kwargs[sub] = _coerce(f"{key}.{sub}", sub_value, getattr(default, sub))
+            if cls is RobotConfig and "yaw_inertia" not in kwargs:
+                from jglocal.params import plate_yaw_inertia
+
+                size = {k: kwargs.get(k, getattr(default, k))
+                        for k in ("mass", "half_length", "half_width")}
+                if all(isinstance(v, float) and v > 0 for v in size.values()):
+                    kwargs["yaw_inertia"] = plate_yaw_inertia(**size)
             sections[key] = cls(**kwargs)
+        elif key == "requirements":
+            if not isinstance(value, list):
+                raise ConfigError("requirements must be an array of tables ([[requirements]])")
+            requirement_tables = value
         else:
             names = {f.name for f in dataclasses.fields(TunerConfig)} - set(_SECTIONS)
             if key not in names:
@@ -326,6 +440,14 @@ def config_from_dict(data: dict) -> TunerConfig:
                                   f"known: {sorted(known)}")
             top[key] = _coerce(key, value, getattr(base, key))
     cfg = TunerConfig(**top, **sections)
+    if requirement_tables:
+        from tuning.requirements import METRICS, parse_requirements
+
+        try:
+            reqs = parse_requirements(requirement_tables, METRICS.get(cfg.objective_kind, {}))
+        except ValueError as err:
+            raise ConfigError(str(err)) from None
+        cfg = cfg.replace(requirements=reqs)
     _check_values(cfg)
     return cfg
 
@@ -353,7 +475,9 @@ def config_to_dict(cfg: TunerConfig) -> dict:
     out = {}
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
-        if dataclasses.is_dataclass(value):
+        if f.name == "requirements":
+            out[f.name] = [r.to_dict() for r in value]
+        elif dataclasses.is_dataclass(value):
             out[f.name] = {g.name: plain(getattr(value, g.name)) for g in dataclasses.fields(value)}
         else:
             out[f.name] = plain(value)
@@ -375,12 +499,17 @@ def _toml_value(v) -> str:
 def dumps_toml(cfg: TunerConfig) -> str:
     """The config as TOML text; ``config_from_dict(tomllib.loads(dumps_toml(c))) == c``."""
     data = config_to_dict(cfg)
+    reqs = data.pop("requirements")
     lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
     for k, v in data.items():
         if isinstance(v, dict):
             lines.append("")
             lines.append(f"[{k}]")
             lines.extend(f"{sk} = {_toml_value(sv)}" for sk, sv in v.items())
+    for r in reqs:
+        lines.append("")
+        lines.append("[[requirements]]")
+        lines.extend(f"{sk} = {_toml_value(sv)}" for sk, sv in r.items())
     return "\n".join(lines) + "\n"
 
 

@@ -94,7 +94,10 @@ def read_checkpoint_config(directory: Path):
 
     from tuning.config import config_from_dict
 
-    with np.load(Path(directory) / CHECKPOINT) as data:
+    path = Path(directory) / CHECKPOINT
+    if not path.exists() and (Path(directory) / "start0" / CHECKPOINT).exists():
+        path = Path(directory) / "start0" / CHECKPOINT  # a multi-start run
+    with np.load(path) as data:
         meta = json.loads(bytes(data["meta"]).decode())
     return config_from_dict(tomllib.loads(meta["config_toml"]))
 

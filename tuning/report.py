@@ -23,7 +23,8 @@ from jglocal.params import Weights
 from tuning.config import config_to_dict, dumps_toml
 from tuning.io import atomic_write_bytes, atomic_write_text, versions
 
-__all__ = ["PLANT_LABEL", "weights_to_json", "weights_from_json", "load_weights",
+__all__ = ["PLANT_LABEL", "plant_label", "robot_record", "plant_record",
+           "weights_to_json", "weights_from_json", "load_weights",
            "design_to_json", "gains_record", "write_gains", "write_tables", "plot_loss",
            "pyplot", "write_figure"]
 
@@ -74,11 +75,56 @@ def design_to_json(plant, w: Weights) -> dict:
     }
 
 
+def plant_label(problem) -> str:
+    """How figures and records name the plant: the default plant (an assumption, D8) or the
+    user's robot by its numbers."""
+    from tuning.config import RoadConfig, RobotConfig
+
+    cfg = problem.config
+    if cfg.robot == RobotConfig() and (cfg.road.surface, cfg.road.slip) == \
+            (RoadConfig().surface, RoadConfig().slip):
+        return PLANT_LABEL
+    r = cfg.robot
+    return (f"robot {r.mass:g} kg, wheels r = {r.wheel_radius:g} m, I_w = {r.wheel_inertia:g} "
+            f"kg m^2, on {cfg.road.surface.replace('_', ' ')} at slip {cfg.road.slip:g}")
+
+
+def robot_record(cfg) -> dict:
+    """The ``[robot]`` keys by value (what ``gains.json`` records as ``"robot"``)."""
+    return {k: (list(v) if isinstance(v, tuple) else v)
+            for k, v in config_to_dict(cfg)["robot"].items()}
+
+
+def plant_record(problem) -> dict:
+    """The numbers the design used (``gains.json``'s ``"plant"``): m, r, I_w, alpha, tire lags,
+    operating point, ``S_t`` and ``b`` per wheel and axis, static normal load, nominal surface
+    and operating slip, the Sec. V references and the assumption behind them."""
+    p, cfg = problem.nominal, problem.config
+    v = p.vehicle
+    return {
+        "label": plant_label(problem),
+        "m_kg": float(v.m), "r_m": float(v.r), "I_w_kg_m2": float(v.I_w),
+        "alpha_rad": float(v.alpha),
+        "tau_s": np.asarray(p.tire.tau).tolist(), "S_t_N": np.asarray(p.tire.S_t).tolist(),
+        "b_N": np.asarray(p.tire.b).tolist(),
+        "omega_rad_s": np.asarray(p.op.omega).tolist(), "phi_rad": float(p.op.phi),
+        "phi_dot_rad_s": float(p.op.phi_dot),
+        "normal_load_N": float(v.m) * 9.81 / p.num_wheels,
+        "surface": cfg.road.surface, "slip": cfg.road.slip,
+        "targets_x_star": np.asarray(problem.targets).tolist(),
+        "state_order": ["F_x (N)", "F_y (N)", "lambda_x (-)", "lambda_y (-)"],
+        "assumed": "the paper gives no plant values: these are the robot's keys (docs/design.md"
+                   "#D8 defaults where not given)",
+    }
+
+
 def gains_record(objective, result, evaluation) -> dict:
     """The part of ``gains.json`` every objective writes."""
     cfg = objective.problem.config
     return {
         "objective_kind": objective.name,
+        "robot": robot_record(cfg),
+        "plant": plant_record(objective.problem),
         "tuned_weights": weights_to_json(evaluation.weights["tuned"]),
         "initial_weights": weights_to_json(evaluation.weights["initial"]),
         "tuned_design": design_to_json(objective.problem.nominal, evaluation.weights["tuned"]),
@@ -142,6 +188,6 @@ def plot_loss(objective, history: list[dict], path: Path) -> None:
     axes[1].set_xlabel("step")
     axes[1].legend()
     axes[1].grid(alpha=0.3)
-    fig.suptitle(f"Tuning ({objective.name} objective) on training scenarios, {PLANT_LABEL}",
-                 fontsize=10)
+    fig.suptitle(f"Tuning ({objective.name} objective) on training scenarios, "
+                 f"{plant_label(objective.problem)}", fontsize=10)
     write_figure(fig, path)

@@ -2,16 +2,17 @@
 
 The Monte Carlo distribution draws, per wheel and independently:
 
-* a surface mixture: coefficients interpolated between two surfaces picked from
-  ``config.surfaces`` with a uniform weight (dry-to-icy mixtures);
+* a surface mixture: coefficients interpolated between two surfaces picked from ``surfaces``
+  (``[road] surfaces``) with a uniform weight (dry-to-icy mixtures);
 * an operating slip, a uniform fraction of that mixture's peak slip (``slip_fraction``);
 * a relaxation-time multiplier, log-uniform in ``tau_scale``;
 
 and per vehicle a longitudinal and a lateral load-transfer fraction, uniform in
 ``+/- load_transfer`` (loads conserved, :func:`jglocal.friction.load_transfer`).
 
-A fraction ``named_fraction`` of the training batch is replaced by the named scenarios (every
-wheel on each listed surface, split friction, one wheel on ice), so they are always covered.
+A fraction ``named_fraction`` of the training batch is replaced by the named scenarios whose
+surfaces are all listed (every wheel on each listed surface; split friction and one wheel on
+ice when ice and dry concrete both are), plus any named explicitly, so they are always covered.
 Held-out scenarios use another seed and no named ones.
 """
 
@@ -24,6 +25,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jglocal import friction
 from jglocal.friction import Burckhardt, Scenario
+from tuning.config import DEFAULT_SURFACES
 
 __all__ = ["sample_scenarios", "stack_scenarios", "named_batch", "training_scenarios",
            "heldout_scenarios", "shard_scenarios"]
@@ -34,10 +36,12 @@ def stack_scenarios(scenarios) -> Scenario:
     return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *scenarios)
 
 
-def sample_scenarios(key, count: int, cfg, F_N_static: float, num_wheels: int = 4) -> Scenario:
-    """``count`` Monte Carlo scenarios (fields ``[count, N]``); pure function of ``key``."""
-    table = np.array([tuple(friction.surface(s)) for s in cfg.surfaces])  # [K, 3]
-    K = len(cfg.surfaces)
+def sample_scenarios(key, count: int, cfg, F_N_static: float, num_wheels: int = 4,
+                     surfaces=DEFAULT_SURFACES) -> Scenario:
+    """``count`` Monte Carlo scenarios (fields ``[count, N]``) on ``surfaces``, with the ranges
+    of ``cfg`` (a :class:`tuning.config.ScenarioConfig`); a pure function of ``key``."""
+    table = np.array([tuple(friction.surface(s)) for s in surfaces])  # [K, 3]
+    K = len(surfaces)
     k_a, k_b, k_w, k_s, k_t, k_l = jax.random.split(key, 6)
     a = jax.random.randint(k_a, (count, num_wheels), 0, K)
     b = jax.random.randint(k_b, (count, num_wheels), 0, K)
@@ -57,30 +61,41 @@ def sample_scenarios(key, count: int, cfg, F_N_static: float, num_wheels: int = 
     return Scenario(coeffs=coeffs, lam0=lam0, F_N=F_N, tau_scale=tau_scale)
 
 
-def named_batch(cfg, F_N_static: float) -> tuple[list[str], Scenario]:
-    """The named scenarios restricted to ``cfg.surfaces`` for the uniform ones."""
+def named_batch(cfg, F_N_static: float, surfaces=DEFAULT_SURFACES,
+                extra: tuple[str, ...] = ()) -> tuple[list[str], Scenario]:
+    """The named scenarios all of whose wheels stand on ``surfaces``, then those of ``extra``
+    (names asked for explicitly); ``cfg`` is unused (kept for a uniform signature)."""
     named = friction.named_scenarios(F_N_static)
-    keep = [k for k in named if not k.startswith("uniform_") or k[8:] in cfg.surfaces]
+    listed = set(surfaces)
+    keep = [k for k in named if set(friction.NAMED_SURFACES[k]) <= listed]
+    keep += [k for k in extra if k not in keep]
+    if not keep:
+        raise ValueError(f"no named scenario stands on road.surfaces = {list(surfaces)}")
     return keep, stack_scenarios([named[k] for k in keep])
 
 
-def training_scenarios(cfg, seed: int, F_N_static: float) -> Scenario:
-    """The training batch: Monte Carlo draws with ``seed``, the first
-    ``round(named_fraction * count)`` replaced by named scenarios (cycled)."""
-    batch = sample_scenarios(jax.random.PRNGKey(seed), cfg.count, cfg, F_N_static)
+def training_scenarios(cfg, seed: int, F_N_static: float, surfaces=DEFAULT_SURFACES,
+                       named: tuple[str, ...] = ()) -> Scenario:
+    """The training batch on ``surfaces``: Monte Carlo draws with ``seed``, the first
+    ``round(named_fraction * count)`` replaced by named scenarios (cycled; ``named`` adds
+    scenarios by name)."""
+    batch = sample_scenarios(jax.random.PRNGKey(seed), cfg.count, cfg, F_N_static,
+                             surfaces=surfaces)
     n_named = int(round(cfg.named_fraction * cfg.count))
     if n_named == 0:
         return batch
-    _, named = named_batch(cfg, F_N_static)
+    _, named = named_batch(cfg, F_N_static, surfaces, named)
     idx = np.arange(n_named) % named.lam0.shape[0]
     picked = jax.tree_util.tree_map(lambda x: x[idx], named)
     return jax.tree_util.tree_map(lambda x, y: x.at[:n_named].set(y), batch, picked)
 
 
-def heldout_scenarios(cfg, seed: int, F_N_static: float) -> Scenario:
-    """Held-out Monte Carlo scenarios: seed ``seed + heldout_seed_offset``, none named."""
+def heldout_scenarios(cfg, seed: int, F_N_static: float,
+                      surfaces=DEFAULT_SURFACES) -> Scenario:
+    """Held-out Monte Carlo scenarios on ``surfaces``: seed ``seed + heldout_seed_offset``,
+    none named."""
     return sample_scenarios(jax.random.PRNGKey(seed + cfg.heldout_seed_offset), cfg.heldout, cfg,
-                            F_N_static)
+                            F_N_static, surfaces=surfaces)
 
 
 def shard_scenarios(scenarios: Scenario, devices=None) -> Scenario:

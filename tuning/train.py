@@ -29,11 +29,13 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from jglocal.friction import Scenario
+from tuning import requirements as req
 from tuning.config import OptimizerConfig, TunerConfig, dumps_toml
-from tuning.io import load_checkpoint, save_checkpoint, versions, write_history
+from tuning.io import CHECKPOINT, load_checkpoint, save_checkpoint, versions, write_history
 from tuning.objectives import Objective, build
 from tuning.parametrize import TunableParams, WeightSpec, to_weights
 
@@ -46,26 +48,33 @@ __all__ = [
     "init_state",
     "make_step",
     "fit",
+    "training_bounds",
+    "start_params",
     "tuned_weights",
 ]
 
 
 class TrainState(NamedTuple):
     """params: current parameters; opt_state: optax state; step: optimizer steps taken
-    (skipped ones included); skipped: steps whose loss or gradient was not finite."""
+    (skipped ones included); skipped: steps whose loss or gradient was not finite; bounds:
+    ``[R]`` the requirements' bounds in training (data: the no-regret ones are measured at the
+    start; ``inf`` switches a goal off)."""
 
     params: TunableParams
     opt_state: Any
     step: jax.Array
     skipped: jax.Array
+    bounds: jax.Array
 
 
 class StepMetrics(NamedTuple):
-    """Aux outputs of one step: loss, the objective's summaries (its aux NamedTuple),
-    gradient norm, finiteness."""
+    """Aux outputs of one step: loss, the objective's summaries (its aux NamedTuple), the
+    requirements' values ``[R]`` at the parameters before the update, gradient norm,
+    finiteness."""
 
     loss: jax.Array
     aux: Any
+    values: jax.Array
     grad_norm: jax.Array
     finite: jax.Array
 
@@ -95,9 +104,11 @@ def make_optimizer(cfg: OptimizerConfig, total_steps: int) -> optax.GradientTran
     return optax.apply_if_finite(chain, max_consecutive_errors=10**9)
 
 
-def init_state(params: TunableParams, optimizer: optax.GradientTransformation) -> TrainState:
+def init_state(params: TunableParams, optimizer: optax.GradientTransformation,
+               bounds=()) -> TrainState:
     return TrainState(params=params, opt_state=optimizer.init(params),
-                      step=jnp.asarray(0, jnp.int32), skipped=jnp.asarray(0, jnp.int32))
+                      step=jnp.asarray(0, jnp.int32), skipped=jnp.asarray(0, jnp.int32),
+                      bounds=jnp.asarray(bounds, dtype=float).reshape(-1))
 
 
 def make_step(objective: Objective, optimizer: optax.GradientTransformation):
@@ -106,7 +117,8 @@ def make_step(objective: Objective, optimizer: optax.GradientTransformation):
     loss_fn = objective.loss
 
     def step(state: TrainState, scenarios: Scenario):
-        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, scenarios)
+        (loss, (aux, values)), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state.params, scenarios, state.bounds)
         finite = jnp.isfinite(loss) & jnp.all(jnp.asarray(
             [jnp.all(jnp.isfinite(g)) for g in jax.tree_util.tree_leaves(grads)]))
         # A NaN loss with finite gradients must not be applied either: poison the gradient.
@@ -114,9 +126,10 @@ def make_step(objective: Objective, optimizer: optax.GradientTransformation):
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         new_state = TrainState(params=params, opt_state=opt_state, step=state.step + 1,
-                               skipped=state.skipped + (~finite).astype(jnp.int32))
-        metrics = StepMetrics(loss=loss, aux=aux, grad_norm=optax.tree.norm(grads),
-                              finite=finite)
+                               skipped=state.skipped + (~finite).astype(jnp.int32),
+                               bounds=state.bounds)
+        metrics = StepMetrics(loss=loss, aux=aux, values=values,
+                              grad_norm=optax.tree.norm(grads), finite=finite)
         return new_state, metrics
 
     return jax.jit(step)
@@ -137,6 +150,10 @@ class FitResult(NamedTuple):
     stopped_early: bool
     compile_s: float
     run_s: float
+    #: ``(best loss, best parameters)`` of every start (one for a single start).
+    candidates: tuple = ()
+    #: The requirements' bounds in training (``[R]``; measured for the no-regret default).
+    bounds: tuple = ()
 
 
 # ---------------------------------------------------------------------------------- the loop
@@ -199,22 +216,82 @@ def fit(
     whose ``objective_kind`` picks it). With ``out_dir``, checkpoints (every
     ``cfg.checkpoint_every`` steps, at the end and on Ctrl-C) and ``history.csv`` go there;
     ``resume=True`` continues from its checkpoint. ``callback(step, state, row)`` runs after
-    each step (it may raise ``KeyboardInterrupt``, which is handled exactly like Ctrl-C)."""
+    each step (it may raise ``KeyboardInterrupt``, which is handled exactly like Ctrl-C).
+
+    Requirements: their bounds ride in the state (:class:`TrainState`). Without
+    ``[[requirements]]`` (the no-regret default) they are measured first, with one call of the
+    compiled step at the initial weights and every goal off: "no worse than the start" in the
+    training objective's own terms (surrogates on the training scenarios).
+
+    ``cfg.starts > 1`` runs that many starts one after the other (each with its own checkpoint
+    in ``out_dir/start<k>``; ``resume`` continues each where it stopped) and returns the one
+    with the lowest best loss; ``FitResult.candidates`` holds every start's best parameters."""
     objective = build(cfg) if objective is None else objective
     if objective.problem.config != cfg:
         raise ValueError("fit: the objective was built from another config than cfg")
     out = Path(out_dir) if out_dir is not None else None
+    if resume and out is None:
+        raise ValueError("resume needs out_dir")
     problem = objective.problem
-    spec, params0, scenarios = problem.spec, problem.initial_params, problem.training
     optimizer = make_optimizer(cfg.optimizer, cfg.steps)
     step_fn = make_step(objective, optimizer)
-    state = init_state(params0, optimizer)
+    t0 = time.perf_counter()
+    bounds, measured = training_bounds(problem, step_fn, optimizer)
+    first_call_s = time.perf_counter() - t0 if measured else 0.0
+    results = []
+    for k in range(cfg.starts):
+        start_dir = out if (out is None or cfg.starts == 1) else out / f"start{k}"
+        r = _fit_one(cfg, objective, step_fn, optimizer, start_params(problem, k), bounds,
+                     start_dir, resume=resume and (start_dir / CHECKPOINT).exists(),
+                     progress=progress, callback=callback)
+        results.append(r)
+    best = min(results, key=lambda r: r.best_loss if math.isfinite(r.best_loss) else math.inf)
+    candidates = tuple((r.best_loss, r.best_params) for r in results)
+    if out is not None and cfg.starts > 1:
+        write_history(out / "history.csv", best.history)
+    return best._replace(initial_params=problem.initial_params, candidates=candidates,
+                         bounds=tuple(float(b) for b in bounds),
+                         compile_s=best.compile_s + first_call_s)
+
+
+def training_bounds(problem, step_fn, optimizer) -> tuple[np.ndarray, bool]:
+    """``([R] bounds, measured)``: the requirements' bounds in training. User requirements
+    give theirs; the no-regret template's are the values at the initial weights (one call of
+    ``step_fn`` with every goal off), with the peak torque at the robot's limit or above."""
+    reqs = problem.requirements
+    if not problem.no_regret:
+        return np.array([r.bound for r in reqs], dtype=float), False
+    probe = init_state(problem.initial_params, optimizer, np.full(len(reqs), np.inf))
+    _, metrics = step_fn(probe, problem.training)
+    values = np.asarray(jax.device_get(metrics.values), dtype=float)
+    torque_limit = float(problem.config.robot.torque_limit)
+    return req.no_regret_bounds(reqs, values, torque_limit), True
+
+
+def start_params(problem, k: int) -> TunableParams:
+    """Start ``k`` of a multi-start run: the initial weights for ``k = 0``, else seeded uniform
+    perturbations of every log-weight by up to ``+- cfg.start_spread``."""
+    params0 = problem.initial_params
+    if k == 0:
+        return params0
+    cfg = problem.config
+    leaves, treedef = jax.tree_util.tree_flatten(params0)
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed * 7919 + k), len(leaves))
+    moved = [x + cfg.start_spread * jax.random.uniform(key, jnp.shape(x), minval=-1.0,
+                                                       maxval=1.0, dtype=jnp.asarray(x).dtype)
+             for x, key in zip(leaves, keys, strict=True)]
+    return jax.tree_util.tree_unflatten(treedef, moved)
+
+
+def _fit_one(cfg, objective, step_fn, optimizer, params0, bounds, out, *, resume, progress,
+             callback) -> FitResult:
+    """One start of :func:`fit` (the loop; checkpoints in ``out``)."""
+    spec, scenarios = objective.problem.spec, objective.problem.training
+    state = init_state(params0, optimizer, bounds)
     best_params, best_loss, since_best, history = params0, math.inf, 0, []
     fields = ("step", "loss", "best_loss", *objective.aux_fields, "grad_norm", "finite",
               "elapsed_s")
     if resume:
-        if out is None:
-            raise ValueError("resume needs out_dir")
         state, best_params, meta = load_checkpoint(out, state, params0)
         best_loss, since_best, history = meta["best_loss"], meta["since_best"], meta["history"]
     start_step = int(state.step)

@@ -6,12 +6,16 @@ optax ``GradientTransformation`` is a pair of them) built once from a :class:`Pr
 ==============  ==========================================================================
 ``terms``       ``(params, scenario) -> terms``: design, simulate and score one scenario
                 (vmap it over a batch); a NamedTuple with at least ``loss``
-``loss``        ``(params, scenarios) -> (loss, aux)``: the aggregated training loss over a
-                batch (leading axis) and scalar summaries (a NamedTuple: the history columns)
+``loss``        ``(params, scenarios, bounds) -> (loss, (aux, values))``: the aggregated
+                training loss over a batch (leading axis) with the requirements' penalty
+                (``bounds [R]``, None: off), scalar summaries (a NamedTuple: the history
+                columns) and the requirements' values ``[R]``
 ``progress``    ``row -> str``: the objective's part of the progress line, from a history row
 ``curves``      ``(column, label, scale)`` of the history drawn in ``loss.png``
 ``evaluate``    ``(result, say) -> Evaluation``: exact metrics on the held-out scenarios for
                 the weight sets the objective compares (never surrogates)
+``exact``       ``weights -> (held-out values, nominal values)``: the exact requirement
+                metrics of one more weight set (a candidate the verdict considers)
 ``report``      ``(out, result, evaluation) -> files``: ``gains.json``, tables and figures
 ==============  ==========================================================================
 
@@ -30,10 +34,12 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from jglocal import friction, regulation
 from jglocal.friction import Scenario
-from jglocal.params import Plant, Weights, default_plant, static_normal_load
+from jglocal.params import Plant, Weights, design_plant, static_normal_load
 from tuning.config import TunerConfig, initial_weights
 from tuning.parametrize import TunableParams, WeightSpec, init_params
+from tuning.requirements import no_regret_template
 from tuning.scenarios import heldout_scenarios, shard_scenarios, training_scenarios
 
 __all__ = ["Problem", "Objective", "Evaluation", "build_problem", "aggregate", "aggregate_of"]
@@ -43,7 +49,11 @@ class Problem(NamedTuple):
     """What a run derives from its config before any objective is involved (built once by
     :func:`build_problem` and passed on): the config, the nominal design plant, the weight
     parametrization, the starting parameters, the training scenarios (sharded over the
-    visible devices) and the held-out scenarios (another seed)."""
+    visible devices), the held-out scenarios (another seed), the scenario that is the nominal
+    plant itself (``with_scenario(nominal, nominal_scenario) == nominal``), the Sec. V
+    references ``x* [N, 4]`` scaled to the robot (``[targets]``, D7), and the requirements
+    (``[[requirements]]``; when none are given, the no-regret template of
+    :func:`tuning.requirements.no_regret_template`, ``no_regret = True``)."""
 
     config: TunerConfig
     nominal: Plant
@@ -51,13 +61,19 @@ class Problem(NamedTuple):
     initial_params: TunableParams
     training: Scenario
     heldout: Scenario
+    nominal_scenario: Scenario
+    targets: Array
+    requirements: tuple
+    no_regret: bool
 
 
 class Evaluation(NamedTuple):
     """Exact held-out evaluation: the weight sets compared (``{name: Weights}``, ``"tuned"``
     and ``"initial"`` among them), the per-scenario metrics of each (``results``), summary
     rows (``heldout_summary.json``), the text table, objective-specific records for
-    ``gains.json`` (``extra``) and the wall time (s)."""
+    ``gains.json`` (``extra``), the wall time (s), and for each weight set the exact
+    requirement values ``(held-out {metric: [S, ...]}, nominal {metric: ...})``
+    (``requirement_values``, what the verdict reads)."""
 
     weights: dict[str, Weights]
     results: dict[str, Any]
@@ -65,6 +81,7 @@ class Evaluation(NamedTuple):
     table: str
     extra: dict
     seconds: float
+    requirement_values: dict
 
 
 class Objective(NamedTuple):
@@ -79,22 +96,35 @@ class Objective(NamedTuple):
     progress: Callable[[dict], str]
     curves: tuple[tuple[str, str, float], ...]
     evaluate: Callable[..., Evaluation]
+    exact: Callable[[Weights], tuple[dict, dict]]
     report: Callable[..., tuple[str, ...]]
 
 
 def build_problem(cfg: TunerConfig, nominal: Plant | None = None, *,
                   default_init: str = "fig5") -> Problem:
-    """The :class:`Problem` of ``cfg`` (``nominal`` defaults to the D8 plant,
-    ``docs/design.md#D8``); ``default_init`` resolves ``weights.init = "auto"``."""
-    nominal = default_plant() if nominal is None else nominal
+    """The :class:`Problem` of ``cfg``: the design plant of ``[robot]`` on ``road.surface`` at
+    ``road.slip`` (:func:`jglocal.params.design_plant`; the defaults give the D8 plant) unless
+    ``nominal`` is given, and scenarios on ``road.surfaces``; ``default_init`` resolves
+    ``weights.init = "auto"``."""
+    if nominal is None:
+        nominal = design_plant(cfg.robot.robot(), cfg.road.surface, cfg.road.slip)
     spec = WeightSpec(sharing=cfg.weights.sharing, q_form=cfg.weights.q_form,
                       num_wheels=nominal.num_wheels)
     F_N = static_normal_load(nominal.vehicle.m, nominal.num_wheels)
+    road = cfg.road
+    force = cfg.targets.force_N if cfg.targets.force_N > 0 else \
+        cfg.targets.fraction * regulation.friction_limit(nominal, road.surface)
+    reqs = cfg.requirements
     return Problem(
         config=cfg, nominal=nominal, spec=spec,
         initial_params=init_params(initial_weights(cfg, default_init), spec),
-        training=shard_scenarios(training_scenarios(cfg.scenarios, cfg.seed, F_N)),
-        heldout=heldout_scenarios(cfg.scenarios, cfg.seed, F_N),
+        training=shard_scenarios(training_scenarios(cfg.scenarios, cfg.seed, F_N, road.surfaces,
+                                                    road.named)),
+        heldout=heldout_scenarios(cfg.scenarios, cfg.seed, F_N, road.surfaces),
+        nominal_scenario=friction.scenario(road.surface, F_N=F_N, lam0=road.slip),
+        targets=regulation.targets(nominal.num_wheels, force, cfg.targets.slip),
+        requirements=reqs if reqs else no_regret_template(cfg.objective_kind),
+        no_regret=not reqs,
     )
 
 

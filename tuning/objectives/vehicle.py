@@ -46,6 +46,7 @@ from jglocal.params import Plant, Vehicle, Weights, static_normal_load
 from jglocal.upper import default_tracking
 from jglocal.vehicle import Road, rest_state, road_from_scenario, uniform_road
 from tuning import report
+from tuning import requirements as req
 from tuning.config import TunerConfig
 from tuning.objectives.base import Evaluation, Objective, Problem, aggregate_of
 from tuning.parametrize import TunableParams, to_weights
@@ -70,19 +71,39 @@ class VehicleAux(NamedTuple):
     slip_ratio: Array
     rms_torque: Array
     step_ratio: Array
+    requirements: Array
     failed: Array
 
 
 class VehicleTerms(NamedTuple):
     """Per-scenario terms: RMS path error (m), RMS heading error (rad), soft peak slip ratio,
-    RMS torque (N m), run or design failed, and the scenario's loss (soft + hard)."""
+    RMS torque (N m), soft maxima over time of the path error (m), of ``|sin(heading error)|``
+    and of ``|T|`` over wheels (N m), run or design failed, and the scenario's loss."""
 
     path: Array
     heading: Array
     slip_peak: Array
     rms_torque: Array
+    max_path: Array
+    max_heading: Array
+    peak_torque: Array
     failed: Array
     loss: Array
+
+
+def requirement_values(t: VehicleTerms) -> dict:
+    """Per-scenario values of the vehicle requirement metrics (surrogates in training; the
+    units of the exact :class:`~jglocal.closed_loop.RunMetrics`, scaled to mm and mrad)."""
+    return {"path_error_mm": 1e3 * t.path, "max_path_error_mm": 1e3 * t.max_path,
+            "heading_error_mrad": 1e3 * t.max_heading, "peak_torque_Nm": t.peak_torque}
+
+
+def exact_requirement_values(res: dict) -> dict:
+    """The same metrics, exact, from :func:`evaluate_weights`' per-scenario results."""
+    return {"path_error_mm": 1e3 * np.asarray(res["rms_path_error"]),
+            "max_path_error_mm": 1e3 * np.asarray(res["max_path_error"]),
+            "heading_error_mrad": 1e3 * np.asarray(res["max_heading_error"]),
+            "peak_torque_Nm": np.asarray(res["peak_torque"])}
 
 
 class VehicleSetup(NamedTuple):
@@ -93,15 +114,19 @@ class VehicleSetup(NamedTuple):
     x0: Array
     nominal_road: Road
     num_steps: int
+    tau: float = 0.01
 
 
 def vehicle_setup(cfg: TunerConfig, vehicle: Vehicle) -> VehicleSetup:
     """Maneuver, start state and step count of ``cfg.vehicle`` for ``vehicle`` (the design
-    plant's: one description of the robot serves both layers)."""
+    plant's: one description of the robot serves both layers); the plant's tire lag is the
+    robot's ``tau_x`` and the nominal road is ``road.surface``."""
     traj = trajectory.maneuver(cfg.vehicle.maneuver)
     num_steps = closed_loop.num_steps_for(traj, cfg.vehicle.dt)
+    tau = float(cfg.robot.tire_lag[0])
     return VehicleSetup(traj=traj, vehicle=vehicle, x0=rest_state(),
-                        nominal_road=uniform_road("dry_concrete", vehicle), num_steps=num_steps)
+                        nominal_road=uniform_road(cfg.road.surface, vehicle, tau=tau),
+                        num_steps=num_steps, tau=tau)
 
 
 def spectral_radius_estimate(A: Array, power: int = 64) -> Array:
@@ -127,7 +152,7 @@ def _controller(weights, gain: Array, nominal: Plant, belief: Road,
     """The fixed-design controller with lower-layer ``gain`` and the road ``belief``."""
     return closed_loop.Controller(
         tracking=default_tracking(), gain=gain, weights=weights, design_plant=nominal,
-        torque_limit=jnp.asarray(cfg.vehicle.torque_limit, dtype=float), belief=belief,
+        torque_limit=jnp.asarray(cfg.robot.torque_limit, dtype=float), belief=belief,
     )
 
 
@@ -138,7 +163,7 @@ def _soft_max(x: Array, temperature: float) -> Array:
 def _terms(weights: Weights, gain: Array, dstatus: Array, scenario: Scenario,
            problem: Problem, setup: VehicleSetup) -> VehicleTerms:
     vc = problem.config.vehicle
-    road = road_from_scenario(scenario)
+    road = road_from_scenario(scenario, setup.tau)
     belief = road if vc.belief == "true" else setup.nominal_road
     ctrl = _controller(weights, gain, problem.nominal, belief, problem.config)
     run = closed_loop.simulate_core(setup.x0, setup.traj, setup.vehicle, road, ctrl,
@@ -155,8 +180,11 @@ def _terms(weights: Weights, gain: Array, dstatus: Array, scenario: Scenario,
             + vc.torque_weight * rms_torque / vc.torque_scale)
     hard = vc.slip_weight * jax.nn.softplus((slip_peak - vc.slip_limit) / 0.1)
     failed = (run.status != 0) | (dstatus != 0)
-    return VehicleTerms(path=path, heading=heading, slip_peak=slip_peak, rms_torque=rms_torque,
-                        failed=failed, loss=soft + hard)
+    return VehicleTerms(
+        path=path, heading=heading, slip_peak=slip_peak, rms_torque=rms_torque,
+        max_path=_soft_max(jnp.sqrt(jnp.sum(e * e, axis=-1) + 1e-12), 1e-4),
+        max_heading=_soft_max(jnp.abs(jnp.sin(dphi)), 1e-5),
+        peak_torque=_soft_max(jnp.abs(run.torque), 0.01), failed=failed, loss=soft + hard)
 
 
 def _design(params: TunableParams, problem: Problem):
@@ -166,8 +194,10 @@ def _design(params: TunableParams, problem: Problem):
 
 
 def vehicle_loss(params: TunableParams, scenarios: Scenario, problem: Problem,
-                 setup: VehicleSetup) -> tuple[Array, VehicleAux]:
-    """Aggregated vehicle loss over a batch of scenarios and its summaries."""
+                 setup: VehicleSetup, bounds: Array | None = None
+                 ) -> tuple[Array, tuple[VehicleAux, Array]]:
+    """Aggregated vehicle loss over a batch of scenarios plus the requirements' penalty
+    (``bounds [R]``; none: no penalty), its summaries and the requirements' values ``[R]``."""
     cfg = problem.config
     weights, gain, dstatus, A_cl = _design(params, problem)
     ratio_dt = cfg.vehicle.dt * spectral_radius_estimate(A_cl)
@@ -175,12 +205,21 @@ def vehicle_loss(params: TunableParams, scenarios: Scenario, problem: Problem,
     # 3.45), steep above it.
     step_penalty = cfg.objective.penalty_weight * jax.nn.softplus(
         (ratio_dt - closed_loop.MAX_STEP_RATIO) / 0.05)
-    t = jax.vmap(lambda s: _terms(weights, gain, dstatus, s, problem, setup))(scenarios)
+    batch = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]),
+                                   problem.nominal_scenario, scenarios)
+    t = jax.vmap(lambda s: _terms(weights, gain, dstatus, s, problem, setup))(batch)
+    nominal = jax.tree_util.tree_map(lambda a: a[0], t)
+    t = jax.tree_util.tree_map(lambda a: a[1:], t)
+    values = req.values_of(problem.requirements, requirement_values(t),
+                           requirement_values(nominal), jnp)
+    if bounds is None or jnp.shape(bounds)[0] == 0:  # no bounds (yet): every goal off
+        bounds = jnp.full((len(problem.requirements),), jnp.inf)
+    hard, soft = req.penalty(problem.requirements, values, bounds, cfg.objective.penalty_weight)
     aux = VehicleAux(path_mm=1e3 * jnp.mean(t.path), worst_path_mm=1e3 * jnp.max(t.path),
                      heading_mrad=1e3 * jnp.mean(t.heading), slip_ratio=jnp.mean(t.slip_peak),
                      rms_torque=jnp.mean(t.rms_torque), step_ratio=ratio_dt,
-                     failed=jnp.sum(t.failed))
-    return aggregate_of(cfg, t.loss) + step_penalty, aux
+                     requirements=hard, failed=jnp.sum(t.failed))
+    return aggregate_of(cfg, t.loss) + step_penalty + hard + soft, (aux, values)
 
 
 # ------------------------------------------------------------------ held-out exact evaluation
@@ -201,14 +240,14 @@ NAMED_ROADS = ("uniform_dry_concrete", "uniform_ice", "split_left_ice")
 def _eval_controller(weights: Weights, cfg: TunerConfig, setup: VehicleSetup,
                      nominal: Plant) -> closed_loop.Controller:
     return closed_loop.make_controller(weights, setup.nominal_road, design_plant=nominal,
-                                       torque_limit=cfg.vehicle.torque_limit)
+                                       torque_limit=cfg.robot.torque_limit)
 
 
 def evaluate_weights(weights: Weights, scenarios: Scenario, cfg: TunerConfig,
                      setup: VehicleSetup, nominal: Plant, progress=None) -> dict:
     """Exact metrics of ``cfg.vehicle``'s maneuver for each scenario: a dict of numpy ``[S]``
     arrays (the :class:`~jglocal.closed_loop.RunMetrics` fields and ``status``)."""
-    roads = jax.vmap(road_from_scenario)(scenarios)
+    roads = jax.vmap(lambda sc: road_from_scenario(sc, setup.tau))(scenarios)
     metrics, status = closed_loop.simulate_many(
         setup.x0, setup.traj, setup.vehicle, roads,
         _eval_controller(weights, cfg, setup, nominal), dt=cfg.vehicle.dt,
@@ -252,23 +291,45 @@ def format_vehicle_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def evaluate_with_nominal(problem: Problem, setup: VehicleSetup, weights: Weights
+                          ) -> tuple[dict, dict]:
+    """:func:`evaluate_weights` on the held-out batch with the nominal road riding first:
+    ``(held-out results, nominal results)`` (the nominal one's arrays have one entry)."""
+    batch = jax.tree_util.tree_map(lambda a, b: np.concatenate([np.asarray(a)[None],
+                                                                np.asarray(b)]),
+                                   problem.nominal_scenario, problem.heldout)
+    res = evaluate_weights(weights, batch, problem.config, setup, problem.nominal)
+    return ({k: np.asarray(v)[1:] for k, v in res.items()},
+            {k: np.asarray(v)[:1] for k, v in res.items()})
+
+
+def exact_values(problem: Problem, setup: VehicleSetup, weights: Weights) -> tuple[dict, dict]:
+    """The exact requirement values of ``weights`` (held-out per scenario, nominal)."""
+    held, nom = evaluate_with_nominal(problem, setup, weights)
+    return (exact_requirement_values(held),
+            {k: v[0] for k, v in exact_requirement_values(nom).items()})
+
+
 def _evaluate(problem: Problem, setup: VehicleSetup, result, say=print) -> Evaluation:
     cfg = problem.config
     t0 = time.perf_counter()
     weights = {"initial": to_weights(result.initial_params, problem.spec),
                "fig4": jglocal.paper_weights("fig4"),
                "tuned": to_weights(result.best_params, problem.spec)}
-    results = {}
+    results, values = {}, {}
     for name, w in weights.items():
         say(f"tune-gains: held-out {name} ({cfg.scenarios.heldout} scenarios)")
-        results[name] = evaluate_weights(w, problem.heldout, cfg, setup, problem.nominal)
+        held, nom = evaluate_with_nominal(problem, setup, w)
+        results[name] = held
+        values[name] = (exact_requirement_values(held),
+                        {k: v[0] for k, v in exact_requirement_values(nom).items()})
     rows = vehicle_summary(results)
     say(f"tune-gains: held-out evaluation ({cfg.scenarios.heldout} scenarios, seed "
         f"{cfg.seed + cfg.scenarios.heldout_seed_offset}, exact metrics, maneuver "
         f"{cfg.vehicle.maneuver}) in {time.perf_counter() - t0:.1f} s")
     return Evaluation(weights=weights, results=results, rows=rows,
                       table=format_vehicle_table(rows), extra={},
-                      seconds=time.perf_counter() - t0)
+                      seconds=time.perf_counter() - t0, requirement_values=values)
 
 
 # ------------------------------------------------------------------------------------ figures
@@ -281,7 +342,7 @@ def plot_vehicle_paths(weights: dict[str, Weights], cfg: TunerConfig, setup: Veh
     fig, axes = plt.subplots(2, len(NAMED_ROADS), figsize=(5 * len(NAMED_ROADS), 8))
     summary = {}
     for col, road_name in enumerate(NAMED_ROADS):
-        road = road_from_scenario(named[road_name])
+        road = road_from_scenario(named[road_name], setup.tau)
         ax_p, ax_s = axes[0, col], axes[1, col]
         for k, (name, w) in enumerate(weights.items()):
             ctrl = _eval_controller(w, cfg, setup, nominal)
@@ -360,8 +421,8 @@ def build(problem: Problem) -> Objective:
         weights, gain, dstatus, _ = _design(params, problem)
         return _terms(weights, gain, dstatus, scenario, problem, setup)
 
-    def loss(params, scenarios):
-        return vehicle_loss(params, scenarios, problem, setup)
+    def loss(params, scenarios, bounds=None):
+        return vehicle_loss(params, scenarios, problem, setup, bounds)
 
     obj = Objective(
         name=NAME, problem=problem, terms=terms, loss=loss, aux_fields=VehicleAux._fields,
@@ -371,6 +432,7 @@ def build(problem: Problem) -> Objective:
                 ("slip_ratio", "soft peak slip / friction-peak slip (-)", 1.0),
                 ("rms_torque", "mean RMS torque (N m)", 1.0)),
         evaluate=lambda result, say=print: _evaluate(problem, setup, result, say),
+        exact=lambda weights: exact_values(problem, setup, weights),
         report=lambda out, result, ev: _report(problem, setup, obj, Path(out), result, ev),
     )
     return obj
