@@ -1,4 +1,4 @@
-"""Core benchmark: batched CARE throughput and the cost of a gradient (issue: Performance).
+"""Core benchmark: batched CARE throughput and the cost of a gradient.
 
 Prints, each as a ratio against a baseline measured in the same run (machines are noisy):
 

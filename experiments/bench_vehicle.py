@@ -1,4 +1,4 @@
-"""Vehicle benchmark: simulated vehicle-seconds per wall-second (issue: Performance).
+"""Vehicle benchmark: simulated vehicle-seconds per wall-second.
 
 Measures, in one run and each as a ratio against a baseline timed in the same run (the
 machine is shared and noisy):

@@ -13,7 +13,16 @@ import json
 import time
 from pathlib import Path
 
-__all__ = ["parser", "write_json", "pyplot", "save_figure", "median_time"]
+__all__ = ["parser", "write_json", "write_csv", "pyplot", "save_figure", "median_time"]
+
+
+def _plain_warnings() -> None:  # expected warnings as one plain line (jglocal.runtime)
+    from jglocal import runtime
+
+    runtime.plain_warnings()
+
+
+_plain_warnings()
 
 
 def parser(doc: str, quick_help: str, *, out_required: bool = True,
@@ -35,6 +44,19 @@ def write_json(path: Path, data, **kwargs) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=2, **kwargs) + "\n")
+    return path
+
+
+def write_csv(path: Path, rows: list[dict]) -> Path:
+    """``rows`` (dicts with the same keys) as CSV at ``path``."""
+    import csv
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
     return path
 
 

@@ -46,7 +46,6 @@ Usage::
 
 from __future__ import annotations
 
-import csv
 import sys
 import time
 from pathlib import Path
@@ -177,10 +176,7 @@ def compare_lower_layers(records: list[dict], maneuvers) -> list[dict]:
 
 def write_tables(out: Path, records, comparison, dt_rows, dt: float) -> None:
     common.write_json(out / "maneuvers_metrics.json", records)
-    with open(out / "maneuvers_metrics.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(records[0]))
-        writer.writeheader()
-        writer.writerows(records)
+    common.write_csv(out / "maneuvers_metrics.csv", records)
     common.write_json(out / "maneuvers_lower_layer.json", {
         "note": "scheduled / fixed lower layer, same maneuver, surface and vehicle weights; "
                 f"scheduled redesigns every {SCHEDULE_EVERY} steps of {dt} s",

@@ -19,7 +19,6 @@ Usage::
 
 from __future__ import annotations
 
-import csv
 import sys
 import time
 from pathlib import Path
@@ -91,10 +90,7 @@ def plot_figure(r, name: str, path: Path, zoom_ms: float) -> None:
 def write_outputs(out: Path, records: list[dict], diagnostics: dict) -> None:
     common.write_json(out / "section5_metrics.json", records)
     common.write_json(out / "section5_diagnostics.json", diagnostics)
-    with open(out / "section5_metrics.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(records[0]))
-        writer.writeheader()
-        writer.writerows(records)
+    common.write_csv(out / "section5_metrics.csv", records)
 
 
 def print_table(records: list[dict], diagnostics: dict) -> None:

@@ -48,7 +48,6 @@ Usage::
 
 from __future__ import annotations
 
-import csv
 import json
 import sys
 import time
@@ -486,10 +485,7 @@ def plot_mirror(runs, controllers, path: Path) -> None:
 def write_outputs(out: Path, result: dict, records: list[dict], runs: dict, weights) -> None:
     common.write_json(out / "split_friction_verdict.json", result)
     common.write_json(out / "split_friction_metrics.json", records)
-    with open(out / "split_friction_metrics.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(records[0]))
-        writer.writeheader()
-        writer.writerows(records)
+    common.write_csv(out / "split_friction_metrics.csv", records)
     plotted = [c for c in PLOTTED if c in weights]
     plot_yaw(runs, plotted, out / "split_friction_yaw.png")
     plot_path(runs, plotted, out / "split_friction_path.png", cl.DEFAULT_DT)

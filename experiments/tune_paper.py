@@ -36,7 +36,6 @@ Usage::
 
 from __future__ import annotations
 
-import csv
 import sys
 import time
 from pathlib import Path
@@ -87,11 +86,14 @@ def build_parser():
 
 
 def run_config(args, parser) -> tuple[TunerConfig, dict]:
-    """The default tuner config with this run's sizes and seed, starting from Fig. 5."""
+    """The default tuner config (without the no-regret guards) with this run's sizes and seed,
+    starting from Fig. 5."""
     size = dict(QUICK if args.quick else FULL)
     size.update({k: getattr(args, k) for k in size if getattr(args, k) is not None})
     data = config_to_dict(TunerConfig())  # the default distribution, objective and optimizer
-    data.update(seed=args.seed, steps=size["steps"])
+    # The objective's own trade-offs, unguarded: the no-regret guards of tune-gains would keep
+    # every metric at the start's (README, "What the default run decides").
+    data.update(seed=args.seed, steps=size["steps"], no_regret=False)
     data["weights"]["init"] = "fig5"
     data["scenarios"].update(count=size["count"], heldout=size["heldout"])
     try:
@@ -206,16 +208,9 @@ def plot_loss(fits: dict, path: Path, count: int) -> None:
 
 
 # ------------------------------------------------------------------------------------ output
-def write_csv(path: Path, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 def write_tables(out: Path, rows: list[dict], cfg: TunerConfig) -> None:
     common.write_json(out / "tune_paper_table.json", rows)
-    write_csv(out / "tune_paper_table.csv", rows)
+    common.write_csv(out / "tune_paper_table.csv", rows)
     caption = (f"Exact metrics on {cfg.scenarios.heldout} held-out friction scenarios (seed "
                f"{heldout_seed(cfg)}), {PLANT_NOTE}. Wheels of a class pooled; lower is better.")
     (out / "tune_paper_table.md").write_text(ev.markdown_table(rows, caption))

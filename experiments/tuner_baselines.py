@@ -34,7 +34,6 @@ Usage::
 
 from __future__ import annotations
 
-import csv
 import math
 import sys
 import time
@@ -263,13 +262,6 @@ def run_methods(t: Tuners, S: int, budget: float, sigma: float, seed: int,
 
 
 # ------------------------------------------------------------------------------------ output
-def write_csv(path: Path, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-
-
 def print_summary(rows: list[dict], cost: dict, budget: float, compile_s: float, S: int,
                   P: int, loss0: float, out: Path) -> None:
     print(f"Tuners at equal wall clock ({budget:g} s each, compile excluded: {compile_s:.1f} s "
@@ -317,7 +309,7 @@ def main(argv=None) -> int:
         "final": rows,
     }
     common.write_json(args.out / "tuner_baselines.json", data, allow_nan=True)
-    write_csv(args.out / "tuner_baselines.csv", rows)
+    common.write_csv(args.out / "tuner_baselines.csv", rows)
     plot_curves(curves, S, budget, args.out / "tuner_baselines.png")
     print_summary(rows, cost, budget, compile_s, S, P, loss0, args.out)
     return 0

@@ -338,8 +338,8 @@ def run_metrics(run: VehicleRun) -> RunMetrics:
     )
 
 
-#: Default torque limit per wheel [N m]: 1.4x what the peak friction on dry concrete can take
-#: (r sin(alpha) mu_peak F_N = 0.05 * 0.707 * 1.0 * 122.6 = 4.3 N m).
+#: Default torque limit per wheel [N m]: 1.27x what the peak friction on dry concrete can react
+#: (r sin(alpha) mu_peak F_N = 0.05 * 0.707 * 1.090 * 122.6 = 4.7 N m; D14).
 DEFAULT_TORQUE_LIMIT = 6.0
 
 

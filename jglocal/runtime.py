@@ -16,7 +16,7 @@ import os
 
 import jax
 
-__all__ = ["configure", "CPU_SCHEDULER_FLAG"]
+__all__ = ["configure", "plain_warnings", "CPU_SCHEDULER_FLAG"]
 
 CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 
@@ -29,3 +29,15 @@ def configure(*, x64: bool = True, cpu_scheduler_workaround: bool = True) -> Non
             os.environ["XLA_FLAGS"] = f"{flags} {CPU_SCHEDULER_FLAG}".strip()
     if x64:
         jax.config.update("jax_enable_x64", True)
+
+
+def plain_warnings() -> None:
+    """Print warnings as one plain line, ``warning: <message>``, without the category and the
+    source path (for command-line tools, where an expected warning, such as a deliberately
+    unresolved design flagged STEP_TOO_LONG in a comparison, is information, not a bug)."""
+    import warnings
+
+    def one_line(message, category, filename, lineno, line=None):
+        return f"warning: {message}\n"
+
+    warnings.formatwarning = one_line

@@ -4,6 +4,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -61,3 +62,35 @@ def test_readme_config_block_is_the_embedded_default():
     blocks = re.findall(r"```toml\n(.*?)```", README.read_text(), flags=re.S)
     assert blocks, "README shows no TOML defaults"
     assert config_from_dict(tomllib.loads(blocks[0])) == TunerConfig()
+
+
+def test_readme_tune_your_own_robot_walkthrough_runs(tmp_path, capsys):
+    """The walkthrough's robot.toml and command, on a small budget (3 steps, 4 training and 8
+    held-out scenarios): the robot and road reach the design, the scenarios stay on the listed
+    surfaces, and the verdict decides the exit status."""
+    import json
+    import tomllib
+
+    from tuning import cli
+
+    section = README.read_text().split("## Tune your own robot", 1)[1].split("\n## ", 1)[0]
+    toml = re.findall(r"```toml\n(.*?)```", section, flags=re.S)[0]
+    assert "wet_asphalt" in toml and tomllib.loads(toml)["robot"]["mass"] == 20.0
+    (tmp_path / "robot.toml").write_text(toml)
+    command = re.findall(r"`(tune-gains --config robot.toml --out [^`]+)`", section)[0]
+    argv = command.split()[1:]
+    argv[argv.index("--out") + 1] = str(tmp_path / "my-robot")
+    argv[argv.index("--config") + 1] = str(tmp_path / "robot.toml")
+    rc = cli.main([*argv, "--steps", "3", "--scenarios", "4", "--heldout", "8", "--quiet"])
+    out = tmp_path / "my-robot"
+    verdict = json.loads((out / "requirements.json").read_text())
+    assert rc == (0 if verdict["all_hard_met"] else 3)
+    assert [r["metric"] for r in verdict["rows"]] == ["overshoot_pct", "decay_rate"]
+    assert verdict["summary"] in capsys.readouterr().err
+    gains = json.loads((out / "gains.json").read_text())
+    assert gains["robot"]["mass"] == 20.0 and gains["robot"]["wheel_radius"] == 0.04
+    plant = gains["plant"]
+    assert plant["m_kg"] == 20.0 and plant["surface"] == "wet_asphalt"
+    assert plant["normal_load_N"] == pytest.approx(20 * 9.81 / 4)
+    assert plant["targets_x_star"][1][0] == pytest.approx(58.8, abs=0.1)  # not 200 N
+    assert gains["config"]["road"]["surfaces"] == ["wet_asphalt", "wet_cobblestone", "snow"]

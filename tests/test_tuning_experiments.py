@@ -116,3 +116,17 @@ def test_tuner_baselines_quick(tmp_path):
     assert data["cost"]["grad_over_forward"] > 0
     assert_png(tmp_path / "tuner_baselines.png")
     assert "best loss" in proc.stdout
+
+
+def test_pareto_quick(tmp_path):
+    """Two balances, the default balance and the paper's weights, all measured on held-out
+    scenarios; the figure is written."""
+    run_script("pareto.py", tmp_path)
+    data = json.loads((tmp_path / "pareto.json").read_text())
+    assert (data["x"], data["y"]) == ("rise_time_ms", "overshoot_pct")
+    labels = [p["label"] for p in data["points"]]
+    assert labels == ["w = 0.25", "w = 0.75", "default tuned", "paper fig4", "paper fig5"]
+    for p in data["points"]:
+        assert math.isfinite(p["rise_time_ms"]) and p["rise_time_ms"] > 0, p
+        assert math.isfinite(p["overshoot_pct"]) and p["overshoot_pct"] >= 0, p
+    assert_png(tmp_path / "pareto.png")

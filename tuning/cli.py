@@ -136,6 +136,7 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     runtime.configure()  # float64 and the XLA CPU workaround, before any computation
+    runtime.plain_warnings()
 
     from tuning.config import ConfigError
 

@@ -60,10 +60,22 @@ class WeightsConfig:
 DEFAULT_SURFACES = ("dry_concrete", "dry_asphalt", "wet_asphalt", "wet_cobblestone", "snow", "ice")
 
 
-@dataclass(frozen=True)
-class RobotConfig:
-    """The robot (:class:`jglocal.params.Robot`; SI units). Every key is optional; the defaults
-    are the default plant and vehicle (docs/design.md#D8, D14), a 50 kg platform.
+def _robot_as_robot(self):
+    """As a :class:`jglocal.params.Robot`."""
+    from jglocal.params import Robot
+
+    return Robot(**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+
+
+def _robot_config_class():
+    """``RobotConfig``: the fields and defaults of :class:`jglocal.params.Robot` (one list of
+    robot keys, the library's), as a frozen dataclass section."""
+    from jglocal.params import Robot
+
+    fields = [(name, type(default), field(default=default))
+              for name, default in Robot._field_defaults.items()]
+    doc = """The robot (:class:`jglocal.params.Robot`; SI units). Every key is optional; the
+    defaults are the default plant and vehicle (docs/design.md#D8, D14), a 50 kg platform.
 
     mass (kg); yaw_inertia (kg m^2; when not given, a uniform plate over the wheel contact
     points of the given mass and size, ``m ((2 l_x)^2 + (2 l_y)^2) / 12``); wheel_radius (m);
@@ -72,24 +84,12 @@ class RobotConfig:
     ``[tau_x, tau_y]`` (s); wheel_speed (rad/s, the design operating point); torque_limit
     (N m per wheel).
     """
+    return dataclasses.make_dataclass("RobotConfig", fields, frozen=True,
+                                      namespace={"robot": _robot_as_robot, "__doc__": doc,
+                                                 "__module__": __name__})
 
-    mass: float = 50.0
-    yaw_inertia: float = 50.0 * (0.5 ** 2 + 0.4 ** 2) / 12.0
-    wheel_radius: float = 0.05
-    wheel_inertia: float = 0.005
-    half_length: float = 0.25
-    half_width: float = 0.20
-    cg_height: float = 0.0
-    roller_angle: float = 0.7853981633974483
-    tire_lag: tuple[float, float] = (0.01, 0.02)
-    wheel_speed: float = 20.0
-    torque_limit: float = 6.0
 
-    def robot(self):
-        """As a :class:`jglocal.params.Robot`."""
-        from jglocal.params import Robot
-
-        return Robot(**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+RobotConfig = _robot_config_class()
 
 
 @dataclass(frozen=True)
@@ -154,7 +154,10 @@ class ObjectiveConfig:
     rise/overshoot/settling/torque weights and scales: soft goals on the Sec. V responses of
     F_x and F_y of all wheels; ``torque`` is a soft peak |T| (N m);
     overshoot_cap_pct, margin: hard goals, overshoot <= cap and spectral abscissa <= -margin
-    (rad/s), each ``penalty_weight * softplus(violation / scale)``;
+    (rad/s), each ``penalty_weight * softplus(violation / scale)``; ``penalty_weight`` also
+    weighs the hard requirements' exact penalty;
+    guard_margin: the no-regret guards in training are the initial values tightened by this
+    fraction (0: exactly "no worse"; a margin leaves room for the surrogates' error);
     aggregate: ``"mean"``, ``"worst"`` (soft max with ``worst_temperature``) or ``"cvar"`` (mean
     of the worst ``1 - cvar_alpha`` fraction);
     temperature: surrogate temperature (normalized response units, D9);
@@ -176,6 +179,7 @@ class ObjectiveConfig:
     overshoot_cap_pct: float = 100.0
     margin: float = 10.0
     penalty_weight: float = 10.0
+    guard_margin: float = 0.0
     aggregate: str = "mean"
     cvar_alpha: float = 0.8
     worst_temperature: float = 0.5
@@ -245,6 +249,9 @@ class TunerConfig:
     #: ``[[requirements]]`` (:class:`tuning.requirements.Requirement`); none: the no-regret
     #: default (no metric ends worse than with the initial weights).
     requirements: tuple = ()
+    #: With no requirements: guard every metric with "no worse than the initial weights"
+    #: (false: no guard at all, e.g. to trace a trade-off curve).
+    no_regret: bool = True
     #: Independent starts of the optimizer (``--starts``): the first from the initial weights,
     #: the others from seeded perturbations of them (log-weights +- ``start_spread``).
     starts: int = 1
@@ -291,6 +298,7 @@ _NON_NEGATIVE = {
     "seed", "scenarios.load_transfer", "scenarios.named_fraction", "scenarios.heldout_seed_offset",
     "objective.rise_weight", "objective.overshoot_weight", "objective.settling_weight",
     "objective.torque_weight", "objective.margin", "objective.penalty_weight",
+    "objective.guard_margin",
     "optimizer.warmup_steps", "optimizer.min_delta", "targets.force_N",
     "vehicle.path_weight", "vehicle.heading_weight",
     "vehicle.torque_weight", "vehicle.slip_weight",

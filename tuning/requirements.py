@@ -222,7 +222,8 @@ def no_regret_template(kind: str) -> tuple[Requirement, ...]:
     return tuple(reqs)
 
 
-def no_regret_bounds(template, initial_values, torque_limit: float) -> np.ndarray:
+def no_regret_bounds(template, initial_values, torque_limit: float,
+                     margin: float = 0.0) -> np.ndarray:
     """Bounds of the no-regret ``template``: the initial weights' values (``[R]``, surrogates
     in training, exact in the verdict), except the peak torque: the robot's limit, or the
     initial peak where that is higher (so the initial weights meet every default goal)."""
@@ -230,6 +231,8 @@ def no_regret_bounds(template, initial_values, torque_limit: float) -> np.ndarra
     for k, req in enumerate(template):
         if req.metric == "peak_torque_Nm":
             bounds[k] = max(float(torque_limit), bounds[k])
+        else:  # tighter by ``margin`` (training keeps a safety margin for the exact verdict)
+            bounds[k] -= (1.0 if req.sense == "max" else -1.0) * margin * abs(bounds[k])
     return bounds
 
 
@@ -342,9 +345,10 @@ def _verdict_of(reqs, evaluation, tuned_values=None) -> Verdict:
 
 def judge(objective, result, evaluation, say=print) -> Judgement:
     """The verdict of a run on the held-out evaluation. Under the no-regret default, tuned
-    weights that break a guarded metric are not returned: the best other candidate (the other
-    starts' best parameters, by training loss) that meets every goal is, or the initial weights
-    at worst; the run says which. With user requirements the tuned weights are returned as
+    weights that break a guarded metric are not returned: the first other candidate
+    (``FitResult.candidates``: the other starts' best, then the parameters every
+    ``checkpoint_every`` steps, each by training loss) that meets every goal is, or the initial
+    weights at worst; the run says which. With user requirements the tuned weights are returned as
     they are and the verdict says what is not met."""
     from tuning.parametrize import to_weights
 
@@ -354,12 +358,12 @@ def judge(objective, result, evaluation, say=print) -> Judgement:
     if v.all_hard_met or not problem.no_regret:
         return Judgement(v, evaluation, reqs, None, result)
     broken = [r["label"] for r in v.rows if r["kind"] == "hard" and not r["met"]]
-    others = sorted(result.candidates, key=lambda c: c[0])[1:]
+    others = [c for c in result.candidates if c[1] is not result.best_params]
     chosen, what = result.initial_params, "the initial weights"
     for k, (loss, params) in enumerate(others):
         cand = _verdict_of(reqs, evaluation, objective.exact(to_weights(params, problem.spec)))
         if cand.all_hard_met:
-            chosen, what = params, f"start {k + 2} by training loss ({loss:.4g})"
+            chosen, what = params, f"candidate {k + 2} by training loss ({loss:.4g})"
             break
     note = (f"the tuned weights break {len(broken)} guarded metric(s) on the held-out "
             f"evaluation ({'; '.join(broken[:3])}{' ...' if len(broken) > 3 else ''}); "

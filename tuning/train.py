@@ -150,7 +150,8 @@ class FitResult(NamedTuple):
     stopped_early: bool
     compile_s: float
     run_s: float
-    #: ``(best loss, best parameters)`` of every start (one for a single start).
+    #: ``(training loss, parameters)``: every start's best (by loss), then the parameters every
+    #: ``checkpoint_every`` steps (by loss): the candidates the verdict may fall back on.
     candidates: tuple = ()
     #: The requirements' bounds in training (``[R]``; measured for the no-regret default).
     bounds: tuple = ()
@@ -246,12 +247,19 @@ def fit(
                      progress=progress, callback=callback)
         results.append(r)
     best = min(results, key=lambda r: r.best_loss if math.isfinite(r.best_loss) else math.inf)
-    candidates = tuple((r.best_loss, r.best_params) for r in results)
+    # Every start's best and its trail (parameters every checkpoint_every steps): the verdict
+    # falls back on them, by training loss, when the best breaks a guarded metric.
+    candidates = tuple(sorted(((r.best_loss, r.best_params) for r in results), key=_loss_key)
+                       + sorted((c for r in results for c in r.candidates), key=_loss_key))
     if out is not None and cfg.starts > 1:
         write_history(out / "history.csv", best.history)
     return best._replace(initial_params=problem.initial_params, candidates=candidates,
                          bounds=tuple(float(b) for b in bounds),
                          compile_s=best.compile_s + first_call_s)
+
+
+def _loss_key(candidate) -> float:
+    return candidate[0] if math.isfinite(candidate[0]) else math.inf
 
 
 def training_bounds(problem, step_fn, optimizer) -> tuple[np.ndarray, bool]:
@@ -265,7 +273,8 @@ def training_bounds(problem, step_fn, optimizer) -> tuple[np.ndarray, bool]:
     _, metrics = step_fn(probe, problem.training)
     values = np.asarray(jax.device_get(metrics.values), dtype=float)
     torque_limit = float(problem.config.robot.torque_limit)
-    return req.no_regret_bounds(reqs, values, torque_limit), True
+    margin = float(problem.config.objective.guard_margin)
+    return req.no_regret_bounds(reqs, values, torque_limit, margin), True
 
 
 def start_params(problem, k: int) -> TunableParams:
@@ -291,9 +300,13 @@ def _fit_one(cfg, objective, step_fn, optimizer, params0, bounds, out, *, resume
     best_params, best_loss, since_best, history = params0, math.inf, 0, []
     fields = ("step", "loss", "best_loss", *objective.aux_fields, "grad_norm", "finite",
               "elapsed_s")
+    trail = []  # (training loss, parameters) every checkpoint_every steps
     if resume:
         state, best_params, meta = load_checkpoint(out, state, params0)
         best_loss, since_best, history = meta["best_loss"], meta["since_best"], meta["history"]
+        treedef = jax.tree_util.tree_structure(params0)
+        trail = [(loss, jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves]))
+                 for loss, leaves in meta.get("trail", [])]
     start_step = int(state.step)
     bar = Progress(cfg.steps, progress, objective.progress)
     stopped_early = False
@@ -303,7 +316,9 @@ def _fit_one(cfg, objective, step_fn, optimizer, params0, bounds, out, *, resume
 
     def meta():
         return {"best_loss": best_loss, "since_best": since_best, "history": history,
-                "config_toml": dumps_toml(cfg), "versions": versions()}
+                "config_toml": dumps_toml(cfg), "versions": versions(),
+                "trail": [(loss, [np.asarray(x).tolist() for x in jax.tree_util.tree_leaves(p)])
+                          for loss, p in trail]}
 
     def checkpoint():
         if out is not None:
@@ -331,6 +346,8 @@ def _fit_one(cfg, objective, step_fn, optimizer, params0, bounds, out, *, resume
                 since_best = 0 if improved else since_best + 1
                 if lower:
                     best_loss, best_params = loss, state.params
+                if bool(metrics.finite) and (k + 1) % cfg.checkpoint_every == 0:
+                    trail.append((loss, state.params))  # a candidate for the verdict
                 state = new_state
                 row = _row(k + 1, metrics, best_loss, elapsed0 + time.perf_counter() - t_start)
                 history.append(row)
@@ -355,7 +372,7 @@ def _fit_one(cfg, objective, step_fn, optimizer, params0, bounds, out, *, resume
     bar.close()
     checkpoint()
     return _result(cfg, spec, params0, state, best_params, best_loss, history, stopped_early,
-                   compile_s, t_start)
+                   compile_s, t_start)._replace(candidates=tuple(trail))
 
 
 class _SigintFlag:

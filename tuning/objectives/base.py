@@ -42,7 +42,8 @@ from tuning.parametrize import TunableParams, WeightSpec, init_params
 from tuning.requirements import no_regret_template
 from tuning.scenarios import heldout_scenarios, shard_scenarios, training_scenarios
 
-__all__ = ["Problem", "Objective", "Evaluation", "build_problem", "aggregate", "aggregate_of"]
+__all__ = ["Problem", "Objective", "Evaluation", "build_problem", "aggregate", "aggregate_of",
+           "with_nominal_first", "split_nominal", "requirement_penalty"]
 
 
 class Problem(NamedTuple):
@@ -123,9 +124,38 @@ def build_problem(cfg: TunerConfig, nominal: Plant | None = None, *,
         heldout=heldout_scenarios(cfg.scenarios, cfg.seed, F_N, road.surfaces),
         nominal_scenario=friction.scenario(road.surface, F_N=F_N, lam0=road.slip),
         targets=regulation.targets(nominal.num_wheels, force, cfg.targets.slip),
-        requirements=reqs if reqs else no_regret_template(cfg.objective_kind),
-        no_regret=not reqs,
+        requirements=reqs if reqs else (no_regret_template(cfg.objective_kind)
+                                        if cfg.no_regret else ()),
+        no_regret=not reqs and cfg.no_regret,
     )
+
+
+def with_nominal_first(problem: Problem, scenarios, xp=jnp):
+    """``scenarios`` with ``problem.nominal_scenario`` prepended (leading axis), so one vmapped
+    call scores the nominal plant too (``xp``: jax.numpy when traced, numpy when eager)."""
+    return jax.tree_util.tree_map(lambda a, b: xp.concatenate([xp.asarray(a)[None],
+                                                               xp.asarray(b)]),
+                                  problem.nominal_scenario, scenarios)
+
+
+def split_nominal(tree):
+    """``(rest, nominal)`` of a batched result whose first entry is the nominal scenario."""
+    return (jax.tree_util.tree_map(lambda a: a[1:], tree),
+            jax.tree_util.tree_map(lambda a: a[0], tree))
+
+
+def requirement_penalty(problem: Problem, batch_values: dict, nominal_values: dict, bounds):
+    """``(hard, soft, values)``: :func:`tuning.requirements.penalty` of the problem's
+    requirements on per-scenario and nominal values; ``bounds`` None or empty: every goal off
+    (the no-regret bounds are not measured yet)."""
+    from tuning import requirements as req
+
+    values = req.values_of(problem.requirements, batch_values, nominal_values, jnp)
+    if bounds is None or jnp.shape(bounds)[0] == 0:
+        bounds = jnp.full((len(problem.requirements),), jnp.inf)
+    hard, soft = req.penalty(problem.requirements, values, bounds,
+                             problem.config.objective.penalty_weight)
+    return hard, soft, values
 
 
 def aggregate(losses: Array, how: str, *, alpha: float = 0.8, temperature: float = 0.5) -> Array:

@@ -43,9 +43,16 @@ from jglocal.friction import Scenario
 from jglocal.hlqr import HlqrDesign, design, design_traced
 from jglocal.params import WHEEL_CLASSES, Plant, Weights, with_scenario
 from tuning import report
-from tuning import requirements as req
 from tuning.config import ObjectiveConfig
-from tuning.objectives.base import Evaluation, Objective, Problem, aggregate_of
+from tuning.objectives.base import (
+    Evaluation,
+    Objective,
+    Problem,
+    aggregate_of,
+    requirement_penalty,
+    split_nominal,
+    with_nominal_first,
+)
 from tuning.parametrize import TunableParams, WeightSpec, to_weights
 
 __all__ = ["NAME", "INITIAL", "build", "ScenarioTerms", "Section5Aux", "scenario_terms",
@@ -167,17 +174,12 @@ def section5_loss(params: TunableParams, scenarios: Scenario, problem: Problem,
     penalty (:func:`tuning.requirements.penalty` with ``bounds [R]``; none: no penalty), its
     summaries and the requirements' values ``[R]`` (surrogates)."""
     cfg = problem.config
-    batch = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]),
-                                   problem.nominal_scenario, scenarios)
-    terms = jax.vmap(scenario_terms, in_axes=(None, 0, None, None, None, None))(
-        params, batch, problem.nominal, problem.spec, cfg.objective, problem.targets)
-    nominal = jax.tree_util.tree_map(lambda a: a[0], terms)
-    terms = jax.tree_util.tree_map(lambda a: a[1:], terms)
-    values = req.values_of(problem.requirements, requirement_values(terms),
-                           requirement_values(nominal), jnp)
-    if bounds is None or jnp.shape(bounds)[0] == 0:  # no bounds (yet): every goal off
-        bounds = jnp.full((len(problem.requirements),), jnp.inf)
-    hard, soft = req.penalty(problem.requirements, values, bounds, cfg.objective.penalty_weight)
+    terms, nominal = split_nominal(jax.vmap(
+        scenario_terms, in_axes=(None, 0, None, None, None, None))(
+        params, with_nominal_first(problem, scenarios), problem.nominal, problem.spec,
+        cfg.objective, problem.targets))
+    hard, soft, values = requirement_penalty(problem, requirement_values(terms),
+                                             requirement_values(nominal), bounds)
     aux = Section5Aux(
         rise_ms=1e3 * jnp.mean(terms.rise),
         overshoot_pct=jnp.mean(terms.overshoot),
@@ -284,10 +286,8 @@ def evaluate_with_nominal(problem: Problem, weights: Weights, segments=reg.DEFAU
     """Exact metrics on the held-out batch and on the nominal plant, in one evaluation (the
     nominal scenario rides first in the batch): ``(held-out, nominal)``, each
     :class:`ScenarioMetrics` (the nominal one with ``S = 1``)."""
-    batch = jax.tree_util.tree_map(lambda a, b: np.concatenate([np.asarray(a)[None],
-                                                                np.asarray(b)]),
-                                   problem.nominal_scenario, problem.heldout)
-    res = evaluate_weights(weights, batch, problem.nominal, segments, x_star=problem.targets)
+    res = evaluate_weights(weights, with_nominal_first(problem, problem.heldout, np),
+                           problem.nominal, segments, x_star=problem.targets)
     return (ScenarioMetrics(*(np.asarray(a)[1:] for a in res)),
             ScenarioMetrics(*(np.asarray(a)[:1] for a in res)))
 

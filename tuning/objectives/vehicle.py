@@ -46,9 +46,16 @@ from jglocal.params import Plant, Vehicle, Weights, static_normal_load
 from jglocal.upper import default_tracking
 from jglocal.vehicle import Road, rest_state, road_from_scenario, uniform_road
 from tuning import report
-from tuning import requirements as req
 from tuning.config import TunerConfig
-from tuning.objectives.base import Evaluation, Objective, Problem, aggregate_of
+from tuning.objectives.base import (
+    Evaluation,
+    Objective,
+    Problem,
+    aggregate_of,
+    requirement_penalty,
+    split_nominal,
+    with_nominal_first,
+)
 from tuning.parametrize import TunableParams, to_weights
 
 __all__ = ["NAME", "INITIAL", "build", "VehicleAux", "VehicleTerms", "VehicleSetup",
@@ -205,16 +212,11 @@ def vehicle_loss(params: TunableParams, scenarios: Scenario, problem: Problem,
     # 3.45), steep above it.
     step_penalty = cfg.objective.penalty_weight * jax.nn.softplus(
         (ratio_dt - closed_loop.MAX_STEP_RATIO) / 0.05)
-    batch = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]),
-                                   problem.nominal_scenario, scenarios)
-    t = jax.vmap(lambda s: _terms(weights, gain, dstatus, s, problem, setup))(batch)
-    nominal = jax.tree_util.tree_map(lambda a: a[0], t)
-    t = jax.tree_util.tree_map(lambda a: a[1:], t)
-    values = req.values_of(problem.requirements, requirement_values(t),
-                           requirement_values(nominal), jnp)
-    if bounds is None or jnp.shape(bounds)[0] == 0:  # no bounds (yet): every goal off
-        bounds = jnp.full((len(problem.requirements),), jnp.inf)
-    hard, soft = req.penalty(problem.requirements, values, bounds, cfg.objective.penalty_weight)
+    t, nominal = split_nominal(jax.vmap(
+        lambda s: _terms(weights, gain, dstatus, s, problem, setup))(
+        with_nominal_first(problem, scenarios)))
+    hard, soft, values = requirement_penalty(problem, requirement_values(t),
+                                             requirement_values(nominal), bounds)
     aux = VehicleAux(path_mm=1e3 * jnp.mean(t.path), worst_path_mm=1e3 * jnp.max(t.path),
                      heading_mrad=1e3 * jnp.mean(t.heading), slip_ratio=jnp.mean(t.slip_peak),
                      rms_torque=jnp.mean(t.rms_torque), step_ratio=ratio_dt,
@@ -295,10 +297,8 @@ def evaluate_with_nominal(problem: Problem, setup: VehicleSetup, weights: Weight
                           ) -> tuple[dict, dict]:
     """:func:`evaluate_weights` on the held-out batch with the nominal road riding first:
     ``(held-out results, nominal results)`` (the nominal one's arrays have one entry)."""
-    batch = jax.tree_util.tree_map(lambda a, b: np.concatenate([np.asarray(a)[None],
-                                                                np.asarray(b)]),
-                                   problem.nominal_scenario, problem.heldout)
-    res = evaluate_weights(weights, batch, problem.config, setup, problem.nominal)
+    res = evaluate_weights(weights, with_nominal_first(problem, problem.heldout, np),
+                           problem.config, setup, problem.nominal)
     return ({k: np.asarray(v)[1:] for k, v in res.items()},
             {k: np.asarray(v)[:1] for k, v in res.items()})
 
