@@ -161,6 +161,8 @@ class ObjectiveConfig:
     aggregate: ``"mean"``, ``"worst"`` (soft max with ``worst_temperature``) or ``"cvar"`` (mean
     of the worst ``1 - cvar_alpha`` fraction);
     temperature: surrogate temperature (normalized response units, D9);
+    requirement_temperature: the (sharper) surrogate temperature the requirements are read at
+    in training (0.05 halves an overshoot of a few percent; 0.005 tracks the exact metric);
     settling_temperature: the settling surrogate's own temperature, well below the 2 % band
     (at 0.05 the settling surrogate saturates at the end of the record: no gradient);
     grid: ``"coarse"`` (430 samples, the default), ``"quick"`` (860) or ``"default"`` (2900)
@@ -185,6 +187,7 @@ class ObjectiveConfig:
     worst_temperature: float = 0.5
     temperature: float = 0.05
     settling_temperature: float = 0.001
+    requirement_temperature: float = 0.005
     grid: str = "coarse"
 
 
@@ -288,7 +291,7 @@ _POSITIVE = {
     "steps", "starts", "start_spread", "checkpoint_every", "scenarios.count", "scenarios.heldout",
     "objective.rise_scale_ms", "objective.overshoot_scale_pct", "objective.settling_scale_ms",
     "objective.torque_scale", "objective.temperature", "objective.worst_temperature",
-    "objective.settling_temperature",
+    "objective.settling_temperature", "objective.requirement_temperature",
     "objective.overshoot_cap_pct", "optimizer.learning_rate", "optimizer.clip_norm",
     "optimizer.patience",
     "vehicle.dt", "vehicle.path_scale_m", "vehicle.heading_scale_rad", "vehicle.torque_scale",

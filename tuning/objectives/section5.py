@@ -75,13 +75,17 @@ VERDICT_CONVENTION = ("lower is better; never-reached levels and failed designs 
 
 class ScenarioTerms(NamedTuple):
     """Per-scenario quantities (surrogates unless noted). rise, overshoot, settling: ``[N, 2]``
-    (wheel, F_x/F_y) in s, %, s; peak_torque: N m; abscissa: rad/s (exact); damping: smooth
+    (wheel, F_x/F_y) in s, %, s; req_rise, req_overshoot, req_settling: the same at the
+    requirements' sharper temperature; peak_torque: N m; abscissa: rad/s (exact); damping: smooth
     minimum damping ratio of the closed loop; min_eig_R: exact;
     status: design status (0 = OK); soft, hard, loss: scalars."""
 
     rise: Array
     overshoot: Array
     settling: Array
+    req_rise: Array
+    req_overshoot: Array
+    req_settling: Array
     peak_torque: Array
     abscissa: Array
     damping: Array
@@ -123,6 +127,11 @@ def scenario_terms(params: TunableParams, scenario: Scenario, nominal: Plant, sp
     y, y_final = reg.force_signals(r)
     m = metrics.soft_step_info(r.t, y, 0.0, y_final, temperature=cfg.temperature,
                                settling_temperature=cfg.settling_temperature)
+    # The requirements read sharper surrogates: at the soft goals' temperature an overshoot of
+    # a few percent is smoothed to half its size, and a bound on it would not bind.
+    m_req = m if cfg.requirement_temperature == cfg.temperature else metrics.soft_step_info(
+        r.t, y, 0.0, y_final, temperature=cfg.requirement_temperature,
+        settling_temperature=min(cfg.settling_temperature, cfg.requirement_temperature))
     tau_T = 0.01 * cfg.torque_scale  # soft max over time and wheels of |T|
     peak_torque = tau_T * jax.nn.logsumexp(jnp.abs(r.u) / tau_T)
     soft = (
@@ -140,7 +149,8 @@ def scenario_terms(params: TunableParams, scenario: Scenario, nominal: Plant, sp
     loss = jnp.where(diag.status == 0, soft + hard, jnp.nan)
     return ScenarioTerms(
         rise=m.rise_time, overshoot=m.overshoot, settling=m.settling_time,
-        peak_torque=peak_torque, abscissa=diag.spectral_abscissa,
+        req_rise=m_req.rise_time, req_overshoot=m_req.overshoot,
+        req_settling=m_req.settling_time, peak_torque=peak_torque, abscissa=diag.spectral_abscissa,
         damping=soft_min_damping(d.A_cl), min_eig_R=diag.min_eig_R_total, status=diag.status,
         soft=soft, hard=hard, loss=loss,
     )
@@ -163,8 +173,8 @@ def soft_min_damping(A_cl: Array, temperature: float = 0.01) -> Array:
 def requirement_values(terms: ScenarioTerms) -> dict:
     """Per-scenario values of the requirement metrics (:data:`tuning.requirements.METRICS`)
     from the terms (surrogates in training; the same units as the exact metrics)."""
-    return {"rise_time_ms": 1e3 * terms.rise, "overshoot_pct": terms.overshoot,
-            "settling_time_ms": 1e3 * terms.settling, "peak_torque_Nm": terms.peak_torque,
+    return {"rise_time_ms": 1e3 * terms.req_rise, "overshoot_pct": terms.req_overshoot,
+            "settling_time_ms": 1e3 * terms.req_settling, "peak_torque_Nm": terms.peak_torque,
             "damping": terms.damping, "decay_rate": -terms.abscissa}
 
 
