@@ -47,15 +47,8 @@ from jglocal.upper import default_tracking
 from jglocal.vehicle import Road, rest_state, road_from_scenario, uniform_road
 from tuning import report
 from tuning.config import TunerConfig
-from tuning.objectives.base import (
-    Evaluation,
-    Objective,
-    Problem,
-    aggregate_of,
-    requirement_penalty,
-    split_nominal,
-    with_nominal_first,
-)
+from tuning.objectives import base
+from tuning.objectives.base import Evaluation, Objective, Problem, aggregate_of
 from tuning.parametrize import TunableParams, to_weights
 
 __all__ = ["NAME", "INITIAL", "build", "VehicleAux", "VehicleTerms", "VehicleSetup",
@@ -212,10 +205,10 @@ def vehicle_loss(params: TunableParams, scenarios: Scenario, problem: Problem,
     # 3.45), steep above it.
     step_penalty = cfg.objective.penalty_weight * jax.nn.softplus(
         (ratio_dt - closed_loop.MAX_STEP_RATIO) / 0.05)
-    t, nominal = split_nominal(jax.vmap(
+    t, nominal = base.split_nominal(jax.vmap(
         lambda s: _terms(weights, gain, dstatus, s, problem, setup))(
-        with_nominal_first(problem, scenarios)))
-    hard, soft, values = requirement_penalty(problem, requirement_values(t),
+        base.with_nominal_first(problem, scenarios)))
+    hard, soft, values = base.requirement_penalty(problem, requirement_values(t),
                                              requirement_values(nominal), bounds)
     aux = VehicleAux(path_mm=1e3 * jnp.mean(t.path), worst_path_mm=1e3 * jnp.max(t.path),
                      heading_mrad=1e3 * jnp.mean(t.heading), slip_ratio=jnp.mean(t.slip_peak),
@@ -297,7 +290,7 @@ def evaluate_with_nominal(problem: Problem, setup: VehicleSetup, weights: Weight
                           ) -> tuple[dict, dict]:
     """:func:`evaluate_weights` on the held-out batch with the nominal road riding first:
     ``(held-out results, nominal results)`` (the nominal one's arrays have one entry)."""
-    res = evaluate_weights(weights, with_nominal_first(problem, problem.heldout, np),
+    res = evaluate_weights(weights, base.with_nominal_first(problem, problem.heldout, np),
                            problem.config, setup, problem.nominal)
     return ({k: np.asarray(v)[1:] for k, v in res.items()},
             {k: np.asarray(v)[:1] for k, v in res.items()})
