@@ -28,7 +28,7 @@ from jax import Array
 
 from jglocal import friction, metrics
 from jglocal.hlqr import HlqrDesign, design_traced
-from jglocal.params import GRAVITY, Plant, Weights, wheel_signs
+from jglocal.params import Plant, Weights, static_normal_load, wheel_signs
 from jglocal.rollout import discretize, rollout_linear
 
 __all__ = [
@@ -93,7 +93,7 @@ PAPER_FORCE = 200.0
 def friction_limit(plant: Plant, surface: str = "dry_concrete") -> float:
     """The largest force a wheel of ``plant`` can push on ``surface``: its static load
     ``m g / N`` times the surface's peak friction coefficient (N)."""
-    F_N = float(plant.vehicle.m) * GRAVITY / plant.num_wheels
+    F_N = static_normal_load(plant.vehicle.m, plant.num_wheels)
     return F_N * float(friction.peak_friction(friction.surface(surface)))
 
 
@@ -107,7 +107,7 @@ def _peak_mu_dry_concrete() -> float:  # numpy, at import: no JAX computation (a
     return float(c1 * (1.0 - np.exp(-c2 * lam)) - c3 * lam)
 
 
-PAPER_TARGET_FRACTION = PAPER_FORCE / (50.0 * GRAVITY / 4 * _peak_mu_dry_concrete())
+PAPER_TARGET_FRACTION = PAPER_FORCE / (static_normal_load(50.0) * _peak_mu_dry_concrete())
 
 
 def targets(num_wheels: int = 4, force: float = PAPER_FORCE, slip: float = 1.0) -> Array:

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jglocal.hlqr import design
-from jglocal.params import Weights
+from jglocal.params import Weights, static_normal_load
 from tuning.config import config_to_dict, dumps_toml
 from tuning.io import atomic_write_bytes, atomic_write_text, versions
 
@@ -109,7 +109,7 @@ def plant_record(problem) -> dict:
         "b_N": np.asarray(p.tire.b).tolist(),
         "omega_rad_s": np.asarray(p.op.omega).tolist(), "phi_rad": float(p.op.phi),
         "phi_dot_rad_s": float(p.op.phi_dot),
-        "normal_load_N": float(v.m) * 9.81 / p.num_wheels,
+        "normal_load_N": static_normal_load(v.m, p.num_wheels),
         "surface": cfg.road.surface, "slip": cfg.road.slip,
         "targets_x_star": np.asarray(problem.targets).tolist(),
         "state_order": ["F_x (N)", "F_y (N)", "lambda_x (-)", "lambda_y (-)"],
