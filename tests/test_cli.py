@@ -249,10 +249,26 @@ def test_out_keeps_an_earlier_run_unless_forced(tiny_run, tmp_path, capsys):
     assert snapshot(out) == before  # nothing touched, the checkpoint least of all
 
 
+def test_force_replaces_an_earlier_run_and_leaves_no_stale_checkpoint(tiny_run, tmp_path):
+    out = tmp_path / "forced"
+    shutil.copytree(tiny_run.out, out)
+    (out / "start0").mkdir()
+    (out / "start0" / "checkpoint.npz").write_bytes(b"a stale start of another run")
+    assert cli.main([*TINY_ARGS, "--out", str(out), "--quiet", "--force"]) == 0
+    assert not (out / "start0" / "checkpoint.npz").exists()
+    assert tio.read_checkpoint_config(out) == TINY
+    assert (out / "gains.json").stat().st_mtime_ns > (tiny_run.out / "gains.json").stat(
+    ).st_mtime_ns
+
+
 def test_empty_or_new_out_and_forced_rerun_are_accepted(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
-    for out in (empty, tmp_path / "new"):
+    died = tmp_path / "died"  # a run that died before its first output
+    died.mkdir()
+    (died / cli.MARKER).write_text("")
+    (died / "config.toml").write_text("")
+    for out in (empty, tmp_path / "new", died):
         cli.check_out_dir(out, resume=False, force=False)  # no error
     marked = tmp_path / "marked"
     marked.mkdir()

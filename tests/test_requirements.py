@@ -196,3 +196,22 @@ def test_no_regret_returns_the_start_when_the_tuned_weights_break_a_guard(tiny_o
     for row in judged.verdict.rows:  # the returned weights are the start: equal values
         assert row["tuned"] == pytest.approx(row["initial"], rel=1e-12) or \
             (np.isinf(row["tuned"]) and np.isinf(row["initial"]))
+
+
+def test_a_level_never_reached_counts_as_the_worst_value_not_a_hole():
+    """One scenario whose response never settles (NaN) must not turn a median into NaN: it is
+    the worst value for the bound's direction."""
+    values = np.array([[[1.0, 2.0]] * 4, [[3.0, 4.0]] * 4, [[np.nan, 5.0]] * 4])  # [3, 4, 2]
+    high = rq.Requirement("settling_time_ms", 10.0, "max", over="median")
+    assert rq.value_of(high, {"settling_time_ms": values}, {}) == 4.0
+    assert np.isposinf(rq.value_of(dataclasses_replace(high, over="worst"),
+                                   {"settling_time_ms": values}, {}))
+    low = rq.Requirement("settling_time_ms", 0.5, "min", over="median")
+    assert rq.value_of(low, {"settling_time_ms": values}, {}) == 1.0
+    assert np.isneginf(rq.worst_of(low, values)[2])
+
+
+def dataclasses_replace(req, **changes):
+    import dataclasses
+
+    return dataclasses.replace(req, **changes)

@@ -74,7 +74,7 @@ def check_out_dir(out: Path, *, resume: bool, force: bool) -> None:
     if not out.is_dir():
         raise ConfigError(f"--out {out} exists and is not a directory")
     entries = sorted(p.name for p in out.iterdir())
-    if not entries:
+    if set(entries) <= {MARKER, "config.toml"}:  # empty, or a run that died before its outputs
         return
     if MARKER not in entries:
         raise ConfigError(f"--out {out} is not empty ({len(entries)} entries, e.g. "
@@ -168,6 +168,11 @@ def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=N
             print(msg, file=sys.stderr, flush=True)
 
     out.mkdir(parents=True, exist_ok=True)
+    if not resume:  # --force (or an empty directory): a fresh run keeps no earlier checkpoint
+        from tuning.io import CHECKPOINT
+
+        for old in [out / CHECKPOINT, *out.glob(f"start*/{CHECKPOINT}")]:
+            old.unlink(missing_ok=True)
     atomic_write_text(out / MARKER, "This directory was written by tune-gains.\n")
     atomic_write_text(out / "config.toml", dumps_toml(cfg))
     say(f"tune-gains: {cfg.objective_kind} objective, {cfg.scenarios.count} scenarios, "
@@ -180,6 +185,9 @@ def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=N
     except Interrupted as stop:
         say(f"\ntune-gains: interrupted at step {stop.result.steps_done}; checkpoint in {out}. "
             f"Continue with: tune-gains --resume {out}")
+        return 130
+    except KeyboardInterrupt:  # before the first step (compiling, measuring the guards)
+        say(f"\ntune-gains: interrupted before the first step; nothing to resume in {out}")
         return 130
     say(f"tune-gains: {result.steps_done} steps in {time.perf_counter() - t0:.1f} s (compile "
         f"{result.compile_s:.1f} s), best training loss {result.best_loss:.4g}"

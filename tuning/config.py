@@ -452,7 +452,12 @@ def config_from_dict(data: dict) -> TunerConfig:
             top[key] = _coerce(key, value, getattr(base, key))
     cfg = TunerConfig(**top, **sections)
     if requirement_tables:
+        from tuning import objectives
         from tuning.requirements import METRICS, parse_requirements
+
+        if cfg.objective_kind not in objectives.names():
+            raise ConfigError(f"objective_kind must be one of {list(objectives.names())}, got "
+                              f"{cfg.objective_kind!r}")
 
         try:
             reqs = parse_requirements(requirement_tables, METRICS.get(cfg.objective_kind, {}))

@@ -95,7 +95,7 @@ def parse_requirements(tables, metrics: dict[str, str]) -> tuple[Requirement, ..
                 raise ValueError(f"{where}.{key} is not a requirement key; known: "
                                  f"{sorted(allowed)}")
         metric = table.get("metric")
-        if metric not in metrics:
+        if not isinstance(metric, str) or metric not in metrics:
             raise ValueError(f"{where}.metric must be one of {sorted(metrics)}, got {metric!r}")
         bounds = [s for s in ("max", "min") if s in table]
         if len(bounds) != 1:
@@ -145,6 +145,10 @@ def worst_of(req: Requirement, values, xp=np):
     """Pool the entries of a requirement's wheel class and signal within each scenario by the
     worst one (the largest for ``max``, the smallest for ``min``): ``[S, N, 2] -> [S]`` (or
     ``[N, 2] -> []``); scalar metrics pass through."""
+    # A value that is not a number (a level never reached, a record that ends outside the band)
+    # is the worst possible one, not a hole: it counts against the bound, and one such scenario
+    # cannot turn a median into NaN.
+    values = xp.where(xp.isnan(values), xp.inf if req.sense == "max" else -xp.inf, values)
     if values.ndim == 0 or values.shape[-2:] != (4, 2):
         return values
     from jglocal.params import WHEEL_CLASSES
@@ -186,9 +190,11 @@ def penalty(reqs, values, bounds, weight: float):
         zero = jnp.zeros(())
         return zero, zero
     sense = jnp.asarray([1.0 if r.sense == "max" else -1.0 for r in reqs])
-    scale = jnp.where(bounds == 0, 1.0, jnp.abs(bounds))
-    g = 1.0 + sense * (values - bounds) / scale
-    g = jnp.where(jnp.isfinite(bounds), g, 0.0)  # a goal not (yet) bounded costs nothing
+    bounded = jnp.isfinite(bounds)
+    b = jnp.where(bounded, bounds, 1.0)  # finite stand-in: no NaN in the gradient either
+    scale = jnp.where(b == 0, 1.0, jnp.abs(b))
+    g = 1.0 + sense * (values - b) / scale
+    g = jnp.where(bounded, g, 0.0)  # a goal not (yet) bounded costs nothing
     hard_mask = jnp.asarray([r.kind == "hard" for r in reqs])
     hard = weight * jnp.sum(jnp.where(hard_mask, smooth_hinge(g - 1.0), 0.0))
     soft = jnp.sum(jnp.where(hard_mask, 0.0, g))
@@ -384,7 +390,8 @@ def write_verdict(out, judgement: Judgement) -> tuple[str, ...]:
 
     v = judgement.verdict
     data = {"summary": summary_line(v), "all_hard_met": v.all_hard_met,
-            "no_regret_default": judgement.result.config.requirements == (),
+            "no_regret_default": bool(judgement.result.config.no_regret
+                                      and not judgement.result.config.requirements),
             "note": judgement.note, "rows": v.rows}
     atomic_write_text(Path(out) / "requirements.json", json.dumps(data, indent=2,
                                                                   allow_nan=True))

@@ -255,7 +255,8 @@ def fit(
         write_history(out / "history.csv", best.history)
     return best._replace(initial_params=problem.initial_params, candidates=candidates,
                          bounds=tuple(float(b) for b in bounds),
-                         compile_s=best.compile_s + first_call_s)
+                         compile_s=results[0].compile_s + first_call_s,
+                         run_s=sum(r.run_s for r in results) + first_call_s)
 
 
 def _loss_key(candidate) -> float:
@@ -274,7 +275,8 @@ def training_bounds(problem, step_fn, optimizer) -> tuple[np.ndarray, bool]:
     values = np.asarray(jax.device_get(metrics.values), dtype=float)
     torque_limit = float(problem.config.robot.torque_limit)
     margin = float(problem.config.objective.guard_margin)
-    return req.no_regret_bounds(reqs, values, torque_limit, margin), True
+    bounds = req.no_regret_bounds(reqs, values, torque_limit, margin)
+    return np.where(np.isfinite(bounds), bounds, np.inf), True  # not measurable: no guard
 
 
 def start_params(problem, k: int) -> TunableParams:
@@ -301,15 +303,18 @@ def _fit_one(cfg, objective, step_fn, optimizer, params0, bounds, out, *, resume
     fields = ("step", "loss", "best_loss", *objective.aux_fields, "grad_norm", "finite",
               "elapsed_s")
     trail = []  # (training loss, parameters) every checkpoint_every steps
+    stopped_before = False
     if resume:
         state, best_params, meta = load_checkpoint(out, state, params0)
         best_loss, since_best, history = meta["best_loss"], meta["since_best"], meta["history"]
+        stopped_before = bool(meta.get("stopped_early"))
         treedef = jax.tree_util.tree_structure(params0)
         trail = [(loss, jax.tree_util.tree_unflatten(treedef, [jnp.asarray(x) for x in leaves]))
                  for loss, leaves in meta.get("trail", [])]
-    start_step = int(state.step)
+    # A start that stopped on a plateau stays stopped when its run is resumed.
+    start_step = cfg.steps if stopped_before else int(state.step)
     bar = Progress(cfg.steps, progress, objective.progress)
-    stopped_early = False
+    stopped_early = stopped_before
     compile_s = 0.0
     t_start = time.perf_counter()
     elapsed0 = history[-1]["elapsed_s"] if history else 0.0
@@ -317,6 +322,7 @@ def _fit_one(cfg, objective, step_fn, optimizer, params0, bounds, out, *, resume
     def meta():
         return {"best_loss": best_loss, "since_best": since_best, "history": history,
                 "config_toml": dumps_toml(cfg), "versions": versions(),
+                "stopped_early": stopped_early,
                 "trail": [(loss, [np.asarray(x).tolist() for x in jax.tree_util.tree_leaves(p)])
                           for loss, p in trail]}
 
