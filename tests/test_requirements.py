@@ -215,3 +215,12 @@ def dataclasses_replace(req, **changes):
     import dataclasses
 
     return dataclasses.replace(req, **changes)
+
+
+def test_each_distinct_weight_set_is_evaluated_once():
+    calls = []
+    fig5 = jglocal.paper_weights("fig5")
+    out = objectives.base.evaluate_sets(
+        {"initial": fig5, "fig4": jglocal.paper_weights("fig4"), "fig5": fig5},
+        lambda w: calls.append(w) or len(calls))
+    assert out == {"initial": 1, "fig4": 2, "fig5": 1} and len(calls) == 2

@@ -43,7 +43,8 @@ from tuning.requirements import no_regret_template
 from tuning.scenarios import heldout_scenarios, shard_scenarios, training_scenarios
 
 __all__ = ["Problem", "Objective", "Evaluation", "build_problem", "aggregate", "aggregate_of",
-           "with_nominal_first", "split_nominal", "requirement_penalty"]
+           "with_nominal_first", "split_nominal", "requirement_penalty", "evaluate_sets",
+           "requirement_pair"]
 
 
 class Problem(NamedTuple):
@@ -156,6 +157,31 @@ def requirement_penalty(problem: Problem, batch_values: dict, nominal_values: di
     hard, soft = req.penalty(problem.requirements, values, bounds,
                              problem.config.objective.penalty_weight)
     return hard, soft, values
+
+
+def evaluate_sets(weights: dict, one) -> dict:
+    """``{name: one(w)}`` for the named weight sets, computing ``one`` once per distinct set
+    (the default start *is* the paper's Fig. 5 weights, and a fallback may be the start)."""
+    import numpy as np
+
+    done, out = [], {}
+    for name, w in weights.items():
+        leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(w)]
+        for other, value in done:
+            if all(a.shape == b.shape and np.array_equal(a, b)
+                   for a, b in zip(leaves, other, strict=True)):
+                out[name] = value
+                break
+        else:
+            out[name] = one(w)
+            done.append((leaves, out[name]))
+    return out
+
+
+def requirement_pair(exact_values, held, nominal) -> tuple[dict, dict]:
+    """``(held-out {metric: [S, ...]}, nominal {metric: value})`` of the exact results ``held``
+    and ``nominal`` (a batch of one) by the objective's ``exact_values`` function."""
+    return exact_values(held), {k: v[0] for k, v in exact_values(nominal).items()}
 
 
 def aggregate(losses: Array, how: str, *, alpha: float = 0.8, temperature: float = 0.5) -> Array:

@@ -49,6 +49,8 @@ from tuning.objectives.base import (
     Objective,
     Problem,
     aggregate_of,
+    evaluate_sets,
+    requirement_pair,
     requirement_penalty,
     split_nominal,
     with_nominal_first,
@@ -490,9 +492,7 @@ def nominal_metrics(weights: Weights, nominal: Plant, x_star: Array | None = Non
 
 def exact_values(problem: Problem, weights: Weights) -> tuple[dict, dict]:
     """The exact requirement values of ``weights`` (held-out per scenario, nominal)."""
-    held, nom = evaluate_with_nominal(problem, weights)
-    nominal = {k: v[0] for k, v in exact_requirement_values(nom).items()}
-    return exact_requirement_values(held), nominal
+    return requirement_pair(exact_requirement_values, *evaluate_with_nominal(problem, weights))
 
 
 def _evaluate(problem: Problem, result, say=print) -> Evaluation:
@@ -500,12 +500,10 @@ def _evaluate(problem: Problem, result, say=print) -> Evaluation:
     weights = {"initial": to_weights(result.initial_params, problem.spec),
                "fig4": jglocal.paper_weights("fig4"), "fig5": jglocal.paper_weights("fig5"),
                "tuned": to_weights(result.best_params, problem.spec)}
-    results, values = {}, {}
-    for name, w in weights.items():
-        held, nom = evaluate_with_nominal(problem, w)
-        results[name] = held
-        values[name] = (exact_requirement_values(held),
-                        {k: v[0] for k, v in exact_requirement_values(nom).items()})
+    both = evaluate_sets(weights, lambda w: evaluate_with_nominal(problem, w))
+    results = {name: held for name, (held, _) in both.items()}
+    values = {name: requirement_pair(exact_requirement_values, *pair)
+              for name, pair in both.items()}
     rows = summary_table(results)
     cfg = problem.config
     say(f"tune-gains: held-out evaluation ({cfg.scenarios.heldout} scenarios, seed "

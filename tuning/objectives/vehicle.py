@@ -298,9 +298,8 @@ def evaluate_with_nominal(problem: Problem, setup: VehicleSetup, weights: Weight
 
 def exact_values(problem: Problem, setup: VehicleSetup, weights: Weights) -> tuple[dict, dict]:
     """The exact requirement values of ``weights`` (held-out per scenario, nominal)."""
-    held, nom = evaluate_with_nominal(problem, setup, weights)
-    return (exact_requirement_values(held),
-            {k: v[0] for k, v in exact_requirement_values(nom).items()})
+    return base.requirement_pair(exact_requirement_values,
+                                 *evaluate_with_nominal(problem, setup, weights))
 
 
 def _evaluate(problem: Problem, setup: VehicleSetup, result, say=print) -> Evaluation:
@@ -309,13 +308,14 @@ def _evaluate(problem: Problem, setup: VehicleSetup, result, say=print) -> Evalu
     weights = {"initial": to_weights(result.initial_params, problem.spec),
                "fig4": jglocal.paper_weights("fig4"),
                "tuned": to_weights(result.best_params, problem.spec)}
-    results, values = {}, {}
-    for name, w in weights.items():
-        say(f"tune-gains: held-out {name} ({cfg.scenarios.heldout} scenarios)")
-        held, nom = evaluate_with_nominal(problem, setup, w)
-        results[name] = held
-        values[name] = (exact_requirement_values(held),
-                        {k: v[0] for k, v in exact_requirement_values(nom).items()})
+    def one(w):
+        say(f"tune-gains: held-out evaluation ({cfg.scenarios.heldout} scenarios)")
+        return evaluate_with_nominal(problem, setup, w)
+
+    both = base.evaluate_sets(weights, one)
+    results = {name: held for name, (held, _) in both.items()}
+    values = {name: base.requirement_pair(exact_requirement_values, *pair)
+              for name, pair in both.items()}
     rows = vehicle_summary(results)
     say(f"tune-gains: held-out evaluation ({cfg.scenarios.heldout} scenarios, seed "
         f"{cfg.seed + cfg.scenarios.heldout_seed_offset}, exact metrics, maneuver "
