@@ -95,9 +95,10 @@ def shared_steps():
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    """``tune-gains --steps 3 --scenarios 4 --heldout 8 --out DIR --quiet``, in-process."""
+    """``tune-gains --steps 3 --scenarios 4 --heldout 8 --export c --export npz --out DIR
+    --quiet``, in-process."""
     out = tmp_path_factory.mktemp("tiny") / "run"
-    rc = cli.main([*TINY_ARGS, "--out", str(out), "--quiet"])
+    rc = cli.main([*TINY_ARGS, "--export", "c", "--export", "npz", "--out", str(out), "--quiet"])
     return SimpleNamespace(rc=rc, out=out)
 
 
@@ -128,6 +129,7 @@ def test_run_writes_every_output(tiny_run):
     assert gains["plant"]["surface"] == "dry_concrete" and gains["plant"]["slip"] == 0.05
     torque = [r for r in gains["heldout_summary"] if r["metric"] == "peak_torque_Nm"]
     assert len(torque) == 4 and all(r["median"] > 0 for r in torque)
+
     verdict = json.loads((out / "requirements.json").read_text())
     assert verdict["no_regret_default"] and verdict["all_hard_met"]
     assert len(verdict["rows"]) >= 20 and all(r["met"] for r in verdict["rows"])
@@ -208,6 +210,45 @@ def test_requirements_give_exit_0_or_3_and_the_verdict_rows(tmp_path, capsys, ca
         assert summary.startswith("1 of 2 hard requirements met") and "rise_time_ms" in summary
     for name in ("gains.json", "requirements.png", "heldout_table.txt"):
         assert (out / name).stat().st_size > 500, name
+
+
+def test_run_exports_the_tuned_lower_layer(tiny_run):
+    """gains.json's "controller" is the tuned weights' schedule at the default 50 kHz over half,
+    once and twice the design wheel speed; controller.h and controller.npz hold the same."""
+    import jglocal_rt
+    from jglocal import export
+    from tuning.report import weights_from_json
+
+    out = tiny_run.out
+    block = json.loads((out / "gains.json").read_text())["controller"]
+    assert block["control_rate_hz"] == 50000.0 and block["wheel_speeds"] == [10.0, 20.0, 40.0]
+    assert all(r < 1 for r in block["spectral_radius"])
+    sched = jglocal_rt.load(out / "gains.json")
+    npz = jglocal_rt.load(out / "controller.npz")
+    np.testing.assert_array_equal(npz.gains, sched.gains)
+    plant = jglocal.default_plant()
+    tuned = weights_from_json(json.loads((out / "gains.json").read_text())["tuned_weights"])
+    again = export.export_schedule(plant, tuned, control_rate_hz=5e4, torque_limit=6.0)
+    np.testing.assert_allclose(sched.gains, again.gains, rtol=1e-9)
+    header = (out / "controller.h").read_text()
+    assert "#define JGLOCAL_N_SCHEDULE 3" in header and "jglocal_torque(" in header
+
+
+def test_a_refused_export_exits_4_and_says_the_lowest_stable_rate(tmp_path, capsys):
+    """At 1 kHz the paper's Fig. 5 weights (the tuned ones of a 3-step run are next to them)
+    are unstable once sampled: every other output is written, the run says why, exit 4."""
+    config = tmp_path / "slow.toml"
+    config.write_text("[export]\ncontrol_rate_hz = 1000.0\n")
+    out = tmp_path / "run"
+    rc = cli.main(["--config", str(config), *TINY_ARGS, "--export", "c", "--out", str(out),
+                   "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 4
+    assert "no controller exported: export.control_rate_hz = 1000" in err
+    assert "lowest stable rate" in err
+    block = json.loads((out / "gains.json").read_text())["controller"]
+    assert "control_rate_hz = 1000" in block["error"]
+    assert not (out / "controller.h").exists() and (out / "requirements.json").exists()
 
 
 def test_multi_start_keeps_the_best_start(tmp_path):

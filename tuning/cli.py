@@ -8,7 +8,9 @@ the tuned ones. Outputs go to ``--out`` (default ``results/tune-gains``).
 
 Exit codes: 0 done, every hard requirement met on the held-out evaluation; 3 done, but a hard
 requirement is not met (every output is still written; ``requirements.json`` says which);
-2 bad arguments, config or output directory (nothing written); 130 interrupted (a checkpoint
+4 done, but the ``--export`` asked for was refused (the sampled loop is unstable at
+``[export] control_rate_hz``; the message names the lowest stable rate); 2 bad arguments,
+config or output directory (nothing written); 130 interrupted (a checkpoint
 was written: continue with ``--resume DIR``).
 
 ``--out`` is protected: a directory that is not empty is used only if an earlier ``tune-gains``
@@ -56,6 +58,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--print-config", action="store_true",
                    help="print the full config (the embedded default, or --config with the "
                    "flags applied) as TOML and exit")
+    p.add_argument("--export", action="append", choices=("c", "npz"), default=[],
+                   help="also write the tuned lower layer as a C header (controller.h) or an "
+                   "npz (controller.npz), at [export] control_rate_hz over [export] "
+                   "wheel_speeds; repeat for both (gains.json always holds it)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     return p
 
@@ -152,10 +158,12 @@ def main(argv=None) -> int:
     except ConfigError as err:
         print(f"tune-gains: error: {err}", file=sys.stderr)
         return 2
-    return run(cfg, out, resume=args.resume is not None, quiet=args.quiet)
+    return run(cfg, out, resume=args.resume is not None, quiet=args.quiet,
+               exports=tuple(dict.fromkeys(args.export)))
 
 
-def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=None) -> int:
+def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=None,
+        exports: tuple[str, ...] = ()) -> int:
     """Build, fit, evaluate and write every output to ``out``; returns the exit code."""
     import jax
 
@@ -196,8 +204,18 @@ def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=N
     evaluation = objective.evaluate(result, say)
     judgement = requirements.judge(objective, result, evaluation, say)
     result, evaluation = judgement.result, judgement.evaluation
+    from tuning import report
+
+    schedule, refused = report.export_controller(objective.problem,
+                                                 evaluation.weights["tuned"])
+    evaluation.extra["controller"] = (schedule.to_dict() if schedule is not None
+                                      else {"error": refused})
     written = objective.report(out, result, evaluation)
     written += requirements.write_verdict(out, judgement)
+    if schedule is not None:
+        written += report.write_exports(out, schedule, exports)
+    else:
+        print(f"tune-gains: no controller exported: {refused}", file=sys.stderr)
     if not quiet:
         print(evaluation.table)
         print()
@@ -205,7 +223,9 @@ def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=N
     print(f"tune-gains: {requirements.summary_line(judgement.verdict)}", file=sys.stderr)
     say(f"tune-gains: wrote {', '.join(written)} to {out} "
         f"({time.perf_counter() - t0:.1f} s in all)")
-    return 0 if judgement.verdict.all_hard_met else 3
+    if not judgement.verdict.all_hard_met:
+        return 3
+    return 4 if (exports and schedule is None) else 0
 
 
 if __name__ == "__main__":

@@ -192,6 +192,18 @@ class ObjectiveConfig:
 
 
 @dataclass(frozen=True)
+class ExportConfig:
+    """The exported discrete-time lower layer (docs/design.md#D16; ``gains.json``'s
+    ``"controller"``, ``--export c|npz``). control_rate_hz: the rate the robot runs the loop at
+    (the sampled loop is checked there; the paper's Sec. V gains need about 22 kHz at half the
+    design wheel speed); wheel_speeds: the schedule's wheel speeds (rad/s, increasing; empty:
+    half, once and twice ``robot.wheel_speed``)."""
+
+    control_rate_hz: float = 50000.0
+    wheel_speeds: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
 class VehicleConfig:
     """The closed-loop vehicle objective (``objective_kind = "vehicle"``,
     :mod:`tuning.vehicle_objective`): a maneuver of :mod:`jglocal.trajectory` simulated with
@@ -248,6 +260,7 @@ class TunerConfig:
     scenarios: ScenarioConfig = field(default_factory=ScenarioConfig)
     objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
     #: ``[[requirements]]`` (:class:`tuning.requirements.Requirement`); none: the no-regret
     #: default (no metric ends worse than with the initial weights).
@@ -272,6 +285,7 @@ _SECTIONS = {
     "scenarios": ScenarioConfig,
     "objective": ObjectiveConfig,
     "vehicle": VehicleConfig,
+    "export": ExportConfig,
     "optimizer": OptimizerConfig,
 }
 
@@ -296,6 +310,7 @@ _POSITIVE = {
     "optimizer.patience",
     "vehicle.dt", "vehicle.path_scale_m", "vehicle.heading_scale_rad", "vehicle.torque_scale",
     "vehicle.slip_limit", "vehicle.slip_temperature", "targets.fraction", "targets.slip",
+    "export.control_rate_hz",
 }
 _NON_NEGATIVE = {
     "seed", "scenarios.load_transfer", "scenarios.named_fraction", "scenarios.heldout_seed_offset",
@@ -306,6 +321,10 @@ _NON_NEGATIVE = {
     "vehicle.path_weight", "vehicle.heading_weight",
     "vehicle.torque_weight", "vehicle.slip_weight",
 }
+
+
+#: List keys of numbers whose length is free (the other number lists have a fixed length).
+_NUMBER_LISTS = {"export.wheel_speeds"}
 
 
 def _coerce(key: str, value: Any, default: Any) -> Any:
@@ -331,6 +350,8 @@ def _coerce(key: str, value: Any, default: Any) -> Any:
     if isinstance(default, tuple):
         if not isinstance(value, list | tuple):
             raise ConfigError(f"{key} must be a list, got {value!r}")
+        if key in _NUMBER_LISTS:  # any length
+            return tuple(_coerce(f"{key}[{k}]", v, 0.0) for k, v in enumerate(value))
         if not default or isinstance(default[0], str):  # a list of names
             if not all(isinstance(v, str) for v in value) or (default and not value):
                 what = "a non-empty list" if default else "a list"
@@ -393,6 +414,11 @@ def _check_values(cfg: TunerConfig) -> None:
         raise ConfigError("scenarios.load_transfer must be < 0.5 (loads stay positive)")
     if not cfg.scenarios.named_fraction <= 1:
         raise ConfigError("scenarios.named_fraction must be <= 1")
+    speeds = cfg.export.wheel_speeds
+    steps = [b - a for a, b in zip(speeds, speeds[1:], strict=False)]
+    if any(not w > 0 for w in speeds) or any(d <= 0 for d in steps):
+        raise ConfigError(f"export.wheel_speeds must be positive and strictly increasing "
+                          f"(rad/s), got {list(speeds)}")
     if not 0 < cfg.objective.cvar_alpha < 1:
         raise ConfigError(f"objective.cvar_alpha must be in (0, 1), got {cfg.objective.cvar_alpha}")
 

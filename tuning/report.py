@@ -148,6 +148,47 @@ def write_gains(path: Path, objective, result, evaluation, head: dict | None = N
     atomic_write_text(path, json.dumps(data, indent=2, allow_nan=True))
 
 
+def export_controller(problem, weights):
+    """``(schedule, None)``: the lower layer of ``weights`` on the problem's design plant as a
+    :class:`jglocal_rt.GainSchedule` at ``[export]``'s rate and wheel speeds (D16), or
+    ``(None, reason)`` when the export is refused (the sampled loop is unstable there, or a
+    design fails)."""
+    from jglocal import export
+    from jglocal.riccati import CareError
+
+    cfg = problem.config
+    robot = cfg.robot.robot()
+    info = {"objective_kind": cfg.objective_kind, "weights": "tuned", "plant": plant_label(problem),
+            "surface": cfg.road.surface, "slip": cfg.road.slip,
+            "design_wheel_speed_rad_s": robot.wheel_speed, "mass_kg": robot.mass}
+    try:
+        schedule = export.export_schedule(
+            problem.nominal, weights, control_rate_hz=cfg.export.control_rate_hz,
+            wheel_speeds=cfg.export.wheel_speeds or None, torque_limit=robot.torque_limit,
+            info=info)
+    except (export.ExportError, CareError) as err:
+        return None, str(err)
+    return schedule, None
+
+
+def write_exports(out: Path, schedule, formats) -> tuple[str, ...]:
+    """``controller.h`` (``"c"``) and ``controller.npz`` (``"npz"``) in ``out``."""
+    from jglocal import export
+
+    written = []
+    if "c" in formats:
+        tmp = Path(out) / "controller.h.tmp"
+        export.write_c_header(schedule, tmp)
+        tmp.replace(Path(out) / "controller.h")
+        written.append("controller.h")
+    if "npz" in formats:
+        tmp = Path(out) / "controller.tmp.npz"
+        schedule.save_npz(tmp)
+        tmp.replace(Path(out) / "controller.npz")
+        written.append("controller.npz")
+    return tuple(written)
+
+
 def write_tables(out: Path, evaluation) -> None:
     """``heldout_table.txt`` and ``heldout_summary.json``."""
     atomic_write_text(Path(out) / "heldout_table.txt", evaluation.table + "\n")
