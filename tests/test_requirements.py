@@ -198,6 +198,44 @@ def test_no_regret_returns_the_start_when_the_tuned_weights_break_a_guard(tiny_o
             (np.isinf(row["tuned"]) and np.isinf(row["initial"]))
 
 
+def test_user_requirements_fall_back_to_a_candidate_that_meets_more_of_them():
+    """With user requirements, tuned weights that break a hard requirement the start met (Q
+    scaled down 1e4: the median settling time goes from 119 to 162 ms) are
+    not handed back: the judge returns the candidate meeting the most (here the initial
+    weights) and says so; a candidate meeting no more than the tuned weights changes nothing."""
+    from tuning.config import config_from_dict
+    from tuning.train import FitResult
+
+    cfg = config_from_dict({"steps": 2, "scenarios": {"count": 4, "heldout": 8},
+                            "requirements": [{"metric": "settling_time_ms", "max": 140.0},
+                                             {"metric": "rise_time_ms", "max": 1e-3,
+                                              "over": "nominal"}]})
+    objective = objectives.build(cfg)
+    problem = objective.problem
+    p0 = problem.initial_params
+    worse = p0._replace(q=p0.q - np.log(1e4))
+    result = FitResult(config=cfg, spec=problem.spec, initial_params=p0, params=worse,
+                       best_params=worse, best_loss=1.0, history=[], steps_done=2, skipped=0,
+                       stopped_early=False, compile_s=0.0, run_s=0.0,
+                       candidates=((1.0, worse), (1.5, worse)))
+    notes = []
+    evaluation = objective.evaluate(result, notes.append)
+    first = rq._verdict_of(rq.exact_requirements(problem, evaluation), evaluation)
+    assert [r["met"] for r in first.rows] == [False, False]  # the case is real
+    assert first.rows[0]["initial"] <= 140.0  # ... and the start met the first requirement
+    judged = rq.judge(objective, result, evaluation, notes.append)
+    assert [r["met"] for r in judged.verdict.rows] == [True, False]
+    assert not judged.verdict.all_hard_met
+    assert "meet 0 of 2" in judged.note and "returning the initial weights, which meet 1" in \
+        judged.note
+    np.testing.assert_array_equal(np.asarray(judged.result.best_params.q), np.asarray(p0.q))
+    # when nothing meets more than the tuned weights, they are returned as they are
+    same = result._replace(initial_params=worse, candidates=((1.0, worse),))
+    ev_same = objective.evaluate(same, notes.append)
+    kept = rq.judge(objective, same, ev_same, notes.append)
+    assert kept.note is None and kept.result.best_params is worse
+
+
 def test_a_level_never_reached_counts_as_the_worst_value_not_a_hole():
     """One scenario whose response never settles (NaN) must not turn a median into NaN: it is
     the worst value for the bound's direction."""

@@ -214,6 +214,12 @@ def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=N
     written += requirements.write_verdict(out, judgement)
     if schedule is not None:
         written += report.write_exports(out, schedule, exports)
+        k = int(schedule.min_stable_rate_hz.argmax())
+        say(f"tune-gains: controller exported at {schedule.control_rate_hz:g} Hz over wheel "
+            f"speeds {', '.join(f'{w:g}' for w in schedule.wheel_speeds)} rad/s; the sampled "
+            f"loop is stable there, {schedule.control_rate_hz / schedule.min_stable_rate_hz[k]:.3g}"
+            f"x above its lowest stable rate ({schedule.min_stable_rate_hz[k]:.4g} Hz at "
+            f"{schedule.wheel_speeds[k]:g} rad/s)")
     else:
         print(f"tune-gains: no controller exported: {refused}", file=sys.stderr)
     if not quiet:

@@ -349,31 +349,64 @@ def _verdict_of(reqs, evaluation, tuned_values=None) -> Verdict:
                    {k: v[1] for k, v in values.items()})
 
 
+def _hard_met(v: Verdict) -> int:
+    return sum(r["met"] for r in v.rows if r["kind"] == "hard")
+
+
 def judge(objective, result, evaluation, say=print) -> Judgement:
-    """The verdict of a run on the held-out evaluation. Under the no-regret default, tuned
-    weights that break a guarded metric are not returned: the first other candidate
+    """The verdict of a run on the held-out evaluation, and the weights it returns.
+
+    Tuned weights that meet every hard requirement are returned. Otherwise the other candidates
     (``FitResult.candidates``: the other starts' best, then the parameters every
-    ``checkpoint_every`` steps, each by training loss) that meets every goal is, or the initial
-    weights at worst; the run says which. With user requirements the tuned weights are returned as
-    they are and the verdict says what is not met."""
+    ``checkpoint_every`` steps, each by training loss; then the initial weights) are judged the
+    same way, and the run says which it returns:
+
+    - under the no-regret default, the first that meets every guard (the initial weights at
+      worst: they always do), so the run can only improve or stay;
+    - with user requirements, the first that meets more hard requirements than the tuned
+      weights and as many as any candidate (a tuner that broke a requirement the start met
+      does not hand that back); if none meets more, the tuned weights, and the verdict says
+      what is not met.
+
+    Selecting on the held-out scenarios makes the verdict of a fallback optimistic by that
+    choice (docs/design.md#D15)."""
     from tuning.parametrize import to_weights
 
     problem = objective.problem
     reqs = exact_requirements(problem, evaluation)
     v = _verdict_of(reqs, evaluation)
-    if v.all_hard_met or not problem.no_regret:
+    if v.all_hard_met:
         return Judgement(v, evaluation, reqs, None, result)
     broken = [r["label"] for r in v.rows if r["kind"] == "hard" and not r["met"]]
-    others = [c for c in result.candidates if c[1] is not result.best_params]
-    chosen, what = result.initial_params, "the initial weights"
-    for k, (loss, params) in enumerate(others):
-        cand = _verdict_of(reqs, evaluation, objective.exact(to_weights(params, problem.spec)))
-        if cand.all_hard_met:
-            chosen, what = params, f"candidate {k + 2} by training loss ({loss:.4g})"
-            break
-    note = (f"the tuned weights break {len(broken)} guarded metric(s) on the held-out "
-            f"evaluation ({'; '.join(broken[:3])}{' ...' if len(broken) > 3 else ''}); "
-            f"returning {what}, which break none")
+    others = [(loss, params, f"candidate {k + 2} by training loss ({loss:.4g})")
+              for k, (loss, params) in enumerate(c for c in result.candidates
+                                                 if c[1] is not result.best_params)]
+    others.append((math.nan, result.initial_params, "the initial weights"))
+    chosen, what, best_met = None, None, _hard_met(v)
+    for _, params, label in others:
+        if params is result.initial_params:
+            cand = _verdict_of(reqs, evaluation, evaluation.requirement_values["initial"])
+        else:
+            cand = _verdict_of(reqs, evaluation,
+                               objective.exact(to_weights(params, problem.spec)))
+        if problem.no_regret:
+            if cand.all_hard_met:
+                chosen, what = params, label
+                break
+        elif _hard_met(cand) > best_met:
+            chosen, what, best_met = params, label, _hard_met(cand)
+            if cand.all_hard_met:
+                break
+    if chosen is None:  # user requirements, and no candidate meets more of them
+        return Judgement(v, evaluation, reqs, None, result)
+    n_hard = sum(r["kind"] == "hard" for r in v.rows)
+    if problem.no_regret:
+        note = (f"the tuned weights break {len(broken)} guarded metric(s) on the held-out "
+                f"evaluation ({'; '.join(broken[:3])}{' ...' if len(broken) > 3 else ''}); "
+                f"returning {what}, which break none")
+    else:
+        note = (f"the tuned weights meet {_hard_met(v)} of {n_hard} hard requirements on the "
+                f"held-out evaluation; returning {what}, which meet {best_met}")
     say(f"tune-gains: {note}")
     result = result._replace(best_params=chosen)
     evaluation = objective.evaluate(result, say)
