@@ -185,6 +185,69 @@ def test_numpy_evaluator_gives_the_jax_controllers_torques(closed_loop_run):
     np.testing.assert_allclose(T, torque, rtol=1e-10, atol=1e-10)
 
 
+def test_the_exported_controller_closes_the_nonlinear_loop_like_the_jax_one():
+    """The sampled-data loop the export describes, on the nonlinear plant at 10 kHz: every
+    period the upper layer's command, then the torque from the numpy evaluator (loop A) or
+    from the JAX lower layer (loop B), held while a Rosenbrock step integrates the plant. The
+    two loops' torques and paths agree to rounding over 0.25 s. (At 2 kHz, from rest, the
+    same loop chatters between the torque limits, and rounding differences then grow: the
+    plant's slip responds about 20 times faster at standstill than at the 20 rad/s the gain
+    was designed and checked for; docs/design.md#D16.)"""
+    import jax
+
+    from jglocal.lower import feedforward, torque_command, wheel_coordinates
+    from jglocal.rollout import rosenbrock2_step
+    from jglocal.trajectory import reference_at
+    from jglocal.upper import upper_layer
+
+    weights = jglocal.vehicle_weights()
+    sched = export.export_schedule(jglocal.default_plant(), weights, control_rate_hz=10e3,
+                                   wheel_speeds=[20.0], torque_limit=6.0)
+    body = params.default_vehicle()
+    road = vehicle.uniform_road(["dry_concrete"] * 4, body)
+    ctrl = closed_loop.make_controller(weights, belief=road)
+    traj = trajectory.maneuver("diagonal")
+    h = sched.period_s
+    N = 4
+
+    @jax.jit
+    def command(x, t):
+        cmd = upper_layer(x, reference_at(traj, t), ctrl.tracking, body, ctrl.belief)
+        return cmd.F_ref, cmd.slip_ref, vehicle.outputs(x, body, road).slip
+
+    @jax.jit
+    def jax_torque(x, F_ref, slip_ref, slip):
+        xw = wheel_coordinates(x[6 + N:], slip, 0.0, body.alpha)
+        xr = wheel_coordinates(F_ref, slip_ref, 0.0, body.alpha)
+        return torque_command(ctrl.gain, xw, xr, feedforward(F_ref, body.r, body.alpha),
+                              ctrl.torque_limit)
+
+    @jax.jit
+    def plant_step(x, T):
+        return rosenbrock2_step(lambda z: vehicle.vehicle_field(z, T, body, road), x, h)
+
+    paths, torques = [], []
+    for use_numpy in (True, False):
+        x = jnp.asarray(vehicle.rest_state())
+        Ts, xs = [], []
+        for k in range(int(0.25 / h)):
+            F_ref, slip_ref, slip = command(x, k * h)
+            if use_numpy:
+                T, _ = sched.torque(np.asarray(x[6 + N:]), np.asarray(slip), np.asarray(F_ref),
+                                    np.asarray(slip_ref), np.asarray(x[6:6 + N]))
+            else:
+                T = np.asarray(jax_torque(x, F_ref, slip_ref, slip))
+            x = plant_step(x, jnp.asarray(T))
+            Ts.append(T)
+            xs.append(np.asarray(x))
+        torques.append(np.array(Ts))
+        paths.append(np.array(xs))
+    assert np.all(np.isfinite(paths[0])) and np.max(np.abs(torques[0])) > 0.05
+    np.testing.assert_allclose(torques[0], torques[1], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(paths[0], paths[1], rtol=1e-9, atol=1e-12)
+    assert np.hypot(*paths[0][-1, :2]) > 1e-3  # the vehicle moved
+
+
 DRIVER = r"""
 #include <stdio.h>
 #include "controller.h"
