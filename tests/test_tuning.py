@@ -296,13 +296,18 @@ def objective_value_and_grad(section5_objective):
     """``{aggregate: (loss, aux, grad)}`` of the full objective at the initial parameters."""
     base = section5_objective.problem
     params0, scenarios = base.initial_params, base.training
+    problems = {how: base._replace(config=SMALL.replace(
+        objective=ObjectiveConfig(grid="quick", aggregate=how, **SMOOTH))) for how in AGGREGATES}
+
+    # One compilation for the three aggregates (the same per-scenario graph, three reductions):
+    # a third of the compile time of three separate functions.
+    @jax.jit
+    def all_aggregates(p, s):
+        return {how: jax.value_and_grad(lambda q, pr=pr: section5_loss(q, s, pr),
+                                        has_aux=True)(p) for how, pr in problems.items()}
+
     out = {}
-    for how in AGGREGATES:
-        cfg = ObjectiveConfig(grid="quick", aggregate=how, **SMOOTH)
-        problem = base._replace(config=SMALL.replace(objective=cfg))
-        fn = jax.jit(jax.value_and_grad(
-            lambda p, s, pr=problem: section5_loss(p, s, pr), has_aux=True))
-        (loss, (aux, _)), grad = fn(params0, scenarios)
+    for how, ((loss, (aux, _)), grad) in all_aggregates(params0, scenarios).items():
         out[how] = (float(loss), aux, grad)
     return out
 
