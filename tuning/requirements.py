@@ -434,8 +434,9 @@ def write_verdict(out, judgement: Judgement) -> tuple[str, ...]:
 
 def plot_verdict(judgement: Judgement, path) -> None:
     """Each requirement's normalized value (``g <= 1``: met) over the held-out scenarios for the
-    initial and the returned weights (box: quartiles, whiskers: 5-95 %; a diamond for
-    ``over = "nominal"``), the bound at 1."""
+    initial and the returned weights (box: quartiles, whiskers: 5-95 %) and, as a diamond, the
+    value the verdict judges (the nominal plant's, or the statistic over scenarios: a worst case
+    lies beyond the whiskers), the bound at 1; values clipped to [-5, 5]."""
     from tuning.report import pyplot, write_figure
 
     plt = pyplot()
@@ -459,12 +460,18 @@ def plot_verdict(judgement: Judgement, path) -> None:
                     for part in bp["boxes"]:
                         part.set_facecolor(color)
                         part.set_alpha(0.6)
+                # the value the verdict judges (the statistic over scenarios), as a diamond
+                judged = float(normalized(value_of(r, batch, nominal), r))
+                ax.plot([np.clip(judged, -5.0, 5.0)], [y], "D", color=color, ms=5,
+                        markeredgecolor="k")
             ax.plot([], [], "s", color=color, label=name if k == 0 else None)
     ax.axvline(1.0, color="k", lw=1, ls="--", label="bound (g = 1)")
     ax.set_yticks(range(len(reqs)))
     ax.set_yticklabels([r.label for r in reversed(reqs)], fontsize=7)
     ax.set_xlabel("normalized value g (<= 1: met; 1 + (value - bound) / |bound| for a max)")
     ax.set_title(summary_line(judgement.verdict), fontsize=8)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.plot([], [], "D", color="w", markeredgecolor="k", ms=5,
+            label="judged value (nominal, or the statistic)")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3, axis="x")
     write_figure(fig, path)
