@@ -37,8 +37,10 @@ class ExportError(ValueError):
 
 
 def default_wheel_speeds(design_speed: float) -> tuple[float, ...]:
-    """The default schedule: half, once and twice the design wheel speed (rad/s)."""
-    return (0.5 * design_speed, design_speed, 2.0 * design_speed)
+    """The default schedule: a quarter, half, once and twice the design wheel speed (rad/s).
+    The low end matters: below the schedule the gain is held, and the plant's slip responds
+    faster the slower the wheel turns (docs/design.md#D16)."""
+    return (0.25 * design_speed, 0.5 * design_speed, design_speed, 2.0 * design_speed)
 
 
 def sampled_loop(A, B, K, period_s: float) -> np.ndarray:

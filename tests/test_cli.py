@@ -213,15 +213,16 @@ def test_requirements_give_exit_0_or_3_and_the_verdict_rows(tmp_path, capsys, ca
 
 
 def test_run_exports_the_tuned_lower_layer(tiny_run):
-    """gains.json's "controller" is the tuned weights' schedule at the default 50 kHz over half,
-    once and twice the design wheel speed; controller.h and controller.npz hold the same."""
+    """gains.json's "controller" is the tuned weights' schedule at the default 50 kHz over a
+    quarter, half, once and twice the design wheel speed; controller.h and controller.npz hold
+    the same."""
     import jglocal_rt
     from jglocal import export
     from tuning.report import weights_from_json
 
     out = tiny_run.out
     block = json.loads((out / "gains.json").read_text())["controller"]
-    assert block["control_rate_hz"] == 50000.0 and block["wheel_speeds"] == [10.0, 20.0, 40.0]
+    assert block["control_rate_hz"] == 50000.0 and block["wheel_speeds"] == [5.0, 10.0, 20.0, 40.0]
     assert all(r < 1 for r in block["spectral_radius"])
     sched = jglocal_rt.load(out / "gains.json")
     npz = jglocal_rt.load(out / "controller.npz")
@@ -231,7 +232,7 @@ def test_run_exports_the_tuned_lower_layer(tiny_run):
     again = export.export_schedule(plant, tuned, control_rate_hz=5e4, torque_limit=6.0)
     np.testing.assert_allclose(sched.gains, again.gains, rtol=1e-9)
     header = (out / "controller.h").read_text()
-    assert "#define JGLOCAL_N_SCHEDULE 3" in header and "jglocal_torque(" in header
+    assert "#define JGLOCAL_N_SCHEDULE 4" in header and "jglocal_torque(" in header
 
 
 def test_a_refused_export_exits_4_and_says_the_lowest_stable_rate(tmp_path, capsys):

@@ -197,7 +197,7 @@ class ExportConfig:
     ``"controller"``, ``--export c|npz``). control_rate_hz: the rate the robot runs the loop at
     (the sampled loop is checked there; the paper's Sec. V gains need about 22 kHz at half the
     design wheel speed); wheel_speeds: the schedule's wheel speeds (rad/s, increasing; empty:
-    half, once and twice ``robot.wheel_speed``)."""
+    a quarter, half, once and twice ``robot.wheel_speed``)."""
 
     control_rate_hz: float = 50000.0
     wheel_speeds: tuple[float, ...] = ()
