@@ -28,8 +28,8 @@ from jglocal.linearize import linearize
 from jglocal.params import Plant, Weights, wheel_signs
 from jglocal_rt import CONVENTIONS, STATE_ORDER, GainSchedule
 
-__all__ = ["ExportError", "export_schedule", "sampled_loop", "spectral_radius",
-           "min_stable_rate", "write_c_header", "default_wheel_speeds"]
+__all__ = ["ExportError", "export_schedule", "check_export", "sampled_loop", "spectral_radius",
+           "min_stable_rate", "c_header", "write_c_header", "default_wheel_speeds"]
 
 
 class ExportError(ValueError):
@@ -81,6 +81,22 @@ def min_stable_rate(A, B, K, hi_hz: float | None = None, rtol: float = 1e-3) -> 
     return hi
 
 
+def check_export(control_rate_hz, wheel_speeds) -> None:
+    """Raise ``ValueError`` naming ``export.control_rate_hz`` or ``export.wheel_speeds`` (the
+    ``[export]`` keys of ``tune-gains``, which checks its config with this) unless the rate is a
+    positive number and the wheel speeds positive and strictly increasing (rad/s)."""
+    rate = float(control_rate_hz)
+    if not (math.isfinite(rate) and rate > 0):
+        raise ValueError(f"export.control_rate_hz must be a positive number, got "
+                         f"{control_rate_hz!r}")
+    speeds = np.asarray(wheel_speeds, dtype=float)
+    if speeds.ndim != 1 or not np.all(np.isfinite(speeds)) or np.any(speeds <= 0):
+        raise ValueError(f"export.wheel_speeds must be positive numbers (rad/s), got "
+                         f"{np.atleast_1d(speeds).tolist()}")
+    if speeds.size > 1 and not np.all(np.diff(speeds) > 0):
+        raise ValueError(f"export.wheel_speeds must be strictly increasing, got {speeds.tolist()}")
+
+
 def export_schedule(plant: Plant, weights: Weights, *, control_rate_hz: float,
                     wheel_speeds=None, torque_limit: float, info: dict | None = None
                     ) -> GainSchedule:
@@ -92,19 +108,11 @@ def export_schedule(plant: Plant, weights: Weights, *, control_rate_hz: float,
     ``control_rate_hz``. Raises :class:`ExportError` naming the rate (and the lowest stable one)
     if the sampled loop is unstable at any wheel speed, and ``ValueError`` for bad inputs; a
     failed design raises :class:`jglocal.riccati.CareError` naming the wheel."""
-    rate = float(control_rate_hz)
-    if not (math.isfinite(rate) and rate > 0):
-        raise ValueError(f"export.control_rate_hz must be a positive number, got "
-                         f"{control_rate_hz!r}")
     N = int(np.shape(plant.op.omega)[0])
     if wheel_speeds is None or len(wheel_speeds) == 0:
         wheel_speeds = default_wheel_speeds(float(np.mean(np.abs(np.asarray(plant.op.omega)))))
-    speeds = np.asarray(wheel_speeds, dtype=float)
-    if speeds.ndim != 1 or not np.all(np.isfinite(speeds)) or np.any(speeds <= 0):
-        raise ValueError(f"export.wheel_speeds must be positive numbers (rad/s), got "
-                         f"{list(np.atleast_1d(speeds))}")
-    if speeds.size > 1 and not np.all(np.diff(speeds) > 0):
-        raise ValueError(f"export.wheel_speeds must be strictly increasing, got {list(speeds)}")
+    check_export(control_rate_hz, wheel_speeds)
+    rate, speeds = float(control_rate_hz), np.asarray(wheel_speeds, dtype=float)
     if not (math.isfinite(float(torque_limit)) and float(torque_limit) >= 0):
         raise ValueError(f"torque_limit must be finite and >= 0, got {torque_limit!r}")
     gains, radii, minimal = [], [], []
@@ -150,13 +158,20 @@ def _c_array(values: np.ndarray, indent: str = "    ") -> str:
 
 
 def write_c_header(schedule: GainSchedule, path, *, prefix: str = "jglocal") -> Path:
-    """Write the schedule as a C99 header (``cc -std=c99 -Wall -c`` compiles it; link with
-    ``-lm``). Layout: macros ``<PREFIX>_N_WHEELS``, ``_N_STATES`` (4 N), ``_N_SCHEDULE``,
+    """Write :func:`c_header` of the schedule to ``path``."""
+    path = Path(path)
+    path.write_text(c_header(schedule, prefix=prefix))
+    return path
+
+
+def c_header(schedule: GainSchedule, *, prefix: str = "jglocal") -> str:
+    """The schedule as a C99 header (``cc -std=c99 -Wall -c`` compiles it; link with ``-lm``).
+    Layout: macros ``<PREFIX>_N_WHEELS``, ``_N_STATES`` (4 N), ``_N_SCHEDULE``,
     ``_CONTROL_RATE_HZ``, ``_TORQUE_LIMIT``, ``_FEEDFORWARD_GAIN``, ``_ROLLER_ANGLE`` and the
-    flag bits; arrays ``<prefix>_wheel_speeds[N_SCHEDULE]``,
-    ``<prefix>_gains[N_SCHEDULE][N_WHEELS][N_STATES]``, ``<prefix>_wheel_signs[N_WHEELS]``,
-    ``<prefix>_spectral_radius[N_SCHEDULE]``; and ``int <prefix>_torque(F, slip, F_ref,
-    slip_ref, omega, T)`` (returns the flags)."""
+    flag bits; arrays ``<prefix>_wheel_speeds[N_SCHEDULE]`` and
+    ``<prefix>_gains[N_SCHEDULE][N_WHEELS][N_STATES]`` (spectral radii, lowest stable rates and
+    wheel signs in the comment block); and ``int <prefix>_torque(F, slip, F_ref, slip_ref,
+    omega, T)`` (returns the flags)."""
     if not prefix.isidentifier():
         raise ValueError(f"prefix must be a C identifier, got {prefix!r}")
     s = schedule
@@ -256,6 +271,4 @@ static inline int {p}_torque(const double F[{P}_N_WHEELS], const double slip[{P}
 
 #endif /* {guard} */
 """
-    path = Path(path)
-    path.write_text(text)
-    return path
+    return text

@@ -181,8 +181,8 @@ class GainSchedule:
                    torque_limit=float(d["torque_limit"]), info=dict(d.get("info", {})))
 
     def save_npz(self, path) -> None:
-        """``controller.npz``: the arrays, the scalars, and ``meta`` (the JSON form without the
-        arrays: conventions, units, info)."""
+        """``controller.npz`` (a path or a binary file): the arrays, the scalars, and ``meta``
+        (the JSON form without the arrays: conventions, units, info)."""
         d = self.to_dict()
         arrays = {k: np.asarray(d.pop(k)) for k in ("wheel_speeds", "gains", "spectral_radius",
                                                      "min_stable_rate_hz", "wheel_signs")}

@@ -195,8 +195,8 @@ class ObjectiveConfig:
 class ExportConfig:
     """The exported discrete-time lower layer (docs/design.md#D16; ``gains.json``'s
     ``"controller"``, ``--export c|npz``). control_rate_hz: the rate the robot runs the loop at
-    (the sampled loop is checked there; the paper's Sec. V gains need about 22 kHz at half the
-    design wheel speed); wheel_speeds: the schedule's wheel speeds (rad/s, increasing; empty:
+    (the sampled loop is checked there; the paper's Sec. V gains need 30.7 kHz at a quarter of
+    the design wheel speed); wheel_speeds: the schedule's wheel speeds (rad/s, increasing; empty:
     a quarter, half, once and twice ``robot.wheel_speed``)."""
 
     control_rate_hz: float = 50000.0
@@ -310,7 +310,6 @@ _POSITIVE = {
     "optimizer.patience",
     "vehicle.dt", "vehicle.path_scale_m", "vehicle.heading_scale_rad", "vehicle.torque_scale",
     "vehicle.slip_limit", "vehicle.slip_temperature", "targets.fraction", "targets.slip",
-    "export.control_rate_hz",
 }
 _NON_NEGATIVE = {
     "seed", "scenarios.load_transfer", "scenarios.named_fraction", "scenarios.heldout_seed_offset",
@@ -414,11 +413,12 @@ def _check_values(cfg: TunerConfig) -> None:
         raise ConfigError("scenarios.load_transfer must be < 0.5 (loads stay positive)")
     if not cfg.scenarios.named_fraction <= 1:
         raise ConfigError("scenarios.named_fraction must be <= 1")
-    speeds = cfg.export.wheel_speeds
-    steps = [b - a for a, b in zip(speeds, speeds[1:], strict=False)]
-    if any(not w > 0 for w in speeds) or any(d <= 0 for d in steps):
-        raise ConfigError(f"export.wheel_speeds must be positive and strictly increasing "
-                          f"(rad/s), got {list(speeds)}")
+    from jglocal.export import check_export
+
+    try:
+        check_export(cfg.export.control_rate_hz, cfg.export.wheel_speeds)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
     if not 0 < cfg.objective.cvar_alpha < 1:
         raise ConfigError(f"objective.cvar_alpha must be in (0, 1), got {cfg.objective.cvar_alpha}")
 

@@ -172,19 +172,17 @@ def export_controller(problem, weights):
 
 
 def write_exports(out: Path, schedule, formats) -> tuple[str, ...]:
-    """``controller.h`` (``"c"``) and ``controller.npz`` (``"npz"``) in ``out``."""
+    """``controller.h`` (``"c"``) and ``controller.npz`` (``"npz"``) in ``out``, atomically."""
     from jglocal import export
 
     written = []
     if "c" in formats:
-        tmp = Path(out) / "controller.h.tmp"
-        export.write_c_header(schedule, tmp)
-        tmp.replace(Path(out) / "controller.h")
+        atomic_write_text(Path(out) / "controller.h", export.c_header(schedule))
         written.append("controller.h")
     if "npz" in formats:
-        tmp = Path(out) / "controller.tmp.npz"
-        schedule.save_npz(tmp)
-        tmp.replace(Path(out) / "controller.npz")
+        buf = io.BytesIO()
+        schedule.save_npz(buf)
+        atomic_write_bytes(Path(out) / "controller.npz", buf.getvalue())
         written.append("controller.npz")
     return tuple(written)
 

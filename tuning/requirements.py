@@ -378,22 +378,19 @@ def judge(objective, result, evaluation, say=print) -> Judgement:
     if v.all_hard_met:
         return Judgement(v, evaluation, reqs, None, result)
     broken = [r["label"] for r in v.rows if r["kind"] == "hard" and not r["met"]]
-    others = [(loss, params, f"candidate {k + 2} by training loss ({loss:.4g})")
+    # One rule serves both cases: the first candidate meeting the most hard requirements (more
+    # than the tuned weights). Under no regret the initial weights meet every guard, so that
+    # is the first candidate that meets them all.
+    others = [(f"candidate {k + 2} by training loss ({loss:.4g})", params,
+               lambda p=params: objective.exact(to_weights(p, problem.spec)))
               for k, (loss, params) in enumerate(c for c in result.candidates
                                                  if c[1] is not result.best_params)]
-    others.append((math.nan, result.initial_params, "the initial weights"))
+    others.append(("the initial weights", result.initial_params,
+                   lambda: evaluation.requirement_values["initial"]))
     chosen, what, best_met = None, None, _hard_met(v)
-    for _, params, label in others:
-        if params is result.initial_params:
-            cand = _verdict_of(reqs, evaluation, evaluation.requirement_values["initial"])
-        else:
-            cand = _verdict_of(reqs, evaluation,
-                               objective.exact(to_weights(params, problem.spec)))
-        if problem.no_regret:
-            if cand.all_hard_met:
-                chosen, what = params, label
-                break
-        elif _hard_met(cand) > best_met:
+    for label, params, values in others:
+        cand = _verdict_of(reqs, evaluation, values())
+        if _hard_met(cand) > best_met:
             chosen, what, best_met = params, label, _hard_met(cand)
             if cand.all_hard_met:
                 break
