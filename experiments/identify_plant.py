@@ -102,41 +102,45 @@ def plot_responses(result: dict, label: str, grid, path) -> None:
                               f"(paper {r['paper_overshoot_pct']:.1f})")
                 ax.axhline(1 + r["paper_overshoot_pct"] / 100, color=color, ls="--", lw=0.8)
             ax.axhline(1.0, color="0.5", lw=0.6)
-            ax.set_xscale("symlog", linthresh=1.0)
+            ax.set_xlim(0, 30)
             ax.set_title(f"{name} weights, {wheel} wheel")
             ax.set_ylabel("F / settled F (normalized step)")
             ax.legend(fontsize=7, loc="lower right")
     for ax in axes[1]:
-        ax.set_xlabel("time (ms, linear to 1 ms, then log)")
+        ax.set_xlabel("time (ms)")
     fig.suptitle(f"Best fit to the paper's table ({label}); dashed: the paper's overshoot level")
     fig.tight_layout()
     common.save_figure(fig, path)
 
 
 def plot_identifiability(result: dict, path) -> None:
-    """Per case and parameter, the free-move interval (others compensating) in local units;
-    unseen directions drawn at the axis' end."""
+    """A case x parameter map of how far each parameter can move, the others compensating,
+    before the table notices (log10 of the move in local units; "-": never, "edge": pressed
+    against an end of its range)."""
     plt = common.pyplot()
     cases = [(k, c) for k, c in result["cases"].items() if c["best"]]
     names = list(idf.PARAM_NAMES)
-    fig, ax = plt.subplots(figsize=(11, 5))
-    width = 0.8 / max(len(cases), 1)
-    cap = 10.0
-    for ci, (label, c) in enumerate(cases):
+    grid = np.full((len(cases), len(names)), np.nan)
+    fig, ax = plt.subplots(figsize=(12, 0.55 * len(cases) + 2.2))
+    for i, (_, c) in enumerate(cases):
         info = c["best"]["identifiability"]["params"]
-        vals = [min(info[n]["free"], cap) if math.isfinite(info[n]["free"]) else cap
-                for n in names]
-        ax.bar(np.arange(len(names)) + (ci - len(cases) / 2 + 0.5) * width, vals, width,
-               label=label)
-    ax.axhline(math.log(1.1), color="k", ls=":", lw=0.8)
-    ax.set_yscale("log")
-    ax.set_ylim(1e-4, cap * 1.5)
+        for j, n in enumerate(names):
+            move, edge = info[n]["free"], info[n]["at_edge"]
+            if edge:
+                text = "edge"
+            elif math.isfinite(move):
+                grid[i, j] = math.log10(max(move, 1e-6))
+                text = f"{move:.2g}"
+            else:
+                text = "-"
+            ax.text(j, i, text, ha="center", va="center", fontsize=7)
+    im = ax.imshow(grid, cmap="viridis_r", vmin=-3, vmax=1, aspect="auto")
     ax.set_xticks(np.arange(len(names)), names, rotation=30)
-    ax.set_ylabel("move before the RMS residual rises by 0.05\n(log p for positive parameters; "
-                  "top = not determined)")
-    ax.set_title("Identifiability at each case's best fit (Gauss-Newton, others free); "
-                 "dotted: 10 %")
-    ax.legend(fontsize=7, ncol=3)
+    ax.set_yticks(np.arange(len(cases)), [k for k, _ in cases])
+    fig.colorbar(im, ax=ax, label="log10 move (log p for positive parameters, p for signed)")
+    ax.set_title("How far each parameter can move, others compensating, before the RMS log "
+                 "residual rises by 0.05\n(small: the table determines it; -: never; edge: at "
+                 "an end of its range)", fontsize=10)
     fig.tight_layout()
     common.save_figure(fig, path)
 
@@ -147,15 +151,22 @@ def plot_convergence(result: dict, path) -> None:
     fig, ax = plt.subplots(figsize=(10, 4.5))
     labels = list(result["cases"])
     for ci, label in enumerate(labels):
-        for mi, (method, marker) in enumerate((("gradient", "o"), ("evolution", "x"))):
-            losses = [s[method]["loss"] for s in result["cases"][label]["starts"]]
+        kinds = (("gradient", "loss", "o", "gradient (Adam, then polish)"),
+                 ("evolution", "loss", "x", "evolution strategy (no gradients)"),
+                 ("evolution", "polished_loss", "+", "evolution strategy, then polish"))
+        for mi, (method, key, marker, name) in enumerate(kinds):
+            losses = [s[method][key] for s in result["cases"][label]["starts"]]
             losses = [v for v in losses if math.isfinite(v)]
-            ax.scatter(np.full(len(losses), ci + (mi - 0.5) * 0.2), losses, marker=marker,
-                       color=f"C{mi}", label=method if ci == 0 else None, s=18)
+            ax.scatter(np.full(len(losses), ci + (mi - 1) * 0.22), losses, marker=marker,
+                       color=f"C{mi}", label=name if ci == 0 else None, s=18)
     ax.set_yscale("log")
     ax.set_xticks(range(len(labels)), labels, rotation=20)
     ax.set_ylabel("exact loss (mean squared log residual)")
-    ax.set_title("Every start's end point, gradient fit and gradient-free cross-check")
+    default = result["cases"].get("design", {}).get("starts", [{}])[0].get("start_loss")
+    if default is not None and math.isfinite(default):
+        ax.axhline(default, color="0.4", ls="--", lw=0.8, label="the default plant (D8)")
+    ax.set_title("Every start's end point (exact loss, evaluation grid): gradient fit and "
+                 "gradient-free cross-check")
     ax.legend()
     fig.tight_layout()
     common.save_figure(fig, path)

@@ -176,6 +176,23 @@ def test_inverse_problem_recovers_a_known_plant():
     assert abs(math.log(found["omega"] / TRUE_PLANT["omega"])) > 1e-3  # ...which did move
 
 
+#: A point the least-squares polish once walked into: stable local loops, an unstable network
+#: (+160 /s), and finite metrics on its diverging record (reading no_self_coupling).
+UNSTABLE_PLANT = {"m": 9.42, "r": 0.0309, "I_w": 0.00848, "omega": 12.04, "tau_x": 0.00611,
+                  "tau_y": 0.00347, "S_tx": 821.4, "S_ty": 641.6, "b_x": 52.6, "b_y": 52.6,
+                  "omega_dot": 99.9, "phi_dot": -1.999}
+
+
+def test_a_failed_closed_loop_has_no_residuals_to_improve():
+    rd = idf.reading("no_self_coupling")
+    theta = jnp.asarray(idf.to_theta([UNSTABLE_PLANT[n] for n in idf.PARAM_NAMES]))
+    T = idf.table(theta, rd, GRID)
+    assert not bool(jnp.any(T.ok))
+    assert np.all(np.isfinite(np.asarray(T.rise_ms)))  # the record alone would look fine
+    assert np.all(np.isnan(np.asarray(idf.exact_residuals(theta, rd, idf.paper_table(), GRID))))
+    assert math.isinf(float(idf.exact_loss(theta, rd, idf.paper_table(), GRID)))
+
+
 def test_evolution_never_gets_worse_and_holds_fixed_parameters():
     target = idf.paper_table()
     theta0 = jnp.asarray(idf.sample_starts(jax.random.PRNGKey(2), BATCH))
@@ -210,8 +227,9 @@ def test_identify_plant_quick(tmp_path, monkeypatch):
         for s in case["starts"]:
             assert {"start", "gradient", "evolution"} <= set(s)
         best = case["best"]
-        assert best["loss"] == min(min(s["gradient"]["loss"], s["evolution"]["loss"])
+        assert best["loss"] == min(min(s["gradient"]["loss"], s["evolution"]["polished_loss"])
                                    for s in case["starts"])
+        assert best["evolution_best_loss"] == min(s["evolution"]["loss"] for s in case["starts"])
         assert {(r["figure"], r["wheel"], r["signal"]) for r in best["rows"]} == set(
             reg.PAPER_METRICS)
         for r in best["rows"]:

@@ -601,8 +601,11 @@ class PolishFit(NamedTuple):
 
 
 def exact_residuals(theta: Array, rd: Reading, target: Table, segments=reg.QUICK_GRID) -> Array:
-    """``[16]`` :func:`residuals` of the exact metrics (NaN where a level is never reached)."""
-    return residuals(table(theta, rd, segments), target)
+    """``[16]`` :func:`residuals` of the exact metrics; NaN where a level is never reached, and
+    all NaN where a figure's closed loop fails (an unstable loop's record still has finite
+    metrics, which a least-squares step would otherwise happily improve)."""
+    model = table(theta, rd, segments)
+    return jnp.where(jnp.all(model.ok), residuals(model, target), jnp.nan)
 
 
 def polish(theta0, rd: Reading, target: Table, *, iterations: int = 30, damping: float = 1e-2,
@@ -903,7 +906,7 @@ def identify(cases: list[Case], *, starts: int = 16, steps: int = 300, polish_it
              learning_rate: float = 0.05,
              temperature: tuple[float, float] = (0.05, 0.002), fit_grid=reg.QUICK_GRID,
              eval_grid=reg.DEFAULT_GRID, target: Table | None = None,
-             progress: Callable[[str], None] = print) -> dict:
+             progress: Callable[[str], None] | None = None) -> dict:
     """Fit every case from the same seeded starts by gradient (:func:`fit_gradient`, then
     :func:`polish`) and by the gradient-free cross-check (:func:`fit_evolution`); score every
     end point with exact metrics on ``eval_grid``; report the best per case with its table,
@@ -915,6 +918,7 @@ def identify(cases: list[Case], *, starts: int = 16, steps: int = 300, polish_it
     paper's weights enters the fit."""
     import time
 
+    progress = partial(print, flush=True) if progress is None else progress
     target = paper_table() if target is None else target
     t0 = time.perf_counter()
     key = jax.random.PRNGKey(seed)
@@ -949,8 +953,14 @@ def identify(cases: list[Case], *, starts: int = 16, steps: int = 300, polish_it
                         generations=generations, offspring=offspring, segments=fit_grid,
                         free=free, progress=report("generation", generations))
 
+    start_eval = exact_losses(theta0, rd, target, eval_grid)
+    progress(f"Levenberg-Marquardt polish of the evolution strategy's end points "
+             f"({time.perf_counter() - t0:.0f} s)")
+    evo_pol = polish(evo.theta, rd, target, iterations=polish_iterations, segments=fit_grid,
+                     free=free, progress=report("polish iteration", polish_iterations))
     grad_eval = exact_losses(pol.theta, rd, target, eval_grid)
     evo_eval = exact_losses(evo.theta, rd, target, eval_grid)
+    evo_pol_eval = exact_losses(evo_pol.theta, rd, target, eval_grid)
     progress(f"scored on the evaluation grid ({time.perf_counter() - t0:.0f} s); "
              "identifiability of the best per case")
 
@@ -962,6 +972,7 @@ def identify(cases: list[Case], *, starts: int = 16, steps: int = 300, polish_it
             i = c * starts + k
             rows.append({
                 "start": _params_dict(theta0[i]),
+                "start_loss": float(start_eval[i]),
                 "gradient": {"params": _params_dict(pol.theta[i]),
                              "loss": float(grad_eval[i]),
                              "loss_fit_grid": float(pol.loss[i]),
@@ -970,17 +981,22 @@ def identify(cases: list[Case], *, starts: int = 16, steps: int = 300, polish_it
                              "rejected_steps": int(grad.rejected[i])},
                 "evolution": {"params": _params_dict(evo.theta[i]),
                               "loss_fit_grid": float(evo.loss[i]), "loss": float(evo_eval[i]),
-                              "final_sigma": float(evo.sigma[i])},
+                              "final_sigma": float(evo.sigma[i]),
+                              "polished_params": _params_dict(evo_pol.theta[i]),
+                              "polished_loss": float(evo_pol_eval[i])},
             })
-        g, e = grad_eval[sl], evo_eval[sl]
+        g, e, ep = grad_eval[sl], evo_eval[sl], evo_pol_eval[sl]
         g_best = int(np.argmin(np.where(np.isfinite(g), g, np.inf)))
         e_best = int(np.argmin(np.where(np.isfinite(e), e, np.inf)))
-        if not (np.isfinite(g[g_best]) or np.isfinite(e[e_best])):
+        ep_best = int(np.argmin(np.where(np.isfinite(ep), ep, np.inf)))
+        if not (np.isfinite(g[g_best]) or np.isfinite(ep[ep_best])):
             out_cases[case.label] = {"reading": case.reading, "starts": rows, "best": None}
             continue
-        method = "gradient" if g[g_best] <= e[e_best] else "evolution"
-        k = g_best if method == "gradient" else e_best
-        theta = (pol.theta if method == "gradient" else evo.theta)[c * starts + k]
+        # the reported fit is a local minimum: the gradient fit's, or the evolution strategy's
+        # end point after the same polish (the raw cross-check stays in every start's record)
+        method = "gradient" if g[g_best] <= ep[ep_best] else "evolution + polish"
+        k = g_best if method == "gradient" else ep_best
+        theta = (pol.theta if method == "gradient" else evo_pol.theta)[c * starts + k]
         rd_c = reading(case.reading)
         model = table(jnp.asarray(theta), rd_c, eval_grid)
         records = _row_records(model, target)
@@ -996,9 +1012,10 @@ def identify(cases: list[Case], *, starts: int = 16, steps: int = 300, polish_it
             "starts_drawn": drawn[c],
             "starts": rows,
             "best": {
-                "method": method, "start": k, "loss": float(min(g[g_best], e[e_best])),
+                "method": method, "start": k, "loss": float(min(g[g_best], ep[ep_best])),
                 "rms_residual": float(np.sqrt(np.mean(res ** 2))),
                 "gradient_best_loss": float(g[g_best]), "evolution_best_loss": float(e[e_best]),
+                "evolution_polished_best_loss": float(ep[ep_best]),
                 "params": _params_dict(theta),
                 "theta": [float(v) for v in theta],
                 "rows": records,
