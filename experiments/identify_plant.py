@@ -52,6 +52,8 @@ def markdown(result: dict) -> str:
     """The cases ranked by their best loss, then the best case's table and identifiability."""
     cases = result["cases"]
     ranked = sorted((c for c in cases.items() if c[1]["best"]), key=lambda c: c[1]["best"]["loss"])
+    if not ranked:
+        return "No case found a point where both closed loops work and every level is reached.\n"
     lines = ["| case | changes (label) | best loss | RMS residual | method | starts |",
              "|---|---|---|---|---|---|"]
     for label, c in ranked:
@@ -88,19 +90,20 @@ def plot_responses(result: dict, label: str, grid, path) -> None:
     fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharex=True)
     t = reg.time_grid(grid) * 1e3
     for fi, name in enumerate(idf.FIGURES):
-        A_cl, _, r, _ = idf.closed_loop(plant, paper_weights(name), rd)
-        x, settled = idf.simulate(A_cl, r, grid)
+        A_cl, _, offset, _ = idf.closed_loop(plant, paper_weights(name), rd)
+        x, settled = idf.simulate(A_cl, offset, grid)
         z = np.asarray(x[:, :2, :2] / settled[None, :2, :2])  # wheels 1, 2; F_x, F_y
         for wi, wheel in enumerate(idf.WHEELS):
             ax = axes[fi, wi]
             for si, (sig, color) in enumerate(zip(idf.SIGNALS, ("tab:blue", "tab:red"),
                                                   strict=True)):
-                r = rows[(name, wheel, sig)]
+                row = rows[(name, wheel, sig)]
                 ax.plot(t, z[:, wi, si], color=color,
-                        label=f"{sig}: rise {r['rise_ms']:.2f} ms (paper {r['paper_rise_ms']:.2f})"
-                              f", overshoot {r['overshoot_pct']:.1f} % "
-                              f"(paper {r['paper_overshoot_pct']:.1f})")
-                ax.axhline(1 + r["paper_overshoot_pct"] / 100, color=color, ls="--", lw=0.8)
+                        label=f"{sig}: rise {row['rise_ms']:.2f} ms "
+                              f"(paper {row['paper_rise_ms']:.2f}), overshoot "
+                              f"{row['overshoot_pct']:.1f} % (paper "
+                              f"{row['paper_overshoot_pct']:.1f})")
+                ax.axhline(1 + row["paper_overshoot_pct"] / 100, color=color, ls="--", lw=0.8)
             ax.axhline(1.0, color="0.5", lw=0.6)
             ax.set_xlim(0, 30)
             ax.set_title(f"{name} weights, {wheel} wheel")
@@ -126,7 +129,9 @@ def plot_identifiability(result: dict, path) -> None:
         info = c["best"]["identifiability"]["params"]
         for j, n in enumerate(names):
             move, edge = info[n]["free"], info[n]["at_edge"]
-            if edge:
+            if info[n]["held"]:
+                text = "held"
+            elif edge:
                 text = "edge"
             elif math.isfinite(move):
                 grid[i, j] = math.log10(max(move, 1e-6))
@@ -138,9 +143,11 @@ def plot_identifiability(result: dict, path) -> None:
     ax.set_xticks(np.arange(len(names)), names, rotation=30)
     ax.set_yticks(np.arange(len(cases)), [k for k, _ in cases])
     fig.colorbar(im, ax=ax, label="log10 move (log p for positive parameters, p for signed)")
+    tol = cases[0][1]["best"]["identifiability"]["tolerance_rms"] if cases else float("nan")
     ax.set_title("How far each parameter can move, others compensating, before the RMS log "
-                 "residual rises by 0.05\n(small: the table determines it; -: never; edge: at "
-                 "an end of its range)", fontsize=10)
+                 f"residual rises by {tol:g} (first order, at each case's best fit)\n(small: the "
+                 "table determines it; -: never; edge: pressed against an end of its range; "
+                 "held: not fitted)", fontsize=10)
     fig.tight_layout()
     common.save_figure(fig, path)
 
@@ -162,9 +169,10 @@ def plot_convergence(result: dict, path) -> None:
     ax.set_yscale("log")
     ax.set_xticks(range(len(labels)), labels, rotation=20)
     ax.set_ylabel("exact loss (mean squared log residual)")
-    default = result["cases"].get("design", {}).get("starts", [{}])[0].get("start_loss")
+    default = result["cases"].get("design", {}).get("default_plant_loss")
     if default is not None and math.isfinite(default):
-        ax.axhline(default, color="0.4", ls="--", lw=0.8, label="the default plant (D8)")
+        ax.axhline(default, color="0.4", ls="--", lw=0.8,
+                   label="the default plant (D8), design reading")
     ax.set_title("Every start's end point (exact loss, evaluation grid): gradient fit and "
                  "gradient-free cross-check")
     ax.legend()
@@ -201,8 +209,11 @@ def main(argv=None) -> int:
     common.write_json(out / "identify_plant.json", result, allow_nan=True)
     text = markdown(result)
     (out / "identify_plant.md").write_text(text)
-    best = min((k for k, c in result["cases"].items() if c["best"]),
-               key=lambda k: result["cases"][k]["best"]["loss"])
+    fitted = [k for k, c in result["cases"].items() if c["best"]]
+    if not fitted:
+        print(text)
+        return 1
+    best = min(fitted, key=lambda k: result["cases"][k]["best"]["loss"])
     plot_responses(result, best, eval_grid, out / "identify_plant_responses.png")
     plot_identifiability(result, out / "identify_plant_identifiability.png")
     plot_convergence(result, out / "identify_plant_convergence.png")

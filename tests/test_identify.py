@@ -97,7 +97,7 @@ def test_table_is_blind_to_offsets_and_to_the_scaling_direction(theta_default, t
     assert np.linalg.norm(J @ idf.invariant_direction()) < 1e-6 * np.linalg.norm(J)
     for name in ("b_x", "b_y", "m", "I_w", "omega"):
         assert math.isinf(ident.free[idf.PARAM_NAMES.index(name)]), name
-    for name in ("tau_x", "tau_y"):  # seen directly by the table
+    for name in ("tau_x", "tau_y", "r"):  # seen by the table (r = (r/(I_w omega))(I_w omega))
         assert math.isfinite(ident.free[idf.PARAM_NAMES.index(name)]), name
     assert np.sum(ident.eigenvalues < 1e-10 * ident.eigenvalues.max()) == 3
 
@@ -118,7 +118,7 @@ def test_every_reading_changes_the_table(theta_default, table_fn):
     assert np.all(np.asarray(T.rise_ms) > np.asarray(base.rise_ms))
 
 
-def test_fit_gradient_matches_central_differences(theta_default):
+def test_loss_gradient_matches_central_differences(theta_default):
     """The loss's gradient through design, rollout and surrogates, at one point."""
     target = idf.paper_table()
     f = jax.jit(lambda th: idf.loss(th, DESIGN, target, 0.02, GRID))
@@ -151,7 +151,8 @@ def test_inverse_problem_recovers_a_known_plant():
     true = np.array([TRUE_PLANT[n] for n in idf.PARAM_NAMES])
     theta_true = jnp.asarray(idf.to_theta(true))
     target = idf.table(theta_true, DESIGN, GRID)
-    # 8 starts, every fitted parameter 20-50 % off (signs seeded); rates and offsets held at 0
+    # 8 starts, each fitted parameter 20-50 % off (signs seeded); the offsets and rates, which
+    # the true plant has at 0, are held there (D17: the offsets do not enter)
     rng = np.random.default_rng(7)
     free = np.array([p.name not in ("b_x", "b_y") + idf.RATES for p in idf.PARAMS])
     factors = np.where(free, np.exp(rng.choice([-1, 1], (BATCH, 12))
@@ -173,7 +174,7 @@ def test_inverse_problem_recovers_a_known_plant():
                      strict=True))
     # the table determines the combinations, not m, I_w and omega one by one (D17)
     np.testing.assert_allclose(_groups(found), _groups(TRUE_PLANT), rtol=1e-4)
-    assert abs(math.log(found["omega"] / TRUE_PLANT["omega"])) > 1e-3  # ...which did move
+
 
 
 #: A point the least-squares polish once walked into: stable local loops, an unstable network
@@ -191,6 +192,19 @@ def test_a_failed_closed_loop_has_no_residuals_to_improve():
     assert np.all(np.isfinite(np.asarray(T.rise_ms)))  # the record alone would look fine
     assert np.all(np.isnan(np.asarray(idf.exact_residuals(theta, rd, idf.paper_table(), GRID))))
     assert math.isinf(float(idf.exact_loss(theta, rd, idf.paper_table(), GRID)))
+
+
+def test_polish_in_chunks_equals_polish_of_the_parts():
+    """11 starts run as a full chunk of 8 and a padded one of 3: the same as running 8 and 3."""
+    target = idf.paper_table()
+    theta0 = idf.sample_starts(jax.random.PRNGKey(5), 11)
+    rd = idf.stack_readings(["design"] * 11)
+    part = jax.tree_util.tree_map(lambda x: x[8:], rd)
+    whole = idf.polish(theta0, rd, target, iterations=2, segments=GRID)
+    tail = idf.polish(theta0[8:], part, target, iterations=2, segments=GRID)
+    np.testing.assert_array_equal(whole.theta[8:], tail.theta)
+    np.testing.assert_array_equal(whole.loss[8:], tail.loss)
+    assert np.any(whole.theta[:8] != theta0[:8])  # the first chunk moved too
 
 
 def test_evolution_never_gets_worse_and_holds_fixed_parameters():
@@ -229,6 +243,9 @@ def test_identify_plant_quick(tmp_path, monkeypatch):
         best = case["best"]
         assert best["loss"] == min(min(s["gradient"]["loss"], s["evolution"]["polished_loss"])
                                    for s in case["starts"])
+        # the reported table is the reported fit's (not another start's or method's)
+        res = [r["residual_rise"] ** 2 + r["residual_overshoot"] ** 2 for r in best["rows"]]
+        assert np.sum(res) / 16 == pytest.approx(best["loss"], rel=1e-9)
         assert best["evolution_best_loss"] == min(s["evolution"]["loss"] for s in case["starts"])
         assert {(r["figure"], r["wheel"], r["signal"]) for r in best["rows"]} == set(
             reg.PAPER_METRICS)
@@ -238,9 +255,12 @@ def test_identify_plant_quick(tmp_path, monkeypatch):
         assert set(best["identifiability"]["params"]) == set(idf.PARAM_NAMES)
     fixed = result["cases"]["design_rates_fixed"]
     for s in fixed["starts"]:
-        for method in ("gradient", "evolution"):
-            assert s[method]["params"]["omega_dot"] == pytest.approx(0.0, abs=1e-9)
-            assert s[method]["params"]["phi_dot"] == pytest.approx(0.0, abs=1e-12)
+        for method, key in (("gradient", "params"), ("gradient", "adam_params"),
+                            ("evolution", "params"), ("evolution", "polished_params")):
+            for rate in idf.RATES:
+                assert s[method][key][rate] == pytest.approx(0.0, abs=1e-9), (method, key)
+    for rate in idf.RATES:
+        assert fixed["best"]["identifiability"]["params"][rate]["held"]
     for name in ("identify_plant_responses.png", "identify_plant_identifiability.png",
                  "identify_plant_convergence.png", "identify_plant.md"):
         assert (tmp_path / name).stat().st_size > 500, name

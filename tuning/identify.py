@@ -148,6 +148,9 @@ def to_theta(physical) -> np.ndarray:
     """The inverse of :func:`to_physical` (numpy). ``ValueError`` naming the parameter when a
     value lies outside its range."""
     p = np.asarray(physical, dtype=float)
+    if p.shape[-1:] != (len(PARAMS),):
+        raise ValueError(f"physical parameters must have a last axis of {len(PARAMS)} "
+                         f"({', '.join(PARAM_NAMES)}), got shape {p.shape}")
     for k, spec in enumerate(PARAMS):
         v = p[..., k]
         if not np.all((v > spec.lo) & (v < spec.hi)):
@@ -212,11 +215,12 @@ READINGS: dict[str, tuple[str, str]] = {
 }
 
 
-def reading(name: str, num_wheels: int = NUM_WHEELS) -> Reading:
-    """The :class:`Reading` called ``name`` (one of :data:`READINGS`)."""
+def reading(name: str) -> Reading:
+    """The :class:`Reading` called ``name`` (one of :data:`READINGS`), for the paper's four
+    wheels."""
     if name not in READINGS:
         raise ValueError(f"unknown reading {name!r}; expected one of {sorted(READINGS)}")
-    N = num_wheels
+    N = NUM_WHEELS
     K = complete_graph(N) if name != "ring_graph" else ring_graph(N)
     Gamma = jnp.ones((N, N))
     if name == "no_self_coupling":
@@ -422,10 +426,10 @@ def feasible_starts(key: Array, num: int, rd: Reading, target: Table, *,
                     include_default: bool = True, segments=reg.QUICK_GRID, free=None,
                     max_rounds: int = 20) -> tuple[np.ndarray, int]:
     """``([num, 12], drawn)``: the first ``num`` of :func:`sample_starts`' points (the default
-    plant first) whose exact loss under ``rd`` is finite (both closed loops stable, every level
-    reached), and how many points were drawn to find them. Parameters not ``free`` (``[12]``
-    bool) take the default plant's value. ``RuntimeError`` when ``max_rounds`` rounds of
-    ``4 num`` draws do not find enough."""
+    plant first, when it is feasible) whose exact loss under ``rd`` is finite (both closed
+    loops stable, every level reached), and how many points were drawn to find them.
+    Parameters not ``free`` (``[12]`` bool) take the default plant's value. ``RuntimeError``
+    when ``max_rounds`` rounds of ``4 num`` draws do not find enough."""
     held = np.zeros(len(PARAMS), bool) if free is None else ~np.asarray(free, bool)
     kept, drawn = [], 0
     for round_ in range(max_rounds):
@@ -729,12 +733,15 @@ class Identifiability(NamedTuple):
     """What the table determines near a fit (D17), in local coordinates (``log p`` for positive
     parameters, ``p`` for signed ones):
 
-    jacobian: ``[16, 12]`` d residual / d coordinate (exact metrics);
-    eigenvalues: ``[12]`` of ``J^T J`` (ascending) and eigenvectors ``[12, 12]`` (columns);
+    jacobian: ``[16, 12]`` d residual / d coordinate (exact metrics; held columns 0);
+    eigenvalues: ``[12]`` of ``J^T J`` over the free coordinates (ascending, NaN-padded to 12)
+    and eigenvectors ``[12, 12]`` (columns; zero rows for held coordinates);
     alone: ``[12]`` how far one coordinate can move, the others held, before the RMS residual
     rises by ``tolerance`` in quadrature; free: the same with the others free to compensate
     (``inf`` along a direction the table does not see); at_edge: ``[12]`` bool, the parameter
-    sits at an end of its range.
+    sits at an end of its range and the loss would go on falling beyond it; held: ``[12]``
+    bool, not fitted in this case; seen: ``[12]`` bool per eigenvector (column of
+    ``eigenvectors``), False for the directions the table does not see.
     """
 
     jacobian: np.ndarray
@@ -744,44 +751,71 @@ class Identifiability(NamedTuple):
     free: np.ndarray
     tolerance: float
     at_edge: np.ndarray
+    held: np.ndarray = None
+    seen: np.ndarray = None
 
 
 def identifiability(theta, rd: Reading, target: Table, *, segments=reg.DEFAULT_GRID,
-                    tolerance: float = 0.05, rcond: float = 1e-10) -> Identifiability:
+                    free=None, tolerance: float = 0.05, rcond: float = 1e-10) -> Identifiability:
     """Gauss-Newton identifiability at ``theta``: ``J`` of the exact residuals in local
     coordinates by reverse mode (the interpolated metrics are differentiable almost
     everywhere). With ``n = 16`` residuals, moving coordinate k by ``c`` raises the mean square
     residual by ``c^2 (J^T J)_kk / n`` alone, and by ``c^2 / (n [(J^T J)^+]_kk)`` at best with
-    the others free; both are reported as the ``c`` that makes that rise ``tolerance^2``.
-    Directions with eigenvalue below ``rcond`` times the largest count as unseen.
+    the other *free* coordinates compensating (``free``: ``[12]`` bool, default all; a held
+    one gets NaN intervals and ``held``); both are reported as the ``c`` that makes that rise
+    ``tolerance^2``. Directions with eigenvalue below ``rcond`` times the largest are unseen.
 
-    ``J`` is taken in ``theta`` and divided by ``dz/dtheta`` (so a parameter pressed against an
-    end of its range, where that vanishes, does not make NaN; ``at_edge`` marks it: its
-    interval is a statement about the model, not a confidence). A Jacobian that is not finite
-    (a level never reached at the fit) gives NaN intervals."""
+    First order, at the fit: where the residuals are large (the paper's table, D17) the
+    neglected second-order term is not small, and the intervals describe the local shape of the
+    loss there, not a confidence.
+
+    ``J`` is taken in ``theta`` and divided by ``dz/dtheta`` (so a parameter at an end of its
+    range, where that vanishes, does not make NaN). ``at_edge`` marks a parameter at an end of
+    its range that the table sees (no weight on an unseen direction) and whose loss gradient
+    points out of the range: the fit would go on beyond it. (A parameter that only drifted
+    there along an unseen direction is "not determined", not at an edge.) A Jacobian that is
+    not finite (a level never reached at the fit) gives NaN intervals."""
     theta = jnp.asarray(theta)
+    P = len(PARAMS)
+    held = np.zeros(P, bool) if free is None else ~np.asarray(free, bool)
     J_theta = np.asarray(_jacobian(theta, rd, target, segments))
+    r = np.asarray(exact_residuals(theta, rd, target, segments))
     sig = np.asarray(jax.nn.sigmoid(theta))
     dz = (_HI - _LO) * sig * (1.0 - sig)
-    at_edge = (sig < 1e-6) | (sig > 1.0 - 1e-6)
     J = J_theta / np.where(dz > 0, dz, np.inf)
-    n, P = J.shape
-    if not np.all(np.isfinite(J)):
-        nan = np.full(P, np.nan)
+    J[:, held] = 0.0
+    n = J.shape[0]
+    nan = np.full(P, np.nan)
+    if not (np.all(np.isfinite(J)) and np.all(np.isfinite(r))):
         return Identifiability(jacobian=J, eigenvalues=nan, eigenvectors=np.full((P, P), np.nan),
-                               alone=nan, free=nan, tolerance=tolerance, at_edge=at_edge)
-    H = J.T @ J
-    w, V = np.linalg.eigh(H)
+                               alone=nan, free=nan, tolerance=tolerance,
+                               at_edge=np.zeros(P, bool), held=held)
+    # the analysis runs on the free coordinates only; held ones are scattered back as NaN
+    f = ~held
+    Jf = J[:, f]
+    H = Jf.T @ Jf
+    wf, Vf = np.linalg.eigh(H)
     diag = np.diag(H)
-    alone = np.where(diag > 0, tolerance * np.sqrt(n / np.where(diag > 0, diag, 1.0)), np.inf)
-    seen = w > rcond * max(w.max(), np.finfo(float).tiny)
+    seen_f = wf > rcond * max(wf.max(), np.finfo(float).tiny)
     # [(J^T J)^+]_kk over the seen directions; a coordinate with weight on an unseen direction
     # can move freely along it.
-    unseen_weight = np.sum(V[:, ~seen] ** 2, axis=1)
-    pinv_diag = np.sum(V[:, seen] ** 2 / w[seen], axis=1)
-    free = np.where(unseen_weight > 1e-6, np.inf, tolerance * np.sqrt(n * pinv_diag))
-    return Identifiability(jacobian=J, eigenvalues=w, eigenvectors=V, alone=alone, free=free,
-                           tolerance=tolerance, at_edge=at_edge)
+    unseen_weight = np.sum(Vf[:, ~seen_f] ** 2, axis=1)
+    pinv_diag = np.sum(Vf[:, seen_f] ** 2 / wf[seen_f], axis=1)
+    alone, free_move = nan.copy(), nan.copy()
+    alone[f] = np.where(diag > 0, tolerance * np.sqrt(n / np.where(diag > 0, diag, 1.0)),
+                        np.inf)
+    free_move[f] = np.where(unseen_weight > 1e-6, np.inf, tolerance * np.sqrt(n * pinv_diag))
+    k = int(f.sum())
+    w = np.concatenate([wf, np.full(P - k, np.nan)])
+    V = np.zeros((P, P))
+    V[np.ix_(f, np.arange(k))] = Vf
+    seen = np.concatenate([seen_f, np.ones(P - k, bool)])  # the padding columns are not directions
+    grad_z = J.T @ r  # d(mean square)/dz up to the factor 2/n
+    pushing = ((sig < 1e-6) & (grad_z > 0)) | ((sig > 1.0 - 1e-6) & (grad_z < 0))
+    at_edge = pushing & np.isfinite(free_move) & ~held
+    return Identifiability(jacobian=J, eigenvalues=w, eigenvectors=V, alone=alone,
+                           free=free_move, tolerance=tolerance, at_edge=at_edge, held=held,
+                           seen=seen)
 
 
 @partial(jax.jit, static_argnums=3)
@@ -878,10 +912,12 @@ def _params_dict(theta) -> dict:
     return {name: float(v) for name, v in zip(PARAM_NAMES, p, strict=True)}
 
 
-def _verdict(alone: float, free: float, spec: Param, at_edge: bool = False) -> str:
+def _verdict(free: float, spec: Param, at_edge: bool = False, held: bool = False) -> str:
     """Words for an identifiability interval (local coordinates, D17)."""
+    if held:
+        return "held (not fitted in this case)"
     if at_edge:
-        return "at an end of its range (the fit wants it beyond)"
+        return "at an end of its range (the loss would go on falling beyond it)"
     if np.isnan(free):
         return "unknown (the Jacobian is not finite at the fit)"
     if not np.isfinite(free):
@@ -919,6 +955,13 @@ def identify(cases: list[Case], *, starts: int = 16, steps: int = 300, polish_it
     import time
 
     progress = partial(print, flush=True) if progress is None else progress
+    for name, value in (("starts", starts), ("steps", steps),
+                        ("polish_iterations", polish_iterations), ("generations", generations),
+                        ("offspring", offspring)):
+        if int(value) < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+    if not cases:
+        raise ValueError("cases is empty: nothing to fit")
     target = paper_table() if target is None else target
     t0 = time.perf_counter()
     key = jax.random.PRNGKey(seed)
@@ -954,6 +997,8 @@ def identify(cases: list[Case], *, starts: int = 16, steps: int = 300, polish_it
                         free=free, progress=report("generation", generations))
 
     start_eval = exact_losses(theta0, rd, target, eval_grid)
+    default_eval = exact_losses(np.repeat(default_theta()[None], len(cases), axis=0),
+                                stack_readings([c.reading for c in cases]), target, eval_grid)
     progress(f"Levenberg-Marquardt polish of the evolution strategy's end points "
              f"({time.perf_counter() - t0:.0f} s)")
     evo_pol = polish(evo.theta, rd, target, iterations=polish_iterations, segments=fit_grid,
@@ -1001,15 +1046,15 @@ def identify(cases: list[Case], *, starts: int = 16, steps: int = 300, polish_it
         model = table(jnp.asarray(theta), rd_c, eval_grid)
         records = _row_records(model, target)
         res = np.array([[r["residual_rise"], r["residual_overshoot"]] for r in records])
-        ident = identifiability(theta, rd_c, target, segments=eval_grid)
-        unseen = (ident.eigenvalues < 1e-10 * np.nanmax(ident.eigenvalues)
-                  if np.all(np.isfinite(ident.eigenvalues)) else np.zeros(len(PARAMS), bool))
+        ident = identifiability(theta, rd_c, target, segments=eval_grid, free=case.free)
+        unseen = (~ident.seen if ident.seen is not None else np.zeros(len(PARAMS), bool))
         out_cases[case.label] = {
             "reading": case.reading,
             "changes": describe_case(case),
             "decided_by": READINGS[case.reading][1],
             "free": [p.name for p, f in zip(PARAMS, case.free, strict=True) if f],
             "starts_drawn": drawn[c],
+            "default_plant_loss": float(default_eval[c]),
             "starts": rows,
             "best": {
                 "method": method, "start": k, "loss": float(min(g[g_best], ep[ep_best])),
@@ -1025,10 +1070,13 @@ def identify(cases: list[Case], *, starts: int = 16, steps: int = 300, polish_it
                     "params": {p.name: {"alone": float(ident.alone[j]),
                                         "free": float(ident.free[j]),
                                         "at_edge": bool(ident.at_edge[j]),
-                                        "verdict": _verdict(ident.alone[j], ident.free[j], p,
-                                                            bool(ident.at_edge[j]))}
+                                        "held": bool(ident.held[j]),
+                                        "verdict": _verdict(ident.free[j], p,
+                                                            bool(ident.at_edge[j]),
+                                                            bool(ident.held[j]))}
                                for j, p in enumerate(PARAMS)},
-                    "eigenvalues": [float(v) for v in ident.eigenvalues],
+                    "eigenvalues": [float(v) for v in ident.eigenvalues
+                                    if np.isfinite(v)],
                     "unseen_directions": [
                         {p.name: float(ident.eigenvectors[j, col]) for j, p in enumerate(PARAMS)
                          if abs(ident.eigenvectors[j, col]) > 0.05}
@@ -1044,7 +1092,11 @@ def identify(cases: list[Case], *, starts: int = 16, steps: int = 300, polish_it
                    "eval_grid": [list(s) for s in eval_grid],
                    "overshoot_offset_pp": OVERSHOOT_OFFSET,
                    "ranges": {p.name: [p.lo, p.hi, p.unit] for p in PARAMS},
-                   "interrupted": bool(grad.interrupted or pol.interrupted or evo.interrupted),
+                   "interrupted": bool(grad.interrupted or pol.interrupted or evo.interrupted
+                                       or evo_pol.interrupted),
+                   "max_pole_rad_s": MAX_POLE, "evolution_sigma0": 0.5,
+                   "polish_damping": 1e-2, "unseen_rcond": 1e-10, "start_margin": 0.05,
+                   "polish_chunk": POLISH_CHUNK,
                    "seconds": time.perf_counter() - t0},
         "paper": _row_records(target, target),
         "cases": out_cases,
