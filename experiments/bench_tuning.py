@@ -208,14 +208,17 @@ def chunks(scenarios, size: int) -> list:
 
 
 def mean_of(outs: list):
-    """Combine ``((loss, aux), grads)`` of equal chunks: mean loss and gradient (the full-batch
-    ones for ``aggregate = "mean"``), failed designs summed; other aux fields of chunk 0."""
+    """Combine ``((loss, (aux, values)), grads)`` of equal chunks (the objective's loss returns
+    its aux and the requirement values): mean loss and gradient (the full-batch ones for
+    ``aggregate = "mean"``), failed designs summed; the other aux fields and the values of
+    chunk 0."""
     if len(outs) == 1:
         return outs[0]
     loss = sum(o[0][0] for o in outs) / len(outs)
-    aux = outs[0][0][1]._replace(failed=sum(o[0][1].failed for o in outs))
+    aux0, values0 = outs[0][0][1]
+    aux = aux0._replace(failed=sum(o[0][1][0].failed for o in outs))
     grads = jax.tree_util.tree_map(lambda *gs: sum(gs) / len(gs), *(o[1] for o in outs))
-    return (loss, aux), grads
+    return (loss, (aux, values0)), grads
 
 
 def bench_jglocal(nominal, batch, sizes, params0, spec: WeightSpec, cfg: ObjectiveConfig,
@@ -235,7 +238,7 @@ def bench_jglocal(nominal, batch, sizes, params0, spec: WeightSpec, cfg: Objecti
             return mean_of([value_and_grad(params0, part) for part in parts])
 
         start = time.perf_counter()
-        (loss, aux), grads = jax.block_until_ready(call())
+        (loss, (aux, _)), grads = jax.block_until_ready(call())
         first_s = time.perf_counter() - start
         t = common.median_time(call, repeats if S <= 1024 else max(1, repeats // 2))
         compile_s = max(first_s - t, 0.0)
