@@ -29,7 +29,7 @@ from jax import Array
 from jglocal import friction, metrics
 from jglocal.hlqr import HlqrDesign, design_traced
 from jglocal.params import Plant, Weights, static_normal_load, wheel_signs
-from jglocal.rollout import discretize, rollout_linear
+from jglocal.rollout import rollout_segments
 
 __all__ = [
     "DEFAULT_GRID",
@@ -127,13 +127,7 @@ def time_grid(segments=DEFAULT_GRID) -> np.ndarray:
 def simulate_regulation(d: HlqrDesign, x_star: Array, segments=DEFAULT_GRID) -> Response:
     """Error-coordinate regulation (D7) of the design's closed loop on a segmented grid."""
     N = x_star.shape[0]
-    e = -x_star.reshape(-1)
-    pieces = [e[None]]
-    for dt, steps in segments:
-        E = rollout_linear(discretize(d.A_cl, dt), e, steps)
-        pieces.append(E[1:])
-        e = E[-1]
-    E = jnp.concatenate(pieces, axis=0)  # [T, 4N]
+    E = rollout_segments(d.A_cl, -x_star.reshape(-1), segments)  # [T, 4N]
     x = E.reshape(-1, N, 4) + x_star
     u = E @ d.F.T  # u = F e (torque about the operating point)
     return Response(t=jnp.asarray(time_grid(segments)), x=x, u=u, x_star=x_star)

@@ -29,6 +29,7 @@ from jglocal.wheel import network_field
 __all__ = [
     "discretize",
     "rollout_linear",
+    "rollout_segments",
     "rk4_step",
     "rollout_rk4",
     "rk4_stable_step",
@@ -51,6 +52,18 @@ def rollout_linear(Phi: Array, x0: Array, num_steps: int) -> Array:
 
     _, X = jax.lax.scan(step, x0, None, length=num_steps)
     return jnp.concatenate([x0[None], X], axis=0)
+
+
+def rollout_segments(A: Array, x0: Array, segments) -> Array:
+    """``x' = A x`` exactly discretized on a segmented grid ``((dt, steps), ...)``: each
+    segment's ``expm(A dt)`` iterated ``steps`` times from where the last one ended. Returns
+    ``X: [1 + sum(steps), n]`` (``X[0] = x0``), the samples of ``regulation.time_grid``."""
+    pieces, x = [x0[None]], x0
+    for dt, steps in segments:
+        X = rollout_linear(discretize(A, dt), x, steps)
+        pieces.append(X[1:])
+        x = X[-1]
+    return jnp.concatenate(pieces, axis=0)
 
 
 def rk4_step(field: Callable[[Array, Array], Array], t: Array, x: Array, dt: Array) -> Array:

@@ -50,7 +50,7 @@ from jglocal.params import (
     ring_graph,
 )
 from jglocal.riccati import CareStatus, solve_care
-from jglocal.rollout import discretize, rollout_linear
+from jglocal.rollout import rollout_segments
 
 __all__ = [
     "Param",
@@ -296,13 +296,8 @@ def simulate(A_cl: Array, r: Array, segments=reg.QUICK_GRID) -> tuple[Array, Arr
     x_star = reg.targets(NUM_WHEELS)
     n = A_cl.shape[0]
     A_aug = jnp.zeros((n + 1, n + 1)).at[:n, :n].set(A_cl).at[:n, n].set(r)
-    e = jnp.concatenate([-x_star.reshape(-1), jnp.ones(1)])
-    pieces = [e[None]]
-    for dt, steps in segments:
-        E = rollout_linear(discretize(A_aug, dt), e, steps)
-        pieces.append(E[1:])
-        e = E[-1]
-    E = jnp.concatenate(pieces, axis=0)[:, :n]
+    e0 = jnp.concatenate([-x_star.reshape(-1), jnp.ones(1)])
+    E = rollout_segments(A_aug, e0, segments)[:, :n]
     settled = x_star - jnp.linalg.solve(A_cl, r).reshape(x_star.shape)
     return E.reshape(-1, *x_star.shape) + x_star, settled
 
@@ -322,12 +317,6 @@ class Table(NamedTuple):
     ok: Array
 
 
-def figure_weights(name: str) -> Weights:
-    """The paper's weights of figure ``name`` (made on call, never at import: an array made at
-    import would take the precision JAX had then)."""
-    return paper_weights(name)
-
-
 def table(theta: Array, rd: Reading, segments=reg.QUICK_GRID, temperature=None) -> Table:
     """The 16 numbers of the paper's table for the plant ``to_physical(theta)`` under ``rd``:
     exact interpolated metrics (D9) when ``temperature`` is None, else their surrogates."""
@@ -336,7 +325,7 @@ def table(theta: Array, rd: Reading, segments=reg.QUICK_GRID, temperature=None) 
     cols = jnp.asarray(list(reg.SIGNALS.values()))
     rise, over, oks = [], [], []
     for name in FIGURES:
-        A_cl, _, r, ok = closed_loop(plant, figure_weights(name), rd)
+        A_cl, _, r, ok = closed_loop(plant, paper_weights(name), rd)
         x, settled = simulate(A_cl, r, segments)
         y, y_final = x[:, rows][:, :, cols], settled[rows][:, cols]
         t = jnp.asarray(reg.time_grid(segments))
