@@ -13,7 +13,8 @@ import json
 import time
 from pathlib import Path
 
-__all__ = ["parser", "write_json", "write_csv", "pyplot", "save_figure", "median_time"]
+__all__ = ["parser", "write_json", "write_csv", "pyplot", "save_figure", "median_time",
+           "matmul_peak", "xla_flops", "distance_to_peak"]
 
 
 def _plain_warnings() -> None:  # expected warnings as one plain line (jglocal.runtime)
@@ -90,3 +91,39 @@ def median_time(fn, repeats: int) -> float:
         times.append(time.perf_counter() - start)
     times.sort()
     return float(times[len(times) // 2])
+
+
+def matmul_peak(size: int = 1024, repeats: int = 5) -> dict:
+    """This machine's float64 matrix-multiply rate, measured now: the median time of a jitted
+    ``size x size`` product on JAX's default device, as ``2 size^3 / t`` GFLOP/s. It is the
+    practical peak the benchmarks' hot paths are compared with (a dense GEMM is the best case
+    for every BLAS); measured in the same run, since these machines are noisy."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    a = jnp.asarray(rng.standard_normal((size, size)), dtype=jnp.float64)
+    b = jnp.asarray(rng.standard_normal((size, size)), dtype=jnp.float64)
+    product = jax.jit(jnp.matmul)
+    jax.block_until_ready(product(a, b))
+    t = median_time(lambda: product(a, b), repeats)
+    return {"size": size, "seconds": t, "gflops": 2 * size**3 / t / 1e9}
+
+
+def xla_flops(fn, *args) -> float:
+    """Floating-point operations of one call of ``jax.jit(fn)(*args)`` as XLA's cost analysis
+    counts them. XLA counts the body of a ``while``/``scan`` loop ONCE, whatever its trip
+    count: call this on a loop-free step and multiply by the trip count yourself."""
+    import jax
+
+    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost.get("flops", float("nan")))
+
+
+def distance_to_peak(flops: float, seconds: float, peak: dict) -> dict:
+    """``flops`` done in ``seconds`` as GFLOP/s and as a fraction of ``peak`` (matmul_peak)."""
+    gflops = flops / seconds / 1e9
+    return {"flops": flops, "gflops": gflops, "peak_gflops": peak["gflops"],
+            "fraction_of_peak": gflops / peak["gflops"]}
