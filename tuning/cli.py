@@ -16,6 +16,14 @@ was written: continue with ``--resume DIR``).
 ``--out`` is protected: a directory that is not empty is used only if an earlier ``tune-gains``
 wrote it (the marker file ``.tune-gains``), and one that holds an earlier run's outputs is
 replaced only with ``--force`` (``--resume DIR`` continues it instead).
+
+On several processes or hosts (docs/design.md#D18) every process runs the same ``tune-gains``
+command with ``--coordinator HOST:PORT --num-processes N --process-id K`` (or the environment
+of :mod:`jglocal.distributed`: ``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES``,
+``JAX_PROCESS_ID``, or a SLURM / Open MPI launch with several tasks); the training scenarios
+are sharded over every device of every process, ``--out`` must be the same (shared) directory
+for all, and only process 0 checks and writes it and prints; every process returns the same
+exit code.
 """
 
 from __future__ import annotations
@@ -25,7 +33,7 @@ import sys
 import time
 from pathlib import Path
 
-from jglocal import runtime
+from jglocal import distributed, runtime
 from tuning import objectives, requirements
 
 DEFAULT_OUT = Path("results/tune-gains")
@@ -63,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "npz (controller.npz), at [export] control_rate_hz over [export] "
                    "wheel_speeds; repeat for both (gains.json always holds it)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    distributed.add_arguments(p)
     return p
 
 
@@ -154,42 +163,71 @@ def main(argv=None) -> int:
 
             print(dumps_toml(cfg), end="")
             return 0
-        check_out_dir(out, resume=args.resume is not None, force=args.force)
-    except ConfigError as err:
+        distributed.join_from_args(args)  # a cluster, if one is asked for (D18)
+    except (ConfigError, distributed.ClusterError) as err:
         print(f"tune-gains: error: {err}", file=sys.stderr)
+        return 2
+    refused = None
+    if distributed.is_main():  # only process 0 checks (and later writes) --out
+        try:
+            check_out_dir(out, resume=args.resume is not None, force=args.force)
+        except ConfigError as err:
+            refused = str(err)
+    if _agree(refused is not None):
+        print(f"tune-gains: error: {refused or 'process 0 refused --out ' + str(out)}",
+              file=sys.stderr)
         return 2
     return run(cfg, out, resume=args.resume is not None, quiet=args.quiet,
                exports=tuple(dict.fromkeys(args.export)))
 
 
+def _agree(flag: bool) -> bool:
+    """Process 0's ``flag`` on every process (itself on one process): all of a cluster's
+    processes stop, or none."""
+    import jax
+
+    if jax.process_count() == 1:
+        return flag
+    import numpy as np
+    from jax.experimental import multihost_utils
+
+    return bool(multihost_utils.broadcast_one_to_all(np.int32(flag)))
+
+
 def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=None,
         exports: tuple[str, ...] = ()) -> int:
-    """Build, fit, evaluate and write every output to ``out``; returns the exit code."""
+    """Build, fit, evaluate and write every output to ``out``; returns the exit code. On a
+    cluster every process calls it; only process 0 writes and prints (D18)."""
     import jax
 
     from tuning.config import dumps_toml
     from tuning.io import atomic_write_text
     from tuning.train import Interrupted, fit
 
+    main = distributed.is_main()
+
     def say(msg):
-        if not quiet:
+        if not quiet and main:
             print(msg, file=sys.stderr, flush=True)
 
-    out.mkdir(parents=True, exist_ok=True)
-    if not resume:  # --force (or an empty directory): a fresh run keeps no earlier checkpoint
-        from tuning.io import CHECKPOINT
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+        if not resume:  # --force (or an empty directory): a fresh run keeps no old checkpoint
+            from tuning.io import CHECKPOINT
 
-        for old in [out / CHECKPOINT, *out.glob(f"start*/{CHECKPOINT}")]:
-            old.unlink(missing_ok=True)
-    atomic_write_text(out / MARKER, "This directory was written by tune-gains.\n")
-    atomic_write_text(out / "config.toml", dumps_toml(cfg))
+            for old in [out / CHECKPOINT, *out.glob(f"start*/{CHECKPOINT}")]:
+                old.unlink(missing_ok=True)
+        atomic_write_text(out / MARKER, "This directory was written by tune-gains.\n")
+        atomic_write_text(out / "config.toml", dumps_toml(cfg))
+    hosts = f" on {jax.process_count()} processes" if jax.process_count() > 1 else ""
     say(f"tune-gains: {cfg.objective_kind} objective, {cfg.scenarios.count} scenarios, "
         f"{cfg.steps} steps, seed {cfg.seed}, {len(jax.devices())} "
-        f"{jax.devices()[0].platform} device(s) -> {out}")
+        f"{jax.devices()[0].platform} device(s){hosts} -> {out}")
     t0 = time.perf_counter()
     objective = objectives.build(cfg)
     try:
-        result = fit(cfg, objective, out, resume=resume, progress=not quiet, callback=callback)
+        result = fit(cfg, objective, out, resume=resume, progress=not quiet and main,
+                     callback=callback)
     except Interrupted as stop:
         say(f"\ntune-gains: interrupted at step {stop.result.steps_done}; checkpoint in {out}. "
             f"Continue with: tune-gains --resume {out}")
@@ -210,6 +248,10 @@ def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=N
                                                  evaluation.weights["tuned"])
     evaluation.extra["controller"] = (schedule.to_dict() if schedule is not None
                                       else {"error": refused})
+    code = 3 if not judgement.verdict.all_hard_met else (
+        4 if (exports and schedule is None) else 0)
+    if not main:  # the same verdict as process 0's, which writes and prints it
+        return code
     written = objective.report(out, result, evaluation)
     written += requirements.write_verdict(out, judgement)
     if schedule is not None:
@@ -229,9 +271,7 @@ def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=N
     print(f"tune-gains: {requirements.summary_line(judgement.verdict)}", file=sys.stderr)
     say(f"tune-gains: wrote {', '.join(written)} to {out} "
         f"({time.perf_counter() - t0:.1f} s in all)")
-    if not judgement.verdict.all_hard_met:
-        return 3
-    return 4 if (exports and schedule is None) else 0
+    return code
 
 
 if __name__ == "__main__":

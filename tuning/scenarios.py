@@ -21,7 +21,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jglocal import friction
 from jglocal.friction import Burckhardt, Scenario
@@ -99,14 +98,19 @@ def heldout_scenarios(cfg, seed: int, F_N_static: float,
 
 
 def shard_scenarios(scenarios: Scenario, devices=None) -> Scenario:
-    """Place the scenario batch across ``devices`` (all by default) along its leading axis (a
-    1-D mesh; parameters stay replicated and XLA inserts the reductions)."""
+    """Place the scenario batch across ``devices`` (default: every device of every process,
+    ``jax.devices()``) along its leading axis (a 1-D mesh; parameters stay replicated and XLA
+    inserts the reductions). On a cluster (docs/design.md#D18) every process holds the whole
+    batch (drawn from the same seed) and fills only its own devices' shards
+    (:func:`jglocal.distributed.place`); the result is a global array."""
+    from jglocal import distributed
+
     devices = jax.devices() if devices is None else devices
     count = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
     if len(devices) == 1:
         return scenarios
     if count % len(devices):
+        where = (f" of {jax.process_count()} processes" if jax.process_count() > 1 else "")
         raise ValueError(f"scenarios.count = {count} must be a multiple of the number of "
-                         f"devices ({len(devices)}) to shard the scenario batch")
-    mesh = Mesh(np.asarray(devices), ("scenarios",))
-    return jax.device_put(scenarios, NamedSharding(mesh, PartitionSpec("scenarios")))
+                         f"devices ({len(devices)}{where}) to shard the scenario batch")
+    return distributed.place(scenarios, distributed.scenario_mesh(devices))

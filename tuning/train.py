@@ -12,7 +12,10 @@ uninterrupted one. Nothing here depends on which objective is tuned.
 Scaling: when more than one JAX device is visible the scenario batch is sharded along its
 leading axis over a 1-D mesh (:func:`tuning.scenarios.shard_scenarios`); parameters are
 replicated, XLA inserts the reductions, and the result equals the single-device run (up to
-summation order).
+summation order). On a cluster (``jax.distributed``, docs/design.md#D18) the mesh spans every
+device of every process; every process runs :func:`fit` on the same config, the parameters
+stay replicated, results come back to every process whole (:func:`jglocal.distributed.to_host`)
+and only process 0 writes checkpoints and history (which a single process can resume).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from jglocal import distributed
 from jglocal.friction import Scenario
 from tuning import requirements as req
 from tuning.config import OptimizerConfig, TunerConfig, dumps_toml
@@ -251,7 +255,7 @@ def fit(
     # falls back on them, by training loss, when the best breaks a guarded metric.
     candidates = tuple(sorted(((r.best_loss, r.best_params) for r in results), key=_loss_key)
                        + sorted((c for r in results for c in r.candidates), key=_loss_key))
-    if out is not None and cfg.starts > 1:
+    if out is not None and cfg.starts > 1 and distributed.is_main():
         write_history(out / "history.csv", best.history)
     return best._replace(initial_params=problem.initial_params, candidates=candidates,
                          bounds=tuple(float(b) for b in bounds),
@@ -272,7 +276,7 @@ def training_bounds(problem, step_fn, optimizer) -> tuple[np.ndarray, bool]:
         return np.array([r.bound for r in reqs], dtype=float), False
     probe = init_state(problem.initial_params, optimizer, np.full(len(reqs), np.inf))
     _, metrics = step_fn(probe, problem.training)
-    values = np.asarray(jax.device_get(metrics.values), dtype=float)
+    values = np.asarray(distributed.to_host(metrics.values), dtype=float)
     torque_limit = float(problem.config.robot.torque_limit)
     margin = float(problem.config.objective.guard_margin)
     bounds = req.no_regret_bounds(reqs, values, torque_limit, margin)
@@ -327,8 +331,13 @@ def _fit_one(cfg, objective, step_fn, optimizer, params0, bounds, out, *, resume
                           for loss, p in trail]}
 
     def checkpoint():
-        if out is not None:
-            save_checkpoint(out, state, best_params, meta())
+        if out is None:
+            return
+        # Every process takes the snapshot (a collective where a leaf is sharded); process 0
+        # writes it, as host numpy a single process can resume from.
+        snapshot, best = distributed.to_host((state, best_params))
+        if distributed.is_main():
+            save_checkpoint(out, snapshot, best, meta())
             write_history(out / "history.csv", history, fields)
 
     try:
@@ -336,7 +345,7 @@ def _fit_one(cfg, objective, step_fn, optimizer, params0, bounds, out, *, resume
             for k in range(start_step, cfg.steps):
                 t0 = time.perf_counter()
                 new_state, metrics = step_fn(state, scenarios)
-                metrics = jax.device_get(metrics)  # blocks until the step is done
+                metrics = distributed.to_host(metrics)  # blocks until the step is done
                 if k == start_step:
                     compile_s = time.perf_counter() - t0
                 loss = float(metrics.loss)
@@ -378,7 +387,8 @@ def _fit_one(cfg, objective, step_fn, optimizer, params0, bounds, out, *, resume
     bar.close()
     checkpoint()
     return _result(cfg, spec, params0, state, best_params, best_loss, history, stopped_early,
-                   compile_s, t_start)._replace(candidates=tuple(trail))
+                   compile_s, t_start)._replace(candidates=tuple((loss, _local(p))
+                                                                 for loss, p in trail))
 
 
 class _SigintFlag:
@@ -409,11 +419,22 @@ def _deferred_sigint():
         signal.signal(signal.SIGINT, previous)
 
 
+def _local(tree):
+    """``tree`` with every global array that spans other processes' devices (the replicated
+    parameters of a cluster run) as a local array, so that what comes after the fit (the
+    held-out evaluation, the verdict, the report) runs on each process alone; unchanged on one
+    process."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    if all(not isinstance(x, jax.Array) or x.is_fully_addressable for x in leaves):
+        return tree
+    return jax.tree_util.tree_map(jnp.asarray, distributed.to_host(tree))
+
+
 def _result(cfg, spec, params0, state, best_params, best_loss, history, stopped_early,
             compile_s, t_start) -> FitResult:
     return FitResult(
-        config=cfg, spec=spec, initial_params=params0, params=state.params,
-        best_params=best_params, best_loss=best_loss, history=history,
+        config=cfg, spec=spec, initial_params=params0, params=_local(state.params),
+        best_params=_local(best_params), best_loss=best_loss, history=history,
         steps_done=int(state.step), skipped=int(state.skipped), stopped_early=stopped_early,
         compile_s=compile_s, run_s=time.perf_counter() - t_start,
     )
