@@ -50,12 +50,20 @@ runs 64 scenarios on the same maneuver compressed by ``--time-scale 0.3``
 accelerations, so the same friction demand, in 1.5 s): under a second of simulation after a
 compile of 5 to 10 s.
 
+With more than one JAX device (a GPU node with several GPUs, forced CPU devices, or a cluster
+joined with ``--coordinator HOST:PORT --num-processes N --process-id K`` or the environment
+of :mod:`jglocal.distributed`, docs/design.md#D18) each chunk is sharded over every device of
+every process (:func:`jglocal.distributed.map_sharded`, ``--chunk`` rounded up to a multiple
+of the devices) and the metrics gathered back; only process 0 prints and writes ``--out``.
+Every scenario's metrics are those of the one-device run (the same per-scenario simulation).
+
 Usage::
 
     python experiments/monte_carlo.py --out results/monte_carlo [--quick] [--count 10000]
         [--seed 0] [--maneuver diagonal] [--belief true|nominal|both] [--tol 0.05]
         [--tol-heading 0.1]
         [--gains results/tune-gains/gains.json] [--chunk 1024]
+        [--coordinator HOST:PORT --num-processes N --process-id K]
 """
 
 from __future__ import annotations
@@ -76,7 +84,14 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jglocal import closed_loop, friction, params, trajectory, vehicle  # noqa: E402
+from jglocal import (  # noqa: E402
+    closed_loop,
+    distributed,
+    friction,
+    params,
+    trajectory,
+    vehicle,
+)
 from jglocal.closed_loop import RunMetrics  # noqa: E402
 from tuning.config import ScenarioConfig  # noqa: E402
 from tuning.scenarios import named_batch, sample_scenarios  # noqa: E402
@@ -117,6 +132,7 @@ def build_parser():
     parser.add_argument("--gains", type=Path, default=None,
                         help="a tune-gains gains.json: also run its tuned weights")
     parser.add_argument("--chunk", type=int, default=1024, help="scenarios per vmapped call")
+    distributed.add_arguments(parser)
     return parser
 
 
@@ -159,16 +175,55 @@ def controllers(gains: Path | None, belief) -> dict:
     return {name: closed_loop.make_controller(w, belief) for name, w in weights.items()}
 
 
+class ShardedSimulation:
+    """:func:`jglocal.closed_loop.simulate_many` (the maneuver bound) with every chunk sharded
+    over every device of every process (D18): the same per-scenario simulation (closed_loop's
+    own vmapped ``_many``, run per device by :func:`jglocal.distributed.shard_batched`), the
+    same validation and ``STEP_TOO_LONG`` flag, the metrics gathered on every process.
+    (closed_loop's private helpers are used because simulate_many does not take a mesh yet.)"""
+
+    def __init__(self, x0, traj, chassis, *, dt, num_steps, chunk_size):
+        self.x0, self.traj, self.chassis = jnp.asarray(x0, dtype=float), traj, chassis
+        self.dt, self.num_steps, self.chunk = dt, num_steps, chunk_size
+        self.mapped = {}
+
+    def _prepared(self, roads, ctrl, beliefs):
+        batch = closed_loop._prepare(self.x0, self.traj, self.chassis, roads, ctrl, beliefs,
+                                     self.dt, self.num_steps, False, 20,
+                                     closed_loop.DEFAULT_LIMITS, self.chunk, False)
+        if batch.static not in self.mapped:
+            x0, traj, chassis, dt = self.x0, self.traj, self.chassis, self.dt
+
+            def many(roads, beliefs, ctrl, static=batch.static):
+                return closed_loop._many(x0, traj, chassis, roads, beliefs, ctrl,
+                                         jnp.asarray(dt, dtype=float), *static)
+
+            self.mapped[batch.static] = distributed.shard_batched(many, 2, 1)
+        return batch, self.mapped[batch.static]
+
+    def compile(self, roads, ctrl, beliefs) -> float:
+        batch, mapped = self._prepared(roads, ctrl, beliefs)
+        return distributed.compile_sharded(mapped, (roads, batch.beliefs), (ctrl,),
+                                           chunk=batch.chunk)
+
+    def __call__(self, roads, ctrl, *, beliefs, progress=None):
+        batch, mapped = self._prepared(roads, ctrl, beliefs)
+        metrics, status = distributed.map_sharded(mapped, (roads, batch.beliefs), (ctrl,),
+                                                  chunk=batch.chunk, progress=progress)
+        return metrics, closed_loop._flag_step(status, ctrl, self.dt)
+
+
 def run_batch(simulate, roads, beliefs, ctrl, label: str) -> dict:
     """Metrics of every road (``simulate``: :func:`jglocal.closed_loop.simulate_many` with the
-    maneuver bound), scenario b believing ``beliefs[b]``: numpy ``[B]`` arrays per metric and
-    ``status``, and the wall time."""
+    maneuver bound, or a :class:`ShardedSimulation`), scenario b believing ``beliefs[b]``:
+    numpy ``[B]`` arrays per metric and ``status``, and the wall time."""
     start = time.perf_counter()
 
     def progress(done: int, total: int) -> None:
         elapsed = time.perf_counter() - start
-        print(f"  {label}: {done:6d}/{total} scenarios, {elapsed:6.1f} s, "
-              f"ETA {elapsed / done * (total - done):6.1f} s", flush=True)
+        if distributed.is_main():
+            print(f"  {label}: {done:6d}/{total} scenarios, {elapsed:6.1f} s, "
+                  f"ETA {elapsed / done * (total - done):6.1f} s", flush=True)
 
     metrics, status = simulate(roads, ctrl, beliefs=beliefs, progress=progress)
     per = {k: getattr(metrics, k) for k in METRICS}
@@ -347,7 +402,15 @@ def plot_friction(runs: list[dict], mu_peak: np.ndarray, tol: float, path: Path)
 # ----------------------------------------------------------------------------------- main
 def main(argv=None) -> int:
     args = parse_args(argv)
-    args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        distributed.join_from_args(args)  # a cluster, if one is asked for (D18)
+    except distributed.ClusterError as err:
+        print(f"monte_carlo.py: error: {err}", file=sys.stderr)
+        return 2
+    main_process = distributed.is_main()
+    say = print if main_process else (lambda *a, **k: None)
+    if main_process:
+        args.out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     count, chassis, cfg = args.count, params.default_vehicle(), ScenarioConfig()
     scenarios, roads, named_names, mu_peak = draw_roads(args.seed, count, cfg, chassis)
@@ -360,37 +423,51 @@ def main(argv=None) -> int:
     title = (f"{args.maneuver} (time scale {args.time_scale:g}, {duration:g} s, {num_steps} "
              f"steps of {dt * 1e3:g} ms), {count} friction scenarios (seed {args.seed}); "
              "default chassis, fixed lower layer")
-    print(f"Monte Carlo: {title}; {len(named_names)} named scenarios alongside")
+    say(f"Monte Carlo: {title}; {len(named_names)} named scenarios alongside")
 
     B = count + len(named_names)
     belief_roads = {"true": roads, "nominal": jax.tree_util.tree_map(
         lambda a: np.broadcast_to(np.asarray(a), (B, *np.shape(a))), nominal_road)}
     bound = {"dt": dt, "num_steps": num_steps, "chunk_size": args.chunk}
-    simulate = partial(closed_loop.simulate_many, vehicle.rest_state(), traj, chassis, **bound)
-    compile_s = closed_loop.compile_many(vehicle.rest_state(), traj, chassis, roads,
-                                         next(iter(ctrls.values())), beliefs=roads, **bound)
-    print(f"  compiled the vmapped simulation of {min(args.chunk, B)} scenarios in "
-          f"{compile_s:.1f} s", flush=True)
+    devices = jax.device_count()
+    if devices > 1:  # every chunk over every device of every process (D18)
+        simulate = ShardedSimulation(vehicle.rest_state(), traj, chassis, **bound)
+        compile_s = simulate.compile(roads, next(iter(ctrls.values())), roads)
+    else:
+        simulate = partial(closed_loop.simulate_many, vehicle.rest_state(), traj, chassis,
+                           **bound)
+        compile_s = closed_loop.compile_many(vehicle.rest_state(), traj, chassis, roads,
+                                             next(iter(ctrls.values())), beliefs=roads, **bound)
+    where = (f", sharded over {devices} devices of {jax.process_count()} process(es)"
+             if devices > 1 else "")
+    say(f"  compiled the vmapped simulation of {min(args.chunk, B)} scenarios{where} in "
+        f"{compile_s:.1f} s", flush=True)
+    step = min(args.chunk, B)  # scenarios per chunk, rounded up to a multiple of the devices
+    step = devices * -(-step // devices)
     runs, summaries = [], []
     for (cname, ctrl), belief in ((c, b) for c in ctrls.items() for b in beliefs):
         label = f"{cname}, belief {belief}"
         r = run_batch(simulate, roads, belief_roads[belief], ctrl, label)
         s = summarize(r["per_scenario"], count, mu_peak, named_names, args.tol, args.tol_heading)
         s.update(controller=cname, belief=belief, wall_s=r["wall_s"],
-                 padded_scenarios=-(-B // min(args.chunk, B)) * min(args.chunk, B),
+                 padded_scenarios=-(-B // step) * step,
                  vehicle_seconds_per_s=B * duration / r["wall_s"])
         summaries.append(s)
         runs.append({"label": label, "title": title, "per": r["per_scenario"],
                      "mc": {k: v[:count] for k, v in r["per_scenario"].items()},
                      "key": f"{cname}__{belief}"})
-        print(f"  {label}: simulated in {r['wall_s']:.1f} s "
-              f"({s['vehicle_seconds_per_s']:.0f} vehicle-s/s)", flush=True)
+        say(f"  {label}: simulated in {r['wall_s']:.1f} s "
+            f"({s['vehicle_seconds_per_s']:.0f} vehicle-s/s)", flush=True)
+
+    if not main_process:  # process 0 writes the outputs
+        return 0
 
     write_npz(args.out / "mc_metrics.npz", scenarios, mu_peak, named_names, runs, count)
     total_s = time.perf_counter() - t_start
     common.write_json(args.out / "mc_summary.json", {
         "config": run_config(args, cfg, named_names, beliefs, ctrls, duration, num_steps, dt),
-        "wall_time_s": total_s, "compile_s": compile_s, "runs": summaries})
+        "wall_time_s": total_s, "compile_s": compile_s, "devices": devices,
+        "processes": jax.process_count(), "runs": summaries})
     write_csv(args.out / "mc_summary.csv", summaries)
     plot_distributions(runs, args.tol, args.out / "mc_distributions.png")
     plot_friction(runs, mu_peak[:count], args.tol, args.out / "mc_friction.png")
