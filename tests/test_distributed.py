@@ -1,0 +1,322 @@
+"""Several processes as one JAX program (jglocal.distributed, docs/design.md#D18).
+
+The main test starts a real cluster: 2 local processes (this file run as a script), each with 2
+forced CPU devices, gloo collectives, the coordinator on 127.0.0.1 at a free port. Each joins
+through ``experiments/monte_carlo.py``'s own flags, runs a small Monte Carlo (sharded over the
+4 devices of both processes) and then one tuning step on a 4-scenario batch (the global mesh:
+each device holds one scenario). The test compares both with the single-process results it
+computes itself, per scenario and per history column, to rounding (``rtol 1e-10``), checks that
+only process 0 wrote, and resumes the cluster's checkpoint here, on one process and one device,
+to the result of an uninterrupted single-process run. The processes run in their own process
+groups and are killed on failure and on timeout.
+
+The other tests check the settings: where each comes from, and the errors that name a bad one.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))  # monte_carlo.py and its common.py
+
+PROCESSES = 2
+DEVICES_PER_PROCESS = 2
+MC_ARGS = ("--quick", "--count", "6", "--chunk", "4", "--seed", "5")  # 6 + 9 named roads
+TIMEOUT_S = 240  # the whole cluster run, generous on 2 busy cores (it takes ~40 s)
+RTOL, ATOL = 1e-10, 1e-12  # summation order; headings of symmetric roads are ~1e-16 rad
+
+
+def tuning_config(steps: int):
+    """One tiny tuning run: 4 scenarios (one per device), a constant learning rate (so that
+    a 1-step run resumed to 2 steps is the 2-step run), the coarse default scoring grid."""
+    from tuning.config import config_from_dict
+
+    return config_from_dict({"steps": steps, "seed": 2,
+                             "scenarios": {"count": PROCESSES * DEVICES_PER_PROCESS,
+                                           "heldout": 4},
+                             "optimizer": {"schedule": "constant"}})
+
+
+def _leaves(tree) -> list[np.ndarray]:
+    import jax
+
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+# --------------------------------------------------------------------------- the worker
+def worker(coordinator: str, process_id: int, out: Path) -> int:
+    """One process of the cluster: the Monte Carlo entry point joins it from its flags, then
+    one tuning step through the Python API on the cluster already joined."""
+    from jglocal import runtime
+
+    runtime.configure()
+    import monte_carlo
+
+    flags = ["--coordinator", coordinator, "--num-processes", str(PROCESSES),
+             "--process-id", str(process_id)]
+    t0 = time.perf_counter()
+    code = monte_carlo.main([*MC_ARGS, "--out", str(out / "mc"), *flags])
+    mc_s = time.perf_counter() - t0
+    if code != 0:
+        return code
+    import jax
+
+    from jglocal import distributed
+    from tuning import objectives, train
+
+    cfg = tuning_config(1)
+    objective = objectives.build(cfg)
+    training = objective.problem.training
+    result = train.fit(cfg, objective, out / "tune", progress=False)
+    info = {"process_index": jax.process_index(), "process_count": jax.process_count(),
+            "devices": jax.device_count(), "local_devices": jax.local_device_count(),
+            "training_addressable": all(x.is_fully_addressable
+                                        for x in jax.tree_util.tree_leaves(training)),
+            "training_devices": len(jax.tree_util.tree_leaves(training)[0].sharding.device_set),
+            "is_main": distributed.is_main()}
+    # Every process writes what it computed (the test's own files; the run's outputs are
+    # process 0's alone).
+    (out / f"info{process_id}.json").write_text(json.dumps(info))
+    print(f"worker {process_id}: Monte Carlo {mc_s:.1f} s, tuning step "
+          f"{time.perf_counter() - t0 - mc_s:.1f} s", flush=True)
+    np.savez(out / f"fit{process_id}.npz", *_leaves(result.params),
+             history=np.asarray([[row[k] for k in ("loss", "grad_norm", "best_loss")]
+                                 for row in result.history]),
+             bounds=np.asarray(result.bounds))
+    return 0
+
+
+# --------------------------------------------------------------------------- the cluster
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _kill(procs) -> None:
+    for p in procs:
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)  # the process and anything it started
+            except ProcessLookupError:
+                pass
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            pass
+
+
+@contextlib.contextmanager
+def cluster(out: Path):
+    """Start the processes; yields ``wait()``, which waits for all of them (at most TIMEOUT_S
+    from the start) and returns ``[(exit code, output)]``. Every process is gone when the
+    block is left, whatever happened (each runs in its own process group, killed as one)."""
+    from jglocal import runtime
+
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
+             if not f.startswith("--xla_force_host_platform_device_count")]
+    flags += [f"--xla_force_host_platform_device_count={DEVICES_PER_PROCESS}",
+              runtime.CPU_SCHEDULER_FLAG]
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_COORDINATOR",
+                                                                    "JAX_NUM_PROCESSES",
+                                                                    "JAX_PROCESS_ID",
+                                                                    "SLURM_", "OMPI_"))}
+    env.update(XLA_FLAGS=" ".join(dict.fromkeys(flags)), MPLBACKEND="Agg",
+               JAX_PLATFORMS="cpu", PYTHONUNBUFFERED="1")
+    coordinator = f"127.0.0.1:{_free_port()}"
+    procs, logs = [], []
+    out.mkdir(parents=True, exist_ok=True)
+    deadline = time.monotonic() + TIMEOUT_S
+
+    def wait():
+        codes = [p.poll() for p in procs]
+        # Until all are done, one fails (the others would wait for it in a collective until
+        # their own timeouts), or the time is up.
+        while None in codes and not any(codes) and time.monotonic() < deadline:
+            time.sleep(0.2)
+            codes = [p.poll() for p in procs]
+        _kill(procs)
+        texts = []
+        for log in logs:
+            log.seek(0)
+            texts.append(log.read())
+        if None in codes and not any(codes):
+            pytest.fail(f"the cluster did not finish in {TIMEOUT_S} s; output:\n"
+                        + "\n".join(t[-3000:] for t in texts))
+        return list(zip([p.returncode for p in procs], texts, strict=True))
+
+    try:
+        for k in range(PROCESSES):
+            logs.append(open(out / f"log{k}.txt", "w+"))  # noqa: SIM115 (closed below)
+            procs.append(subprocess.Popen(
+                [sys.executable, __file__, "worker", coordinator, str(k), str(out)],
+                cwd=ROOT, env=env, stdout=logs[-1], stderr=subprocess.STDOUT,
+                start_new_session=True))
+        yield wait
+    finally:
+        _kill(procs)
+        for log in logs:
+            log.close()
+
+
+def test_two_processes_match_one(tmp_path):
+    """The cluster runs while this process computes the single-process references (2 busy
+    cores: about 50 s in all, against 90 s one after the other)."""
+    import jax
+    import monte_carlo
+
+    from jglocal import closed_loop
+    from tuning import objectives, train
+
+    assert jax.process_count() == 1 and jax.device_count() == 1
+    t0 = time.perf_counter()
+    cfg2 = tuning_config(2)
+    with cluster(tmp_path / "cluster") as wait:
+        # ---- here on one process and one device: the Monte Carlo and a 2-step tuning run
+        assert monte_carlo.main([*MC_ARGS, "--out", str(tmp_path / "mc1")]) == 0
+        objective = objectives.build(cfg2)
+        reference = train.fit(cfg2, objective, tmp_path / "ref", progress=False)
+        runs = wait()
+    cluster_s = time.perf_counter() - t0
+    out = tmp_path / "cluster"
+    for k, (code, text) in enumerate(runs):
+        assert code == 0, f"process {k} exited {code}:\n{text[-4000:]}"
+    infos = [json.loads((out / f"info{k}.json").read_text()) for k in range(PROCESSES)]
+    for k, info in enumerate(infos):
+        assert info == {"process_index": k, "process_count": PROCESSES,
+                        "devices": PROCESSES * DEVICES_PER_PROCESS,
+                        "local_devices": DEVICES_PER_PROCESS, "training_addressable": False,
+                        "training_devices": PROCESSES * DEVICES_PER_PROCESS,
+                        "is_main": k == 0}
+    # Only process 0 printed the Monte Carlo's table and wrote the outputs.
+    assert "max_path_error" in runs[0][1] and "max_path_error" not in runs[1][1]
+    assert "sharded over 4 devices of 2 process(es)" in runs[0][1]
+    assert sorted(p.name for p in (out / "tune").iterdir()) == ["checkpoint.npz",
+                                                                 "history.csv"]
+
+    # ---- the Monte Carlo: every scenario's metrics and status
+    one, two = (np.load(d / "mc_metrics.npz") for d in (tmp_path / "mc1", out / "mc"))
+    assert sorted(one.files) == sorted(two.files)
+    metrics = [k for k in one.files if "__" in k]
+    assert len(metrics) == 2 * (len(closed_loop.RunMetrics._fields) + 1)
+    for key in one.files:
+        a, b = one[key], two[key]
+        assert a.shape == b.shape, key
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(b, a, rtol=RTOL, atol=ATOL, err_msg=key)
+        else:
+            np.testing.assert_array_equal(b, a, err_msg=key)
+    assert one["vehicle_weights__true__max_path_error"].shape == (6,)
+    summary = json.loads((out / "mc" / "mc_summary.json").read_text())
+    assert summary["devices"] == 4 and summary["processes"] == 2
+
+    # ---- the tuning step: the same loss, gradient norm and no-regret bounds on every process
+    for k in range(PROCESSES):
+        with np.load(out / f"fit{k}.npz") as fit:
+            np.testing.assert_allclose(fit["history"][0], [reference.history[0][c] for c in
+                                                           ("loss", "grad_norm", "best_loss")],
+                                       rtol=RTOL)
+            np.testing.assert_allclose(fit["bounds"], reference.bounds, rtol=RTOL)
+    # ... and the cluster's checkpoint resumes here to the uninterrupted 2-step run.
+    shutil.copytree(out / "tune", tmp_path / "resumed")
+    resumed = train.fit(cfg2, objective, tmp_path / "resumed", resume=True, progress=False)
+    assert resumed.steps_done == 2 and len(resumed.history) == 2
+    for column in ("loss", "grad_norm", "best_loss"):
+        np.testing.assert_allclose([r[column] for r in resumed.history],
+                                   [r[column] for r in reference.history], rtol=RTOL,
+                                   err_msg=column)
+    for a, b in zip(_leaves(resumed.params), _leaves(reference.params), strict=True):
+        np.testing.assert_allclose(a, b, rtol=RTOL, atol=1e-14)
+    moved = [np.max(np.abs(a - b)) for a, b in zip(_leaves(reference.params),
+                                                    _leaves(reference.initial_params),
+                                                    strict=True)]
+    assert max(moved) > 1e-6  # the steps did move the weights: the comparison has teeth
+    print(f"cluster and references {cluster_s:.1f} s, total {time.perf_counter() - t0:.1f} s; "
+          + "; ".join(t.strip().splitlines()[-1] for _, t in runs))
+
+
+# --------------------------------------------------------------------------- the settings
+def test_no_cluster_unless_asked():
+    from jglocal.distributed import resolve
+
+    assert resolve(environ={}) is None
+    assert resolve(environ={"SLURM_STEP_NUM_TASKS": "1", "SLURM_PROCID": "0"}) is None
+    assert resolve(environ={"OMPI_COMM_WORLD_SIZE": "1"}) is None
+
+
+def test_settings_from_flags_and_environment():
+    from jglocal.distributed import resolve
+
+    s = resolve("node01:1234", 4, 3, environ={})
+    assert (s.coordinator, s.num_processes, s.process_id) == ("node01:1234", 4, 3)
+    assert s.sources == {"coordinator": "--coordinator", "num_processes": "--num-processes",
+                         "process_id": "--process-id"}
+    env = {"JAX_COORDINATOR_ADDRESS": "[fe80::1]:99", "JAX_NUM_PROCESSES": "2",
+           "JAX_PROCESS_ID": "1"}
+    s = resolve(environ=env)
+    assert (s.coordinator, s.num_processes, s.process_id) == ("[fe80::1]:99", 2, 1)
+    s = resolve(None, None, 0, environ=env)  # a flag wins over the environment
+    assert s.process_id == 0 and s.sources["process_id"] == "--process-id"
+    # A SLURM step of several tasks: JAX's own detection supplies what is not given.
+    s = resolve(environ={"SLURM_STEP_NUM_TASKS": "2"})
+    assert s == (None, None, None, {})
+
+
+@pytest.mark.parametrize("args, env, names", [
+    (("127.0.0.1:5000", 2, 2), {}, ["--process-id = 2", "--num-processes = 2"]),
+    (("127.0.0.1:5000", 2, -1), {}, ["--process-id = -1"]),
+    (("127.0.0.1:5000", 0, 0), {}, ["--num-processes = 0"]),
+    (("localhost", 2, 0), {}, ["--coordinator = 'localhost'", "HOST:PORT"]),
+    (("host:99999", 2, 0), {}, ["port 99999"]),
+    ((None, None, None), {"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "two",
+                          "JAX_PROCESS_ID": "0"}, ["JAX_NUM_PROCESSES = 'two'"]),
+    ((None, None, None), {"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "2",
+                          "JAX_PROCESS_ID": "5"}, ["JAX_PROCESS_ID = 5"]),
+    (("h:1", None, 0), {}, ["--num-processes (or JAX_NUM_PROCESSES)"]),
+])
+def test_bad_settings_are_named(args, env, names):
+    from jglocal.distributed import ClusterError, resolve
+
+    with pytest.raises(ClusterError) as err:
+        resolve(*args, environ=env)
+    for name in names:
+        assert name in str(err.value)
+
+
+def test_entry_points_refuse_bad_settings(tmp_path, capsys, monkeypatch):
+    """Both entry points exit 2 naming the setting, before joining anything."""
+    import monte_carlo
+
+    from tuning import cli
+
+    for var in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
+        monkeypatch.delenv(var, raising=False)
+    bad = ["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"]
+    assert cli.main(["--out", str(tmp_path / "tg"), "--quiet", *bad]) == 2
+    assert "--process-id = 2 is not below --num-processes = 2" in capsys.readouterr().err
+    assert not (tmp_path / "tg").exists()
+    assert monte_carlo.main(["--out", str(tmp_path / "mc"), "--quick",
+                             "--coordinator", "127.0.0.1", "--num-processes", "2",
+                             "--process-id", "0"]) == 2
+    assert "--coordinator = '127.0.0.1' is not HOST:PORT" in capsys.readouterr().err
+    assert not (tmp_path / "mc").exists()
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 5 or sys.argv[1] != "worker":
+        sys.exit("usage: test_distributed.py worker HOST:PORT PROCESS_ID OUT")
+    sys.exit(worker(sys.argv[2], int(sys.argv[3]), Path(sys.argv[4])))
