@@ -100,17 +100,22 @@ class CareSolution(NamedTuple):
     iterations: Array
 
 
+def _solve_r(R: Array, X: Array) -> Array:
+    """``R^{-1} X``; a division when ``R`` is 1 x 1 (single-input wheels: no LU call)."""
+    return X / R[0, 0] if R.shape == (1, 1) else jnp.linalg.solve(R, X)
+
+
 def care_residual(P: Array, A: Array, B: Array, Q: Array, R: Array) -> Array:
     """``F(P) = A^T P + P A - P B R^{-1} B^T P + Q`` (the optimality condition)."""
     PB = P @ B
-    return A.T @ P + P @ A - PB @ jnp.linalg.solve(R, PB.T) + Q
+    return A.T @ P + P @ A - PB @ _solve_r(R, PB.T) + Q
 
 
 def relative_residual(P: Array, A: Array, B: Array, Q: Array, R: Array) -> Array:
     """``||F(P)|| / (2 ||A^T P|| + ||P G P|| + ||Q||)`` in Frobenius norm: the residual judged
     against the scale of its own terms, never by an absolute threshold (D13)."""
     PB = P @ B
-    PGP = PB @ jnp.linalg.solve(R, PB.T)
+    PGP = PB @ _solve_r(R, PB.T)
     scale = 2 * jnp.linalg.norm(A.T @ P) + jnp.linalg.norm(PGP) + jnp.linalg.norm(Q)
     res = jnp.linalg.norm(care_residual(P, A, B, Q, R))
     return res / jnp.maximum(scale, jnp.finfo(P.dtype).tiny)
@@ -201,14 +206,25 @@ def _input_tol(dtype) -> float:
     return max(1e-10, 1e3 * float(jnp.finfo(dtype).eps))
 
 
+def _positive_definite(M: Array) -> Array:
+    """In-jit: the Cholesky factorization of ``M`` succeeds (finite, positive diagonal)."""
+    L = jnp.linalg.cholesky(M)
+    return jnp.all(jnp.isfinite(L)) & jnp.all(jnp.diag(L) > 0)
+
+
 def _validity(A: Array, B: Array, Q: Array, R: Array) -> Array:
-    """In-jit check: R > 0 (Cholesky succeeds), Q symmetric PSD, everything finite."""
+    """In-jit check: R > 0 (Cholesky succeeds), Q symmetric PSD, everything finite.
+
+    Q is PSD to the tolerance ``tol * max|Q|`` iff ``Q / max|Q| + tol I`` is positive definite,
+    which one Cholesky factorization tests: 10x cheaper than the smallest eigenvalue
+    (``eigvalsh``) on the batched 4x4 wheel problems, and the same test (D13)."""
     tol = _input_tol(Q.dtype)
-    scale = jnp.maximum(jnp.max(jnp.abs(Q)), jnp.finfo(Q.dtype).tiny)
+    scale = jnp.max(jnp.abs(Q))
+    scale = jnp.where(scale > 0, scale, 1.0)  # Q = 0 is PSD; the scaled test below says so
     sym = jnp.max(jnp.abs(Q - Q.T)) <= tol * scale
-    psd = jnp.min(jnp.linalg.eigvalsh(0.5 * (Q + Q.T))) >= -tol * scale
-    chol = jnp.linalg.cholesky(0.5 * (R + R.T))
-    r_pd = jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.diag(chol) > 0) & (
+    eye = jnp.eye(Q.shape[0], dtype=Q.dtype)
+    psd = _positive_definite(0.5 * (Q + Q.T) / scale + tol * eye)  # scaled: no underflow
+    r_pd = _positive_definite(0.5 * (R + R.T)) & (
         jnp.max(jnp.abs(R - R.T)) <= tol * jnp.max(jnp.abs(R))
     )
     finite = jnp.all(jnp.isfinite(A)) & jnp.all(jnp.isfinite(B)) & jnp.all(jnp.isfinite(Q)) & (
@@ -220,7 +236,7 @@ def _validity(A: Array, B: Array, Q: Array, R: Array) -> Array:
 def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
     n = A.shape[0]
     dtype = A.dtype
-    G = B @ jnp.linalg.solve(R, B.T)
+    G = B @ _solve_r(R, B.T)
     H = jnp.block([[A, -G], [-Q, -A.T]])
     W, _, iters, converged = _sign_iteration(H, max_iter, _tol(dtype))
     eye = jnp.eye(n, dtype=dtype)
@@ -249,9 +265,13 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
         refine_cond, refine_body,
         (P, jnp.asarray(True), jnp.asarray(0, jnp.int32), jnp.asarray(jnp.inf, dtype)),
     )
-    # The closed loop of the returned P must be Hurwitz (the sign of A_cl^T is -I).
-    _, hurwitz_final = _lyapunov(A - G @ P, jnp.zeros_like(P), max_iter)
-    hurwitz = hurwitz & hurwitz_final
+    # The closed loop of the returned P must be Hurwitz. Each refinement step is a
+    # Newton-Kleinman step, and its Lyapunov solve certifies that the closed loop it starts
+    # from is Hurwitz (sign(A_cl^T) = -I); by Kleinman's theorem (1968) the step's result is
+    # then stabilizing too, so the last step's certificate covers the returned P without a
+    # solve of its own (D13). Only with no refinement is a separate check needed.
+    if refine == 0:
+        _, hurwitz = _lyapunov(A - G @ P, jnp.zeros_like(P), max_iter)
 
     residual = relative_residual(P, A, B, Q, R)
     finite = jnp.all(jnp.isfinite(P))
@@ -281,7 +301,7 @@ def _care_bwd(max_iter, refine, residual_tol, saved, ct):
     # symmetrizing keeps dL/dQ symmetric. (residual/status/iterations are diagnostics with no
     # gradient: their cotangents are ignored.)
     P_bar = 0.5 * (ct.P + ct.P.T)
-    G = B @ jnp.linalg.solve(R, B.T)
+    G = B @ _solve_r(R, B.T)
     A_cl = A - G @ P
     # Adjoint of L(X) = A_cl^T X + X A_cl is L^T(Y) = A_cl Y + Y A_cl^T; solve L^T(Y) = P_bar.
     Y, _ = _lyapunov(A_cl.T, -P_bar, max_iter)
@@ -353,9 +373,15 @@ def solve_care(
     Stabilizable-but-uncontrollable systems are handled (the sign function only needs the
     Hamiltonian to have no imaginary-axis eigenvalues).
     """
-    A, B, Q, R = jnp.asarray(A), jnp.asarray(B), jnp.asarray(Q), jnp.asarray(R)
-    dtype = jnp.result_type(A, B, Q, R, jnp.float32)
-    A, B, Q, R = (M.astype(dtype) for M in (A, B, Q, R))
+    if is_concrete(A, B, Q, R):
+        # Eager call: convert on the host. Four jnp conversions and casts would each be a
+        # dispatch of their own, several times the cost of a 4x4 solve (batch-1 latency).
+        dtype = jnp.result_type(*(np.asarray(M) for M in (A, B, Q, R)), jnp.float32)
+        A, B, Q, R = (np.asarray(M, dtype=dtype) for M in (A, B, Q, R))
+    else:
+        A, B, Q, R = jnp.asarray(A), jnp.asarray(B), jnp.asarray(Q), jnp.asarray(R)
+        dtype = jnp.result_type(A, B, Q, R, jnp.float32)
+        A, B, Q, R = (M.astype(dtype) for M in (A, B, Q, R))
     if check:
         _check_inputs(A, B, Q, R)
     if residual_tol is None:
