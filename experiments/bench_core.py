@@ -1,10 +1,20 @@
-"""Core benchmark: batched CARE throughput and the cost of a gradient.
+"""Core benchmark: batched CARE against its peers, and the cost of a gradient.
 
-Prints, each as a ratio against a baseline measured in the same run (machines are noisy):
+Prints, each against baselines measured in the same run (machines are noisy):
 
-1. batched CARE solves per second for 4x4 wheel systems (batch 1, 1024, 16384) against a
-   Python loop over ``scipy.linalg.solve_continuous_are``;
-2. value-and-gradient of the Section V loss (14 log-weights of :mod:`tuning.parametrize`, paper
+1. batched 4x4 wheel CAREs on two workloads: ``tuner`` (the tuner's kind: friction-varied
+   wheel matrices, Q = diag(1e5, 1e5, 10, 10), R = 10) and ``wide`` (log-uniform Q in
+   [1e1, 1e7], R in [1, 100]). Side by side: a Python loop over scipy's
+   ``solve_continuous_are`` and one over python-control's ``care`` (SLICOT when slycot is
+   installed), Contrax's vmapped ``care`` (when the ``bench`` extra is installed), and
+   jglocal's vmapped ``solve_care``, forward and value-and-gradient, at batch 1,024 and
+   16,384. Accuracy: the largest relative error against scipy over the problems where
+   scipy's own relative residual is <= 1e-12, and every solver's largest residual;
+2. achieved GFLOP/s next to the float64 matmul peak of this machine, measured in the run
+   (the CARE's flops counted as its sign iterations' 2n x 2n inverses only: a lower bound);
+3. batch-1 latency, as a user calls it, against python-control; Q up to 1e7;
+4. where jglocal's solve spends its time (sign iteration, refinement);
+5. value-and-gradient of the Section V loss (14 log-weights of :mod:`tuning.parametrize`, paper
    sharing) against the forward pass alone; finite differences would cost 2 x 14 = 28 forward
    passes (central) for the same gradient.
 
@@ -60,35 +70,219 @@ def wheel_batch(batch: int, seed: int = 0):
     return A, B, Q, R
 
 
-def bench_care(batches, scipy_samples: int, repeats: int):
-    import scipy.linalg as sl  # test oracle and baseline only
+def tuner_batch(batch: int, seed: int = 0):
+    """The tuner's workload (issue 11): the default plant's wheels on random surfaces and
+    slips (friction-varied wheel matrices), Q = diag(1e5, 1e5, 10, 10), R = 10."""
+    A, B, _, _ = wheel_batch(batch, seed)
+    Q = np.broadcast_to(np.diag([1e5, 1e5, 10.0, 10.0]), (batch, 4, 4)).copy()
+    R = np.full((batch, 1, 1), 10.0)
+    return A, B, Q, R
 
-    A, B, Q, R = wheel_batch(max(batches))
-    n = min(scipy_samples, A.shape[0])
+
+def np_relative_residual(P, A, B, Q, R) -> float:
+    """numpy copy of the relative CARE residual (D13), to judge every solver alike."""
+    PGP = P @ B @ np.linalg.solve(R, B.T) @ P
+    F = A.T @ P + P @ A - PGP + Q
+    return float(np.linalg.norm(F) / (2 * np.linalg.norm(A.T @ P) + np.linalg.norm(PGP)
+                                      + np.linalg.norm(Q)))
+
+
+def _contrax():
+    try:
+        import contrax  # benchmark-only peer (the `bench` extra), never a run-time dependency
+    except ImportError:
+        return None
+    return contrax
+
+
+def _loop_rate(solve, A, B, Q, R, count):
+    """Solves per second of a Python loop of ``solve`` over the first ``count`` problems,
+    and its solutions."""
+    out = []
     start = time.perf_counter()
-    for k in range(n):
-        sl.solve_continuous_are(A[k], B[k], Q[k], R[k])
-    scipy_rate = n / (time.perf_counter() - start)
-    print(f"scipy.linalg.solve_continuous_are loop: {scipy_rate:10.0f} solves/s "
-          f"({1e6 / scipy_rate:.0f} us per solve, {n} solves)")
+    for k in range(count):
+        out.append(solve(A[k], B[k], Q[k], R[k]))
+    return count / (time.perf_counter() - start), np.stack(out)
 
-    solve = jax.jit(jax.vmap(lambda a, b, q, r: solve_care(a, b, q, r, check=False)))
-    rows = []
-    for batch in batches:
-        args = tuple(jnp.asarray(M[:batch]) for M in (A, B, Q, R))
-        start = time.perf_counter()
-        sol = jax.block_until_ready(solve(*args))
-        compile_s = time.perf_counter() - start
-        t = common.median_time(lambda args=args: solve(*args), repeats)
-        rate = batch / t
-        ok = float(np.mean(np.asarray(sol.status) == 0))
-        rows.append({"batch": batch, "solves_per_s": rate, "ratio_vs_scipy": rate / scipy_rate,
-                     "compile_s": compile_s, "fraction_ok": ok,
-                     "max_rel_residual": float(np.max(np.asarray(sol.residual)))})
-        print(f"jglocal solve_care vmap batch {batch:6d}: {rate:10.0f} solves/s = "
-              f"{rate / scipy_rate:7.1f} x scipy  (compile {compile_s:.1f} s, ok {ok:.0%}, "
-              f"max rel residual {rows[-1]['max_rel_residual']:.1e})")
-    return {"scipy_solves_per_s": scipy_rate, "jglocal": rows}
+
+def _accuracy(P, A, B, Q, R, reference, trusted):
+    """Max relative error against ``reference`` over the ``trusted`` problems, and the max
+    relative residual over all of them (NaN solutions count as failures, not as errors)."""
+    P = np.asarray(P)
+    k = reference.shape[0]
+    finite = np.all(np.isfinite(P[:k]), axis=(1, 2))
+    err = [np.linalg.norm(P[i] - reference[i]) / np.linalg.norm(reference[i])
+           for i in range(k) if trusted[i] and finite[i]]
+    res = [np_relative_residual(P[i], A[i], B[i], Q[i], R[i]) for i in range(k) if finite[i]]
+    return {"max_rel_error_vs_scipy": float(max(err)) if err else float("nan"),
+            "max_rel_residual": float(max(res)) if res else float("nan"),
+            "fraction_finite": float(np.mean(finite))}
+
+
+def sign_flops(n: int, iterations: float) -> float:
+    """A lower bound on a CARE's work by the sign-function method: ``iterations`` inverses of
+    the 2n x 2n Hamiltonian at 2 (2n)^3 flops each (LU then inverse), nothing else counted."""
+    return iterations * 2 * (2 * n) ** 3
+
+
+def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
+    import control  # test oracle and peer only
+    import scipy.linalg as sl
+
+    contrax = _contrax()
+    from importlib.metadata import version
+
+    result = {"contrax": None if contrax is None else version("contrax"),
+              "python_control": control.__version__, "workloads": {}}
+    jg = jax.jit(jax.vmap(lambda a, b, q, r: solve_care(a, b, q, r, check=False)))
+    # value and gradient of a scalar of P (a weighted sum, as a tuning loss would use P)
+    jg_vg = jax.jit(jax.vmap(jax.value_and_grad(
+        lambda a, b, q, r: jnp.sum(jnp.tril(solve_care(a, b, q, r, check=False).P)),
+        argnums=(0, 1, 2, 3))))
+    cx = None if contrax is None else jax.jit(
+        jax.vmap(lambda a, b, q, r: contrax.care(a, b, q, r).S))
+    for workload, make in (("tuner", tuner_batch), ("wide", wheel_batch)):
+        A, B, Q, R = make(max(batches))
+        n = min(scipy_samples, A.shape[0])
+        scipy_rate, X = _loop_rate(sl.solve_continuous_are, A, B, Q, R, n)
+        trusted = np.array([np_relative_residual(X[i], A[i], B[i], Q[i], R[i]) <= 1e-12
+                            for i in range(n)])
+        ctrl_rate, Xc = _loop_rate(lambda a, b, q, r: control.care(a, b, q, r)[0], A, B, Q, R, n)
+        rows = {"scipy_loop": {"us_per_solve": 1e6 / scipy_rate,
+                               **_accuracy(X, A, B, Q, R, X, trusted)},
+                "python_control_loop": {"us_per_solve": 1e6 / ctrl_rate,
+                                        **_accuracy(Xc, A, B, Q, R, X, trusted)}}
+        print(f"\n[{workload} workload] {n} problems for the loops; scipy's own residual is "
+              f"<= 1e-12 on {trusted.sum()} of them (errors are measured on those)")
+        print(f"  {'solver':34s} {'batch':>6s} {'us/solve':>9s} {'max rel err':>12s} "
+              f"{'max resid':>10s} {'vs contrax':>10s}")
+        for name, row in rows.items():
+            print(f"  {name:34s} {'loop':>6s} {row['us_per_solve']:9.1f} "
+                  f"{row['max_rel_error_vs_scipy']:12.1e} {row['max_rel_residual']:10.1e}")
+        for batch in batches:
+            args = tuple(jnp.asarray(M[:batch]) for M in (A, B, Q, R))
+            line = {}
+            sol = jax.block_until_ready(jg(*args))
+            t = common.median_time(lambda args=args: jg(*args), repeats)
+            jax.block_until_ready(jg_vg(*args))
+            t_vg = common.median_time(lambda args=args: jg_vg(*args), repeats)
+            iters = float(np.mean(np.asarray(sol.iterations)))
+            line["jglocal"] = {"us_per_solve": t / batch * 1e6,
+                               "value_and_grad_us": t_vg / batch * 1e6,
+                               "value_and_grad_over_forward": t_vg / t,
+                               "fraction_ok": float(np.mean(np.asarray(sol.status) == 0)),
+                               "mean_sign_iterations": iters,
+                               **_accuracy(sol.P, A, B, Q, R, X[:min(n, batch)],
+                                           trusted[:min(n, batch)]),
+                               **common.distance_to_peak(sign_flops(4, iters) * batch, t, peak)}
+            if cx is not None:
+                S = jax.block_until_ready(cx(*args))
+                t_cx = common.median_time(lambda args=args: cx(*args), repeats)
+                line["contrax"] = {"us_per_solve": t_cx / batch * 1e6,
+                                   **_accuracy(S, A, B, Q, R, X[:min(n, batch)],
+                                               trusted[:min(n, batch)])}
+                line["jglocal"]["speedup_vs_contrax"] = t_cx / t
+            rows[f"batch_{batch}"] = line
+            j = line["jglocal"]
+            vs = f"{j['speedup_vs_contrax']:9.2f}x" if cx is not None else "       n/a"
+            print(f"  {'jglocal vmap solve_care':34s} {batch:6d} {j['us_per_solve']:9.1f} "
+                  f"{j['max_rel_error_vs_scipy']:12.1e} {j['max_rel_residual']:10.1e} {vs}")
+            print(f"  {'  value and gradient':34s} {batch:6d} {j['value_and_grad_us']:9.1f} "
+                  f"{'':12s} {'':10s} ({j['value_and_grad_over_forward']:.2f} x forward)")
+            print(f"  {'  ' + format(j['gflops'], '.2f') + ' GFLOP/s':34s} {'':6s} "
+                  f"{'':9s} = {j['fraction_of_peak']:.2%} of the matmul peak "
+                  f"({j['mean_sign_iterations']:.1f} sign iterations, ok {j['fraction_ok']:.0%})")
+            if cx is not None:
+                c = line["contrax"]
+                print(f"  {'contrax vmap care':34s} {batch:6d} {c['us_per_solve']:9.1f} "
+                      f"{c['max_rel_error_vs_scipy']:12.1e} {c['max_rel_residual']:10.1e}")
+        result["workloads"][workload] = rows
+    result["latency"] = bench_latency(contrax, control, repeats=max(50, 10 * repeats))
+    result["large_q"] = bench_large_q(contrax)
+    result["breakdown"] = bench_breakdown(batches[-1] if len(batches) > 1 else batches[0],
+                                          repeats)
+    return result
+
+
+def bench_latency(contrax, control, repeats: int):
+    """One solve, as a user calls it: jit dispatch and the eager checks included."""
+    A, B, Q, R = (M[0] for M in tuner_batch(1))
+    calls = {"jglocal solve_care (eager checks)": lambda: solve_care(A, B, Q, R).P,
+             "jglocal solve_care (check=False)": lambda: solve_care(A, B, Q, R, check=False).P,
+             "python-control care": lambda: control.care(A, B, Q, R)[0]}
+    if contrax is not None:
+        calls["contrax care (eager)"] = lambda: contrax.care(A, B, Q, R).S
+    out = {}
+    print("\n[batch-1 latency] one 4x4 wheel CARE, as called from Python")
+    for name, call in calls.items():
+        try:
+            jax.block_until_ready(call())
+        except Exception as exc:  # a peer refusing this problem is the result reported
+            out[name] = f"refused: {type(exc).__name__}: {str(exc).splitlines()[0][:90]}"
+            continue
+        out[name] = common.median_time(call, repeats) * 1e6
+    base = out["python-control care"]
+    for name, us in out.items():
+        if isinstance(us, str):
+            print(f"  {name:38s} {us}")
+        else:
+            print(f"  {name:38s} {us:9.1f} us  ({base / us:.2f} x python-control's speed)")
+    return out
+
+
+def bench_large_q(contrax):
+    """Q up to 1e7 on a wheel: every solver's residual, and whether it answers at all."""
+    import scipy.linalg as sl
+
+    A, B, _, R = (M[0] for M in tuner_batch(1))
+    out = {}
+    print("\n[large Q] Q = diag(q, q, 10, 10), R = 10: relative residual (or the error raised)")
+    for q in (1e5, 1e6, 1e7):
+        Q = np.diag([q, q, 10.0, 10.0])
+        row = {}
+        for name, solve in (("scipy", lambda Q=Q: sl.solve_continuous_are(A, B, Q, R)),
+                            ("jglocal", lambda Q=Q: np.asarray(solve_care(A, B, Q, R).P)),
+                            ("contrax", None if contrax is None
+                             else lambda Q=Q: np.asarray(contrax.care(A, B, Q, R).S))):
+            if solve is None:
+                continue
+            try:
+                row[name] = np_relative_residual(solve(), A, B, Q, R)
+            except Exception as exc:  # a peer refusing is the result reported here
+                row[name] = f"{type(exc).__name__}: {str(exc).splitlines()[0][:70]}"
+        out[f"{q:.0e}"] = row
+        print(f"  q = {q:.0e}: " + "; ".join(
+            f"{k} {v:.1e}" if isinstance(v, float) else f"{k} {v}" for k, v in row.items()))
+    return out
+
+
+def bench_breakdown(batch: int, repeats: int):
+    """Where jglocal's batched solve spends its time (tuner workload): the Hamiltonian sign
+    iteration alone, the forward pass without refinement, and with 1, 2 and 4 refinement
+    steps (the default is at most 4, stopping once the residual reaches ~100 eps)."""
+    from jglocal import riccati
+
+    args = tuple(jnp.asarray(M) for M in tuner_batch(batch))
+
+    def sign_only(A, B, Q, R):
+        G = B @ (B.T / R[0, 0])
+        H = jnp.block([[A, -G], [-Q, -A.T]])
+        return riccati._sign_iteration(H, 100, riccati._tol(A.dtype))[0]
+
+    def forward(refine):
+        return lambda A, B, Q, R: riccati._care_forward(A, B, Q, R, 100, refine, 1e-6).P
+
+    parts = {"sign iteration only": sign_only, "forward, no refinement": forward(0),
+             "forward, 1 refinement step": forward(1), "forward, 2 refinement steps": forward(2),
+             "forward, up to 4 (default)": forward(4)}
+    out = {}
+    print(f"\n[where the time goes] jglocal, tuner workload, batch {batch}")
+    for name, fn in parts.items():
+        f = jax.jit(jax.vmap(fn))
+        jax.block_until_ready(f(*args))
+        out[name] = common.median_time(lambda f=f: f(*args), repeats) / batch * 1e6
+        print(f"  {name:32s} {out[name]:8.1f} us per solve")
+    return out
 
 
 def bench_gradient(segments, repeats: int):
@@ -115,13 +309,17 @@ def bench_gradient(segments, repeats: int):
 
 def main(argv=None) -> int:
     args = common.parser(__doc__, "smaller batches, fewer repeats").parse_args(argv)
-    batches = (1, 64, 256) if args.quick else (1, 1024, 16384)
+    batches = (64, 256) if args.quick else (1024, 16384)
     repeats = 3 if args.quick else 7
+    peak = common.matmul_peak(512 if args.quick else 1024)
     print(f"jax {jax.__version__} on {jax.devices()[0].platform} "
-          f"({len(jax.devices())} device(s)), float64")
+          f"({len(jax.devices())} device(s)), float64; float64 matmul peak "
+          f"{peak['gflops']:.1f} GFLOP/s ({peak['size']}x{peak['size']})")
     result = {
         "device": str(jax.devices()[0]),
-        "care": bench_care(batches, scipy_samples=100 if args.quick else 1000, repeats=repeats),
+        "matmul_peak": peak,
+        "care": bench_care(batches, scipy_samples=100 if args.quick else 1000, repeats=repeats,
+                           peak=peak),
         "gradient": bench_gradient(reg.QUICK_GRID if args.quick else reg.DEFAULT_GRID, repeats),
     }
     print(f"wrote {common.write_json(args.out / 'bench_core.json', result)}")

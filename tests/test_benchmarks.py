@@ -3,6 +3,7 @@
 
 import json
 
+import numpy as np
 from test_experiments import run_script
 
 
@@ -10,15 +11,36 @@ def test_bench_core_quick(tmp_path):
     proc = run_script("bench_core.py", "--quick", "--out", str(tmp_path))
     assert proc.returncode == 0, proc.stderr[-2000:]
     result = json.loads((tmp_path / "bench_core.json").read_text())
-    rows = result["care"]["jglocal"]
-    assert [r["batch"] for r in rows] == [1, 64, 256]
-    for r in rows:  # every benchmarked solve succeeded, at rounding level
-        assert r["fraction_ok"] == 1.0 and r["max_rel_residual"] < 1e-8, r
-        assert r["solves_per_s"] > 0 and r["ratio_vs_scipy"] > 0
+    care = result["care"]
+    assert set(care["workloads"]) == {"tuner", "wide"}
+    peak = result["matmul_peak"]["gflops"]
+    assert np.isfinite(peak) and peak > 0
+    for rows in care["workloads"].values():
+        assert rows["scipy_loop"]["us_per_solve"] > 0
+        assert rows["python_control_loop"]["us_per_solve"] > 0
+        for batch in (64, 256):
+            line = rows[f"batch_{batch}"]
+            j = line["jglocal"]
+            # every benchmarked solve succeeded, at rounding level, and agrees with scipy
+            # where scipy is itself accurate (issue 11's accuracy bar: 1e-9)
+            assert j["fraction_ok"] == 1.0 and j["max_rel_residual"] < 1e-8, j
+            assert j["max_rel_error_vs_scipy"] < 1e-9, j
+            assert 0 < j["fraction_of_peak"] < 1.5 and j["gflops"] > 0
+            assert j["value_and_grad_us"] > 0 and j["us_per_solve"] > 0
+            if care["contrax"] is None:  # the optional peer: reported exactly when installed
+                assert "contrax" not in line
+            else:
+                assert line["contrax"]["us_per_solve"] > 0 and "speedup_vs_contrax" in j
+    for q, row in result["care"]["large_q"].items():  # correct up to Q = 1e7
+        assert isinstance(row["jglocal"], float) and row["jglocal"] < 1e-9, (q, row)
+    assert set(result["care"]["large_q"]) == {"1e+05", "1e+06", "1e+07"}
+    assert result["care"]["latency"]["python-control care"] > 0
+    assert result["care"]["latency"]["jglocal solve_care (eager checks)"] > 0
+    assert len(result["care"]["breakdown"]) == 5
     grad = result["gradient"]
     assert grad["finite_difference_ratio"] == 28 and grad["time_steps"] == 860
     assert grad["value_and_grad_ms"] > 0 and grad["ratio"] > 0
-    assert "x scipy" in proc.stdout and "value-and-grad" in proc.stdout
+    assert "GFLOP/s" in proc.stdout and "value-and-grad" in proc.stdout
 
 
 def test_bench_tuning_quick(tmp_path):
