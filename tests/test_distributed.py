@@ -35,7 +35,7 @@ sys.path.insert(0, str(ROOT / "experiments"))  # monte_carlo.py and its common.p
 PROCESSES = 2
 DEVICES_PER_PROCESS = 2
 MC_ARGS = ("--quick", "--count", "6", "--chunk", "4", "--seed", "5")  # 6 + 9 named roads
-TIMEOUT_S = 240  # the whole cluster run, generous on 2 busy cores (it takes ~40 s)
+TIMEOUT_S = 240  # the whole cluster run, generous on 2 busy cores (it took 57-90 s)
 RTOL, ATOL = 1e-10, 1e-12  # summation order; headings of symmetric roads are ~1e-16 rad
 
 
@@ -174,8 +174,8 @@ def cluster(out: Path):
 
 
 def test_two_processes_match_one(tmp_path):
-    """The cluster runs while this process computes the single-process references (2 busy
-    cores: about 50 s in all, against 90 s one after the other)."""
+    """The cluster runs while this process computes the single-process references (on 2
+    shared cores 57-90 s in all, measured; 93 s one after the other)."""
     import jax
     import monte_carlo
 
