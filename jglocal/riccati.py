@@ -143,7 +143,8 @@ def _sign_iteration(Z0: Array, max_iter: int, tol: float, C0: Array | None = Non
     Returns ``(Z, C, iterations, converged)``.
     """
     n = Z0.shape[0]
-    C0 = jnp.zeros_like(Z0) if C0 is None else C0
+    carry_c = C0 is not None  # static: the CARE's own iteration carries no (1,2) block
+    C0 = jnp.zeros((0, 0), Z0.dtype) if C0 is None else C0
 
     def cond(state):
         _, _, k, delta = state
@@ -156,7 +157,7 @@ def _sign_iteration(Z0: Array, max_iter: int, tol: float, C0: Array | None = Non
         mu = jnp.exp(-logdet / n)
         mu = jnp.where(jnp.isfinite(mu) & (mu > 0), mu, 1.0)
         Z_new = 0.5 * (mu * Z + Zinv / mu)
-        C_new = 0.5 * (mu * C + (Zinv @ C @ Zinv.T) / mu)
+        C_new = 0.5 * (mu * C + (Zinv @ C @ Zinv.T) / mu) if carry_c else C
         delta = jnp.linalg.norm(Z_new - Z, 1) / jnp.maximum(jnp.linalg.norm(Z_new, 1), 1.0)
         delta = jnp.where(jnp.isfinite(delta), delta, 0.0)  # stop: non-finite handled by caller
         return Z_new, C_new, k + 1, delta
