@@ -121,8 +121,9 @@ def _kill(procs) -> None:
 
 
 @contextlib.contextmanager
-def cluster(out: Path):
-    """Start the processes; yields ``wait()``, which waits for all of them (at most TIMEOUT_S
+def cluster(out: Path, command=None):
+    """Start the processes (``command(k, coordinator)``: process k's argv; default: this
+    file's worker); yields ``wait()``, which waits for all of them (at most TIMEOUT_S
     from the start) and returns ``[(exit code, output)]``. Every process is gone when the
     block is left, whatever happened (each runs in its own process group, killed as one)."""
     from jglocal import runtime
@@ -162,8 +163,10 @@ def cluster(out: Path):
     try:
         for k in range(PROCESSES):
             logs.append(open(out / f"log{k}.txt", "w+"))  # noqa: SIM115 (closed below)
+            argv = ([sys.executable, __file__, "worker", coordinator, str(k), str(out)]
+                    if command is None else command(k, coordinator))
             procs.append(subprocess.Popen(
-                [sys.executable, __file__, "worker", coordinator, str(k), str(out)],
+                argv,
                 cwd=ROOT, env=env, stdout=logs[-1], stderr=subprocess.STDOUT,
                 start_new_session=True))
         yield wait
@@ -247,6 +250,55 @@ def test_two_processes_match_one(tmp_path):
     assert max(moved) > 1e-6  # the steps did move the weights: the comparison has teeth
     print(f"cluster and references {cluster_s:.1f} s, total {time.perf_counter() - t0:.1f} s; "
           + "; ".join(t.strip().splitlines()[-1] for _, t in runs))
+
+
+@pytest.mark.slow
+def test_tune_gains_on_two_processes(tmp_path):
+    """The whole ``tune-gains`` run (fit, held-out evaluation, verdict, report) on the 2-process
+    cluster gives the one-process run's tuned weights and held-out table; process 1 writes and
+    prints nothing, and both exit with the run's code (2-3 min on 2 busy cores)."""
+    from tuning import cli
+    from tuning.report import load_weights
+
+    args = ["--steps", "2", "--scenarios", "4", "--heldout", "4", "--quiet"]
+
+    def command(k, coordinator):
+        return [sys.executable, "-m", "tuning.cli", *args, "--out", str(tmp_path / "two"),
+                "--coordinator", coordinator, "--num-processes", str(PROCESSES),
+                "--process-id", str(k)]
+
+    with cluster(tmp_path / "logs", command) as wait:
+        code = cli.main([*args, "--out", str(tmp_path / "one")])
+        runs = wait()
+    assert [c for c, _ in runs] == [code, code], "\n".join(t[-3000:] for _, t in runs)
+    assert "tune-gains:" in runs[0][1] and "tune-gains:" not in runs[1][1]
+    one, two = (sorted(p.name for p in (tmp_path / d).iterdir()) for d in ("one", "two"))
+    assert one == two and "gains.json" in two
+    for which in ("tuned", "initial"):
+        a, b = (load_weights(tmp_path / d / "gains.json", which=which) for d in ("one", "two"))
+        for x, y in zip(_leaves(a), _leaves(b), strict=True):
+            np.testing.assert_allclose(y, x, rtol=RTOL)
+    rows = [json.loads((tmp_path / d / "heldout_summary.json").read_text())
+            for d in ("one", "two")]
+    # Exact metrics of the same held-out batch and (to rounding) the same weights.
+    assert _keys(rows[0]) == _keys(rows[1])
+    np.testing.assert_allclose(_numbers(rows[1]), _numbers(rows[0]), rtol=1e-8)
+
+
+def _keys(tree) -> list:
+    if isinstance(tree, dict):
+        return [(k, _keys(v)) for k, v in sorted(tree.items())]
+    if isinstance(tree, list):
+        return [_keys(v) for v in tree]
+    return tree if isinstance(tree, str) else type(tree).__name__
+
+
+def _numbers(tree) -> list[float]:
+    if isinstance(tree, dict):
+        return [x for _, v in sorted(tree.items()) for x in _numbers(v)]
+    if isinstance(tree, list):
+        return [x for v in tree for x in _numbers(v)]
+    return [] if isinstance(tree, str) or tree is None else [float(tree)]
 
 
 # --------------------------------------------------------------------------- the settings

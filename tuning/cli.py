@@ -157,13 +157,14 @@ def main(argv=None) -> int:
 
     out = Path(args.resume if args.resume is not None else (args.out or DEFAULT_OUT))
     try:
+        if not args.print_config:  # a cluster, if one is asked for (D18), before any JAX
+            distributed.join_from_args(args)  # computation (reading a config may run one)
         cfg = resolve_config(args)
         if args.print_config:
             from tuning.config import dumps_toml
 
             print(dumps_toml(cfg), end="")
             return 0
-        distributed.join_from_args(args)  # a cluster, if one is asked for (D18)
     except (ConfigError, distributed.ClusterError) as err:
         print(f"tune-gains: error: {err}", file=sys.stderr)
         return 2
