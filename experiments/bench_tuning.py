@@ -58,19 +58,30 @@ from jglocal import runtime  # noqa: E402
 runtime.configure()  # float64 for the design (D13) and the XLA CPU workaround
 
 import common  # noqa: E402
+import flopcount  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.flatten_util import ravel_pytree  # noqa: E402
 
 import jglocal  # noqa: E402
 from jglocal import regulation as reg  # noqa: E402
+from jglocal.hlqr import design_traced  # noqa: E402
 from jglocal.linearize import linearize  # noqa: E402
 from jglocal.params import static_normal_load, with_scenario  # noqa: E402
 from tuning import objectives  # noqa: E402
 from tuning.config import ObjectiveConfig, ScenarioConfig, TunerConfig  # noqa: E402
 from tuning.objectives.section5 import grid_of  # noqa: E402
-from tuning.parametrize import WeightSpec, group_of_wheel, init_params  # noqa: E402
+from tuning.parametrize import WeightSpec, group_of_wheel, init_params, to_weights  # noqa: E402
 from tuning.scenarios import training_scenarios  # noqa: E402
+
+#: How the gradient's flops are counted (printed and stored with the figures).
+FLOP_METHOD = ("counted on the jaxpr of value_and_grad (experiments/flopcount.py): each while "
+               "body, while condition and cond branch counted as often as it ran (host "
+               "callbacks, one jitted run), each scan body times its length; dot_general 2MNK, "
+               "LAPACK by textbook counts (LU 2n^3/3, triangular solve m^2 k, eig 10n^3, eigh "
+               "4n^3/3), 1 per elementwise op or reduced element; data movement 0. XLA's "
+               "cost_analysis counts loop bodies once and LAPACK custom calls as 0. Counted at "
+               "the smallest S and scaled by the designs per call (S + 1 per chunk)")
 
 
 # ------------------------------------------------------------------------------------ baseline
@@ -173,9 +184,6 @@ def bench_baseline(nominal, scenarios, count: int, theta: np.ndarray, spec: Weig
     prepared = [NumpyScenario(nominal, jax.tree_util.tree_map(lambda x, i=i: x[i], scenarios))
                 for i in range(count)]  # outside the timed region
     # The baseline designs what jglocal designs (same F to rounding), so it times the same work.
-    from jglocal.hlqr import design_traced
-    from tuning.parametrize import to_weights
-
     weights = to_weights(init_params(jglocal.paper_weights("fig5"), spec), spec)
     sc0 = jax.tree_util.tree_map(lambda x: x[0], scenarios)
     p0 = with_scenario(nominal, sc0)
@@ -221,10 +229,26 @@ def mean_of(outs: list):
     return (loss, (aux, values0)), grads
 
 
+def gradient_flops(loss, params0, scenarios) -> dict:
+    """Flops of one value-and-grad of ``loss`` on ``scenarios`` (:mod:`flopcount`: loops
+    counted as often as they run), and per scenario (the nominal plant rides first in the
+    objective's batch, so ``S + 1`` designs)."""
+    count = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
+    flops = flopcount.count_flops(jax.value_and_grad(loss, has_aux=True), params0, scenarios)
+    return {**flops, "scenarios": count, "per_design": flops["total"] / (count + 1)}
+
+
 def bench_jglocal(nominal, batch, sizes, params0, spec: WeightSpec, cfg: ObjectiveConfig,
-                  repeats: int, baseline_rate: float, chunk: int):
+                  repeats: int, baseline_rate: float, chunk: int, peak: dict,
+                  label: str = ""):
     loss = objectives.build(TunerConfig(objective=cfg), nominal).loss
     value_and_grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
+    counted = gradient_flops(loss, params0, batch(min(sizes)))
+    print(f"flops{label}: {counted['per_design'] / 1e6:.2f} MFLOP per design in one value-and-grad "
+          f"(counted at S = {counted['scenarios']}: matmul {counted['matmul'] / 1e6:.1f}, LAPACK "
+          f"{counted['lapack'] / 1e6:.1f}, elementwise {counted['elementwise'] / 1e6:.1f}, "
+          f"reductions {counted['reduction'] / 1e6:.1f} MFLOP in all; other S: per design "
+          f"x (S + 1))")
     if max(sizes) > chunk and cfg.aggregate != "mean":
         raise ValueError("chunked batches need aggregate = 'mean' (the mean of chunk means)")
     rows = []
@@ -245,16 +269,112 @@ def bench_jglocal(nominal, batch, sizes, params0, spec: WeightSpec, cfg: Objecti
         rate = S / t
         finite = bool(np.isfinite(float(loss))) and all(
             bool(np.all(np.isfinite(g))) for g in jax.tree_util.tree_leaves(grads))
+        # per chunk the objective designs size + 1 plants (the nominal first)
+        dist = common.distance_to_peak(counted["per_design"] * (size + 1) * len(parts), t, peak)
         rows.append({"scenarios": S, "chunks": len(parts), "seconds_per_call": t,
                      "scenario_gradients_per_s": rate, "ratio_vs_baseline": rate / baseline_rate,
                      "compile_s": compile_s, "first_call_s": first_s, "loss": float(loss),
-                     "finite": finite, "failed_designs": int(aux.failed)})
+                     "finite": finite, "failed_designs": int(aux.failed), **dist})
         how = f"{len(parts)} chunks of {size}; " if len(parts) > 1 else ""
-        print(f"jglocal value_and_grad(objective), S = {S:5d}: {rate:9.1f} scenario-gradients/s "
+        print(f"jglocal value_and_grad(objective){label}, S = {S:5d}: {rate:9.1f} "
+              f"scenario-gradients/s "
               f"= {rate / baseline_rate:7.0f} x baseline  ({how}{t:.3f} s per call; compile "
               f"{compile_s:.1f} s; loss {float(loss):.4g}, finite {finite}, "
               f"{int(aux.failed)} failed designs)")
-    return rows
+        print(f"    {dist['flops'] / 1e9:.3f} GFLOP per call: {dist['gflops']:.2f} GFLOP/s = "
+              f"{dist['fraction_of_peak']:.4f} of the {peak['gflops']:.1f} GFLOP/s matmul peak")
+    return rows, counted
+
+
+def stage_losses(objective, spec: WeightSpec, cfg: ObjectiveConfig) -> dict:
+    """The objective's pipeline cut after each stage, as batch losses ``(params, scenarios)
+    -> scalar`` (the mean over the batch, the nominal plant first as in the objective) that
+    read every output of the stage, so that their gradients run its whole backward pass:
+    design (the four local CAREs, the hierarchical gain and its diagnostics), + discretization
+    (``expm`` of each grid segment), + rollout (the scans and the torques), and the full
+    objective (+ the surrogates, the hard terms and the aggregation)."""
+    import jax.numpy as jnp
+
+    from jglocal.rollout import discretize
+    from tuning.objectives.base import with_nominal_first
+
+    problem = objective.problem
+    segments = grid_of(cfg)
+    x_star = problem.targets if problem.targets is not None else reg.targets(
+        problem.nominal.num_wheels)
+
+    def designed(params, scenario):
+        d = design_traced(with_scenario(problem.nominal, scenario), to_weights(params, spec))
+        return d, (jnp.sum(d.A_cl) + jnp.sum(d.F) + d.diagnostics.spectral_abscissa
+                   + d.diagnostics.min_eig_R_total)
+
+    def design_only(params, scenario):
+        return designed(params, scenario)[1]
+
+    def discretized(params, scenario):
+        d, value = designed(params, scenario)
+        return value + sum(jnp.sum(discretize(d.A_cl, dt)) for dt, _ in segments)
+
+    def rolled_out(params, scenario):
+        d, value = designed(params, scenario)
+        r = reg.simulate_regulation(d, x_star, segments)
+        return value + jnp.sum(r.x) + jnp.sum(r.u)
+
+    def batched(stage):
+        def loss(params, scenarios):
+            batch = with_nominal_first(problem, scenarios)
+            return jnp.mean(jax.vmap(stage, in_axes=(None, 0))(params, batch))
+        return loss
+
+    return {"design": batched(design_only), "discretization": batched(discretized),
+            "rollout": batched(rolled_out),
+            "surrogates": lambda params, scenarios: objective.loss(params, scenarios)[0]}
+
+
+STAGE_LABELS = {"design": "design (4 CAREs, gain)", "discretization": "discretization (expm)",
+                "rollout": "rollout (scans, torques)", "surrogates": "surrogates, hard terms, loss"}
+
+
+def breakdown(nominal, scenarios, params0, spec: WeightSpec, cfg: ObjectiveConfig,
+              repeats: int) -> dict:
+    """Where a scenario-gradient's time goes: the jitted forward pass and value-and-grad of
+    each truncated pipeline (:func:`stage_losses`) on the same ``S`` scenarios, timed (medians)
+    and differenced: a stage's forward cost is its pipeline's forward time minus the previous
+    one's, its backward cost the same difference of value-and-grad minus forward. Differences
+    of noisy medians: a small stage can come out slightly negative on a busy machine."""
+    S = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
+    objective = objectives.build(TunerConfig(objective=cfg), nominal)
+    stages = stage_losses(objective, spec, cfg)
+    cum_fwd, cum_vag = {}, {}
+    for name, fn in stages.items():
+        fwd, vag = jax.jit(fn), jax.jit(jax.value_and_grad(fn))
+        jax.block_until_ready((fwd(params0, scenarios), vag(params0, scenarios)))
+        cum_fwd[name] = common.median_time(lambda f=fwd: f(params0, scenarios), repeats) / S
+        cum_vag[name] = common.median_time(lambda g=vag: g(params0, scenarios), repeats) / S
+    rows, prev_f, prev_g = [], 0.0, 0.0
+    total = cum_vag["surrogates"]
+    for name in stages:
+        f, g = cum_fwd[name] - prev_f, cum_vag[name] - prev_g
+        rows.append({"stage": name, "forward_us": f * 1e6, "backward_us": (g - f) * 1e6,
+                     "us": g * 1e6, "share": g / total})
+        prev_f, prev_g = cum_fwd[name], cum_vag[name]
+    backward = total - cum_fwd["surrogates"]
+    print(f"\nwhere a scenario-gradient goes (S = {S}, {cfg.grid} grid; us per scenario; "
+          f"jitted forward and value-and-grad of the pipeline cut after each stage, "
+          f"differenced):")
+    print(f"{'stage':30} {'forward':>9} {'backward':>9} {'both':>9} {'share':>7}")
+    for r in rows:
+        print(f"{STAGE_LABELS[r['stage']]:30} {r['forward_us']:9.1f} {r['backward_us']:9.1f} "
+              f"{r['us']:9.1f} {r['share']:7.1%}")
+    print(f"{'backward, all stages':30} {'':>9} {backward * 1e6:9.1f} {'':>9} "
+          f"{backward / total:7.1%}")
+    print(f"{'total (value-and-grad)':30} {cum_fwd['surrogates'] * 1e6:9.1f} {backward * 1e6:9.1f} "
+          f"{total * 1e6:9.1f} {1:7.1%}")
+    return {"scenarios": S, "grid": cfg.grid, "stages": rows,
+            "backward_us": backward * 1e6, "total_us": total * 1e6,
+            "backward_share": backward / total,
+            "cumulative_forward_us": {k: v * 1e6 for k, v in cum_fwd.items()},
+            "cumulative_value_and_grad_us": {k: v * 1e6 for k, v in cum_vag.items()}}
 
 
 # ------------------------------------------------------------------------------------- the CLI
@@ -298,6 +418,14 @@ def build_parser():
     parser.add_argument("--chunk", type=int, default=1024,
                         help="largest batch per call; bigger S runs in chunks (memory)")
     parser.add_argument("--sizes", type=int, nargs="+", help="scenario batch sizes to time")
+    parser.add_argument("--grids", nargs="+", choices=("coarse", "quick", "default"),
+                        help="scoring grids (default: coarse (430 samples) and quick (860); "
+                             "--quick: coarse); the first is the headline")
+    parser.add_argument("--grid-sizes", type=int, nargs="+",
+                        help="batch sizes on the grids after the first (default: those <= 1024)")
+    parser.add_argument("--breakdown-size", type=int, default=None,
+                        help="S of the time breakdown (default: the largest size <= 1024, "
+                             "--quick: <= 64; 0: none)")
     return parser
 
 
@@ -308,12 +436,18 @@ def main(argv=None) -> int:
     repeats = 3 if args.quick else 5
     n_base = args.baseline_scenarios or (4 if args.quick else 8)
 
+    grids = tuple(args.grids) if args.grids else (("coarse",) if args.quick
+                                                  else ("coarse", "quick"))
     load_start = os.getloadavg()  # the machine may be shared: record how busy it was
     print(f"jax {jax.__version__} on {jax.devices()[0].platform} "
           f"({len(jax.devices())} device(s)), float64; default plant (D8, assumed)")
+    peak = common.matmul_peak()
+    print(f"float64 matmul peak, measured now: {peak['gflops']:.1f} GFLOP/s ({peak['size']} x "
+          f"{peak['size']} jitted product, {peak['seconds'] * 1e3:.1f} ms)")
+    print(f"flops of a gradient: {FLOP_METHOD}")
     nominal = jglocal.default_plant()
     spec = WeightSpec()  # paper sharing, diagonal Q: 14 log-weights
-    cfg = ObjectiveConfig()  # default objective and scoring grid
+    cfg = ObjectiveConfig(grid=grids[0])  # default objective; scoring grid (default coarse)
     params0 = init_params(jglocal.paper_weights("fig5"), spec)
     theta, _ = ravel_pytree(params0)
     steps = sum(n for _, n in grid_of(cfg))
@@ -322,15 +456,38 @@ def main(argv=None) -> int:
 
     base = bench_baseline(nominal, training_batch(nominal, n_base), n_base, np.asarray(theta),
                           spec, cfg)
-    ours = bench_jglocal(nominal, lambda S: training_batch(nominal, S), sizes, params0, spec,
-                         cfg, repeats, base["scenario_gradients_per_s"], args.chunk)
+    ours, counted = bench_jglocal(nominal, lambda S: training_batch(nominal, S), sizes, params0,
+                                  spec, cfg, repeats, base["scenario_gradients_per_s"],
+                                  args.chunk, peak)
     at = {row["scenarios"]: row["ratio_vs_baseline"] for row in ours}
     if 1024 in at:
         print(f"ratio at S = 1024: {at[1024]:.0f} x baseline (target >= 100 x, aim 1000 x)")
     result = {"device": str(jax.devices()[0]), "quick": args.quick, "cpu_count": os.cpu_count(),
-              "load_average_start": load_start, "load_average_end": os.getloadavg(),
-              "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"), "baseline": base,
-              "jglocal": ours}
+              "load_average_start": load_start,
+              "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
+              "matmul_peak": peak, "flop_method": FLOP_METHOD, "grid": cfg.grid,
+              "time_steps": steps, "baseline": base, "jglocal": ours, "flops": counted}
+    cap = 64 if args.quick else 1024
+    s_break = args.breakdown_size if args.breakdown_size is not None else max(
+        [S for S in sizes if S <= cap] or [min(sizes)])
+    if s_break:
+        result["breakdown"] = breakdown(nominal, training_batch(nominal, s_break), params0, spec,
+                                        cfg, repeats)
+    result["other_grids"] = {}
+    for grid in grids[1:]:
+        other = ObjectiveConfig(grid=grid)
+        n_steps = sum(n for _, n in grid_of(other))
+        other_sizes = tuple(args.grid_sizes) if args.grid_sizes else tuple(
+            S for S in sizes if S <= 1024) or (min(sizes),)
+        print(f"\nthe {grid} grid ({n_steps} time steps), same scenarios and weights:")
+        g_base = bench_baseline(nominal, training_batch(nominal, n_base), n_base,
+                                np.asarray(theta), spec, other)
+        g_rows, g_counted = bench_jglocal(
+            nominal, lambda S: training_batch(nominal, S), other_sizes, params0, spec, other,
+            repeats, g_base["scenario_gradients_per_s"], args.chunk, peak, f" [{grid} grid]")
+        result["other_grids"][grid] = {"time_steps": n_steps, "baseline": g_base,
+                                       "jglocal": g_rows, "flops": g_counted}
+    result["load_average_end"] = os.getloadavg()
     if args.with_cli:
         result["tune_gains"] = bench_cli()
     print(f"wrote {common.write_json(args.out / 'bench_tuning.json', result)}")
