@@ -77,6 +77,7 @@ from jglocal import runtime  # noqa: E402
 runtime.configure()  # float64 for the design (D13) and the XLA CPU workaround
 
 import common  # noqa: E402
+import flopcount  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -93,6 +94,13 @@ from tuning.scenarios import sample_scenarios  # noqa: E402
 AGREEMENT_TOL_M = 1e-4
 BASELINE_METHOD, BASELINE_RTOL, BASELINE_ATOL = "Radau", 1e-3, 1e-6
 QUICK_TIME_SCALE = 0.3
+#: How the simulation's flops are counted (printed and stored with the figures).
+FLOP_METHOD = ("counted on the jaxpr of one chunk's jitted simulation (experiments/flopcount.py):"
+               " the time scan's body (one Rosenbrock step: field, 14-column Jacobian, LU and "
+               "solves, upper layer) times its length, while loops as often as they ran; "
+               "dot_general 2MNK, LU 2n^3/3, triangular solve m^2 k, 1 per elementwise op; "
+               "XLA's cost_analysis would count the step once and LAPACK as 0. A padded last "
+               "chunk counts in full (the machine simulates it)")
 
 
 def timed(fn, repeats: int):
@@ -237,11 +245,26 @@ def compare_methods(traj, chassis, ctrl, x0, road, dt, num_steps) -> list[dict]:
 
 
 # ------------------------------------------------------------------------------------- jglocal
+def chunk_flops(x0, traj, chassis, roads, ctrl, dt: float, num_steps: int, b: int) -> dict:
+    """Flops of one chunk of ``b`` scenarios of ``simulate_many`` (its jitted batch function,
+    :mod:`flopcount`: the time scan's body times its length, LAPACK by textbook counts)."""
+    head = jax.tree_util.tree_map(lambda a: np.asarray(a)[:b], roads)
+    batch = closed_loop._prepare(x0, traj, chassis, head, ctrl, None, dt, num_steps, False, 20,
+                                 closed_loop.DEFAULT_LIMITS, b, False)
+
+    def run(r):
+        return closed_loop._many(jnp.asarray(x0, dtype=float), traj, chassis, r, None, ctrl,
+                                 jnp.asarray(dt, dtype=float), *batch.static)
+
+    return flopcount.count_flops(run, head)
+
+
 def bench_jax(x0, traj, chassis, roads, ctrl, sizes, chunk: int, repeats: int,
-              baseline_rate: float, dt: float, num_steps: int) -> tuple[list[dict], dict]:
+              baseline_rate: float, dt: float, num_steps: int,
+              peak: dict) -> tuple[list[dict], dict]:
     """Timing rows per batch size, and each batch's metrics (numpy, for the agreement)."""
     duration = num_steps * dt
-    compiled, batch_metrics = {}, {}
+    compiled, batch_metrics, counted = {}, {}, {}
     rows = []
     for B in sizes:
         part = jax.tree_util.tree_map(lambda a, B=B: np.asarray(a)[:B], roads)
@@ -264,8 +287,11 @@ def bench_jax(x0, traj, chassis, roads, ctrl, sizes, chunk: int, repeats: int,
             t, out = timed(call, repeats if B <= chunk else max(1, repeats // 3))
         metrics, status = out
         batch_metrics[B] = metrics
-        rate = B * duration / t
+        if b not in counted:
+            counted[b] = chunk_flops(x0, traj, chassis, roads, ctrl, dt, num_steps, b)
         n_chunks = -(-B // chunk)
+        dist = common.distance_to_peak(counted[b]["total"] * n_chunks, t, peak)
+        rate = B * duration / t
         rows.append({"batch": B, "seconds": t, "vehicle_seconds_per_s": rate,
                      "ratio_vs_baseline": rate / baseline_rate,
                      "compile_s": compiled[b], "first_call_s": first_s, "chunks": n_chunks,
@@ -274,12 +300,19 @@ def bench_jax(x0, traj, chassis, roads, ctrl, sizes, chunk: int, repeats: int,
                      "us_per_scenario_step": t / (B * num_steps) * 1e6,
                      "baseline_seconds_extrapolated": B * duration / baseline_rate,
                      "fraction_status_ok": float(np.mean(np.asarray(status) == 0)),
-                     "finite_metrics": bool(np.all(np.isfinite(metrics.max_path_error)))})
+                     "finite_metrics": bool(np.all(np.isfinite(metrics.max_path_error))),
+                     "flops_by_kind_per_chunk": counted[b], **dist})
         how = f"{n_chunks} chunks of {b}, " if n_chunks > 1 else ""
         print(f"jglocal simulate_many B = {B:6d}: {rate:10.1f} vehicle-s/s = "
               f"{rate / baseline_rate:8.0f} x baseline  ({how}{t:.2f} s, "
               f"{rows[-1]['us_per_scenario_step']:.2f} us per scenario-step; compile "
               f"{compiled[b]:.1f} s at chunk {b})", flush=True)
+        c = counted[b]
+        print(f"    {dist['flops'] / 1e9:.3f} GFLOP ({c['total'] / (b * num_steps) / 1e3:.1f} "
+              f"kFLOP per scenario-step: matmul {c['matmul'] / c['total']:.0%}, LAPACK "
+              f"{c['lapack'] / c['total']:.0%}, elementwise {c['elementwise'] / c['total']:.0%}"
+              f"): {dist['gflops']:.3f} GFLOP/s = {dist['fraction_of_peak']:.4f} of the "
+              f"{peak['gflops']:.1f} GFLOP/s matmul peak", flush=True)
     return rows, batch_metrics
 
 
@@ -376,6 +409,10 @@ def main(argv=None) -> int:
     num_steps = closed_loop.num_steps_for(traj, dt)
     x0 = vehicle.rest_state()
     roads = draw_roads(args.seed, max(max(sizes), n_base), chassis)
+    peak = common.matmul_peak()
+    print(f"float64 matmul peak, measured now: {peak['gflops']:.1f} GFLOP/s ({peak['size']} x "
+          f"{peak['size']} jitted product, {peak['seconds'] * 1e3:.1f} ms)")
+    print(f"flops: {FLOP_METHOD}")
     print(f"maneuver {args.maneuver} (time scale {time_scale:g}): {num_steps * dt:g} vehicle-s "
           f"per scenario = {num_steps} Rosenbrock steps of dt = {dt * 1e3:g} ms; "
           f"vehicle_weights, belief dry concrete; scenarios: sample_scenarios seed {args.seed}")
@@ -386,7 +423,7 @@ def main(argv=None) -> int:
               "maneuver": args.maneuver, "time_scale": time_scale, "duration_s": num_steps * dt,
               "dt_s": dt, "num_steps": num_steps, "integrator": "rosenbrock2_step",
               "controller": "make_controller(vehicle_weights(), uniform_road('dry_concrete'))",
-              "chunk": args.chunk}
+              "chunk": args.chunk, "matmul_peak": peak, "flop_method": FLOP_METHOD}
     if args.compare_methods:
         road0 = jax.tree_util.tree_map(lambda a: a[0], roads)
         result["method_comparison"] = compare_methods(traj, chassis, ctrl, x0, road0, dt,
@@ -396,7 +433,7 @@ def main(argv=None) -> int:
     result["baseline"] = base["row"]
     result["jglocal"], batch_metrics = bench_jax(
         x0, traj, chassis, roads, ctrl, sizes, args.chunk, repeats,
-        base["row"]["vehicle_seconds_per_s"], dt, num_steps)
+        base["row"]["vehicle_seconds_per_s"], dt, num_steps, peak)
     result["agreement"] = agreement(base, batch_metrics, sizes, n_base, x0, traj, chassis,
                                     roads, ctrl, dt, num_steps)
     result["load_average_end"] = os.getloadavg()
