@@ -2,9 +2,18 @@
 (their correctness fields; tests never assert times: those are for the scripts to print)."""
 
 import json
+import math
 
 import numpy as np
 from test_experiments import run_script
+
+
+def assert_distance_to_peak(row: dict, peak: dict) -> None:
+    """The flop count and the distance to the matmul peak are there, finite and positive."""
+    for key in ("flops", "gflops", "peak_gflops", "fraction_of_peak"):
+        assert math.isfinite(row[key]) and row[key] > 0, (key, row)
+    assert row["peak_gflops"] == peak["gflops"]
+    assert 0 < row["fraction_of_peak"] < 1.5, row
 
 
 def test_bench_core_quick(tmp_path):
@@ -56,3 +65,32 @@ def test_bench_tuning_quick(tmp_path):
     (row,) = result["jglocal"]
     assert row["scenarios"] == 16 and row["finite"] and row["failed_designs"] == 0
     assert row["scenario_gradients_per_s"] > 0 and "x baseline" in proc.stdout
+    peak = result["matmul_peak"]
+    assert math.isfinite(peak["gflops"]) and peak["gflops"] > 0
+    assert_distance_to_peak(row, peak)
+    assert result["flops"]["total"] > 0 and result["flops"]["per_design"] > 0
+    assert "matmul peak" in proc.stdout and "GFLOP/s" in proc.stdout
+    split = result["breakdown"]
+    assert split["scenarios"] == 16
+    assert [r["stage"] for r in split["stages"]] == ["design", "discretization", "rollout",
+                                                     "surrogates"]
+    for r in split["stages"]:  # differences of timings: finite, sign not asserted
+        assert all(math.isfinite(r[k]) for k in ("forward_us", "backward_us", "us", "share"))
+    assert math.isfinite(split["total_us"]) and split["total_us"] > 0
+    assert "where a scenario-gradient goes" in proc.stdout
+
+
+def test_bench_vehicle_quick(tmp_path):
+    """Batches 1 and 4 on a short maneuver: agreement, and the distance to peak."""
+    proc = run_script("bench_vehicle.py", "--quick", "--sizes", "1", "4", "--time-scale", "0.1",
+                      "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = json.loads((tmp_path / "bench_vehicle.json").read_text())
+    assert result["agreement"]["ok"]
+    peak = result["matmul_peak"]
+    assert math.isfinite(peak["gflops"]) and peak["gflops"] > 0
+    assert [r["batch"] for r in result["jglocal"]] == [1, 4]
+    for row in result["jglocal"]:
+        assert row["fraction_status_ok"] == 1.0 and row["finite_metrics"]
+        assert_distance_to_peak(row, peak)
+    assert "x baseline" in proc.stdout and "matmul peak" in proc.stdout
