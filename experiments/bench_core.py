@@ -11,7 +11,7 @@ Prints, each against baselines measured in the same run (machines are noisy):
    16,384. Accuracy: the largest relative error against scipy over the problems where
    scipy's own relative residual is <= 1e-12, and every solver's largest residual;
 2. achieved GFLOP/s next to the float64 matmul peak of this machine, measured in the run
-   (the CARE's flops counted as its sign iterations' 2n x 2n inverses only: a lower bound);
+   (flops as executed, every loop counted as often as it ran: ``flopcount.count_flops``);
 3. batch-1 latency, as a user calls it, against python-control; Q up to 1e7;
 4. where jglocal's solve spends its time (sign iteration, refinement);
 5. value-and-gradient of the Section V loss (14 log-weights of :mod:`tuning.parametrize`, paper
@@ -42,6 +42,7 @@ from jglocal import runtime  # noqa: E402
 runtime.configure()  # float64 for the design (D13) and the XLA CPU workaround
 
 import common  # noqa: E402
+import flopcount  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -101,7 +102,10 @@ def _loop_rate(solve, A, B, Q, R, count):
     out = []
     start = time.perf_counter()
     for k in range(count):
-        out.append(solve(A[k], B[k], Q[k], R[k]))
+        try:
+            out.append(solve(A[k], B[k], Q[k], R[k]))
+        except Exception:  # a peer refusing a problem (SLICOT does on the wide workload):
+            out.append(np.full(A[k].shape, np.nan))  # counted, as NaN, by _accuracy
     return count / (time.perf_counter() - start), np.stack(out)
 
 
@@ -117,12 +121,6 @@ def _accuracy(P, A, B, Q, R, reference, trusted):
     return {"max_rel_error_vs_scipy": float(max(err)) if err else float("nan"),
             "max_rel_residual": float(max(res)) if res else float("nan"),
             "fraction_finite": float(np.mean(finite))}
-
-
-def sign_flops(n: int, iterations: float) -> float:
-    """A lower bound on a CARE's work by the sign-function method: ``iterations`` inverses of
-    the 2n x 2n Hamiltonian at 2 (2n)^3 flops each (LU then inverse), nothing else counted."""
-    return iterations * 2 * (2 * n) ** 3
 
 
 def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
@@ -158,7 +156,9 @@ def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
               f"{'max resid':>10s} {'vs contrax':>10s}")
         for name, row in rows.items():
             print(f"  {name:34s} {'loop':>6s} {row['us_per_solve']:9.1f} "
-                  f"{row['max_rel_error_vs_scipy']:12.1e} {row['max_rel_residual']:10.1e}")
+                  f"{row['max_rel_error_vs_scipy']:12.1e} {row['max_rel_residual']:10.1e}"
+                  + ("" if row["fraction_finite"] == 1 else
+                     f"  (no answer on {1 - row['fraction_finite']:.1%})"))
         for batch in batches:
             args = tuple(jnp.asarray(M[:batch]) for M in (A, B, Q, R))
             line = {}
@@ -167,6 +167,7 @@ def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
             jax.block_until_ready(jg_vg(*args))
             t_vg = common.median_time(lambda args=args: jg_vg(*args), repeats)
             iters = float(np.mean(np.asarray(sol.iterations)))
+            flops = flopcount.count_flops(jg, *args)
             line["jglocal"] = {"us_per_solve": t / batch * 1e6,
                                "value_and_grad_us": t_vg / batch * 1e6,
                                "value_and_grad_over_forward": t_vg / t,
@@ -174,7 +175,8 @@ def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
                                "mean_sign_iterations": iters,
                                **_accuracy(sol.P, A, B, Q, R, X[:min(n, batch)],
                                            trusted[:min(n, batch)]),
-                               **common.distance_to_peak(sign_flops(4, iters) * batch, t, peak)}
+                               "flops_by_kind": flops,
+                               **common.distance_to_peak(flops["total"], t, peak)}
             if cx is not None:
                 S = jax.block_until_ready(cx(*args))
                 t_cx = common.median_time(lambda args=args: cx(*args), repeats)
@@ -191,7 +193,8 @@ def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
                   f"{'':12s} {'':10s} ({j['value_and_grad_over_forward']:.2f} x forward)")
             print(f"  {'  ' + format(j['gflops'], '.2f') + ' GFLOP/s':34s} {'':6s} "
                   f"{'':9s} = {j['fraction_of_peak']:.2%} of the matmul peak "
-                  f"({j['mean_sign_iterations']:.1f} sign iterations, ok {j['fraction_ok']:.0%})")
+                  f"({flops['total'] / batch / 1e3:.0f} kflop per solve as executed, "
+                  f"{j['mean_sign_iterations']:.1f} sign iterations, ok {j['fraction_ok']:.0%})")
             if cx is not None:
                 c = line["contrax"]
                 print(f"  {'contrax vmap care':34s} {batch:6d} {c['us_per_solve']:9.1f} "

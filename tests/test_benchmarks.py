@@ -1,5 +1,7 @@
 """The core and tuning benchmarks run headless in quick mode and report what they promise
-(their correctness fields; tests never assert times: those are for the scripts to print)."""
+(their correctness fields; tests never assert times: those are for the scripts to print).
+The vehicle benchmark's quick run is tests/test_vehicle_mc.py's ``bench`` fixture, which
+checks its distance to the peak too (one run of that script, not two)."""
 
 import json
 import math
@@ -78,19 +80,3 @@ def test_bench_tuning_quick(tmp_path):
         assert all(math.isfinite(r[k]) for k in ("forward_us", "backward_us", "us", "share"))
     assert math.isfinite(split["total_us"]) and split["total_us"] > 0
     assert "where a scenario-gradient goes" in proc.stdout
-
-
-def test_bench_vehicle_quick(tmp_path):
-    """Batches 1 and 4 on a short maneuver: agreement, and the distance to peak."""
-    proc = run_script("bench_vehicle.py", "--quick", "--sizes", "1", "4", "--time-scale", "0.1",
-                      "--out", str(tmp_path))
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    result = json.loads((tmp_path / "bench_vehicle.json").read_text())
-    assert result["agreement"]["ok"]
-    peak = result["matmul_peak"]
-    assert math.isfinite(peak["gflops"]) and peak["gflops"] > 0
-    assert [r["batch"] for r in result["jglocal"]] == [1, 4]
-    for row in result["jglocal"]:
-        assert row["fraction_status_ok"] == 1.0 and row["finite_metrics"]
-        assert_distance_to_peak(row, peak)
-    assert "x baseline" in proc.stdout and "matmul peak" in proc.stdout

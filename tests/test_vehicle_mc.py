@@ -12,6 +12,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from test_benchmarks import assert_distance_to_peak
 
 from jglocal import params
 from jglocal.closed_loop import RunMetrics
@@ -175,8 +176,10 @@ def test_bench_vehicle_reports_throughputs(bench):
         assert r["vehicle_seconds_per_s"] == pytest.approx(
             r["batch"] * result["duration_s"] / r["seconds"], rel=1e-9)
         assert r["total_steps"] == r["batch"] * result["num_steps"]
-        assert r["finite_metrics"] and 0.0 <= r["fraction_status_ok"] <= 1.0
+        assert r["finite_metrics"] and r["fraction_status_ok"] == 1.0
+        assert_distance_to_peak(r, result["matmul_peak"])
     assert "x baseline" in proc.stdout and "dt = 2 ms" in proc.stdout
+    assert "matmul peak" in proc.stdout and "GFLOP/s" in proc.stdout
 
 
 def test_bench_vehicle_baseline_agrees_with_jax(bench):
