@@ -247,30 +247,38 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
     P = 0.5 * (P + P.T)
 
     # Newton-Kleinman refinement, A_cl^T dP + dP A_cl + F(P) = 0, until the relative residual
-    # reaches ~100 eps or `refine` steps are spent (2 suffice at the paper's weights; badly
-    # scaled wheels, e.g. on ice past the friction peak, take 3).
+    # reaches ~100 eps, stops improving, or `refine` steps are spent. Quadratic convergence
+    # cuts the residual by orders of magnitude per step until it meets its rounding floor;
+    # a step that does not halve it has met that floor, so the loop stops there (D13) and
+    # keeps the better of the two iterates. The floor is often above 100 eps: on the tuner's
+    # wheels it is ~1e-13, reached in one step, where a fixed target ran all 4 steps.
     target = 100 * jnp.finfo(dtype).eps
 
     def refine_cond(state):
-        _, _, k, res = state
-        return (k < refine) & (res > target)
+        _, _, k, res, go = state
+        return (k < refine) & go & (res > target)
 
     def refine_body(state):
-        P, _, k, _ = state
+        P, _, k, res, _ = state
         dP, hurwitz = _lyapunov(A - G @ P, care_residual(P, A, B, Q, R), max_iter)
-        P = jnp.where(hurwitz, P + 0.5 * (dP + dP.T), P)
-        res = jnp.where(hurwitz, relative_residual(P, A, B, Q, R), 0.0)  # 0: stop, not stable
-        return P, hurwitz, k + 1, res
+        P_new = P + 0.5 * (dP + dP.T)
+        res_new = relative_residual(P_new, A, B, Q, R)
+        accept = hurwitz & (res_new < res)  # False for a NaN residual
+        go = hurwitz & (res_new < 0.5 * res)  # still converging
+        return (jnp.where(accept, P_new, P), hurwitz, k + 1, jnp.where(accept, res_new, res),
+                go)
 
-    P, hurwitz, _, _ = jax.lax.while_loop(
+    P, hurwitz, _, _, _ = jax.lax.while_loop(
         refine_cond, refine_body,
-        (P, jnp.asarray(True), jnp.asarray(0, jnp.int32), jnp.asarray(jnp.inf, dtype)),
+        (P, jnp.asarray(True), jnp.asarray(0, jnp.int32), jnp.asarray(jnp.inf, dtype),
+         jnp.asarray(True)),
     )
     # The closed loop of the returned P must be Hurwitz. Each refinement step is a
     # Newton-Kleinman step, and its Lyapunov solve certifies that the closed loop it starts
     # from is Hurwitz (sign(A_cl^T) = -I); by Kleinman's theorem (1968) the step's result is
-    # then stabilizing too, so the last step's certificate covers the returned P without a
-    # solve of its own (D13). Only with no refinement is a separate check needed.
+    # then stabilizing too, so the last step's certificate covers the returned P (its result,
+    # or its start where the step was not accepted) without a solve of its own (D13). Only
+    # with no refinement is a separate check needed.
     if refine == 0:
         _, hurwitz = _lyapunov(A - G @ P, jnp.zeros_like(P), max_iter)
 
