@@ -135,7 +135,8 @@ def _lu_inverse_and_logdet(Z: Array) -> tuple[Array, Array]:
     return inv, logabsdet
 
 
-def _sign_iteration(Z0: Array, max_iter: int, tol: float, C0: Array | None = None):
+def _sign_iteration(Z0: Array, max_iter: int, tol: float, C0: Array | None = None,
+                    extra_step: bool = True):
     """Scaled Newton iteration ``Z <- (mu Z + (mu Z)^{-1}) / 2``, ``mu = |det Z|^{-1/n}``.
 
     With ``C0`` given, also carries the Lyapunov (1,2) block ``C <- (mu C + E^{-1} C E^{-T} / mu)
@@ -164,8 +165,10 @@ def _sign_iteration(Z0: Array, max_iter: int, tol: float, C0: Array | None = Non
 
     init = (Z0, C0, jnp.asarray(0, jnp.int32), jnp.asarray(jnp.inf, Z0.dtype))
     Z, C, k, delta = jax.lax.while_loop(cond, body, init)
-    # One more step after the stopping test: quadratic convergence squares the error.
-    Z, C, k, _ = body((Z, C, k, delta))
+    # One more step after the stopping test: quadratic convergence squares the error. (The
+    # CARE skips it when Newton-Kleinman refinement follows, which supplies the last digits.)
+    if extra_step:
+        Z, C, k, _ = body((Z, C, k, delta))
     converged = (delta <= tol) & jnp.all(jnp.isfinite(Z)) & jnp.all(jnp.isfinite(C))
     return Z, C, k, converged
 
@@ -239,7 +242,7 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
     dtype = A.dtype
     G = B @ _solve_r(R, B.T)
     H = jnp.block([[A, -G], [-Q, -A.T]])
-    W, _, iters, converged = _sign_iteration(H, max_iter, _tol(dtype))
+    W, _, iters, converged = _sign_iteration(H, max_iter, _tol(dtype), extra_step=refine == 0)
     eye = jnp.eye(n, dtype=dtype)
     M = jnp.concatenate([W[:n, n:], W[n:, n:] + eye], axis=0)
     rhs = -jnp.concatenate([W[:n, :n] + eye, W[n:, :n]], axis=0)
@@ -251,8 +254,11 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
     # cuts the residual by orders of magnitude per step until it meets its rounding floor;
     # a step that does not halve it has met that floor, so the loop stops there (D13) and
     # keeps the better of the two iterates. The floor is often above 100 eps: on the tuner's
-    # wheels it is ~1e-13, reached in one step, where a fixed target ran all 4 steps.
-    target = 100 * jnp.finfo(dtype).eps
+    # wheels it is ~1e-13, reached in one step, where a fixed target ran all 4 steps. The
+    # target is 1e-12 in float64 (100 eps in float32): six orders below the accepted residual,
+    # and where the tuner's wheels land after one step, so a batch of them needs no second
+    # step to find its floor.
+    target = max(100 * float(jnp.finfo(dtype).eps), 1e-12)
 
     def refine_cond(state):
         _, _, k, res, go = state
