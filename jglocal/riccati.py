@@ -173,13 +173,14 @@ def _sign_iteration(Z0: Array, max_iter: int, tol: float, C0: Array | None = Non
     return Z, C, k, converged
 
 
-def _lyapunov(A: Array, C: Array, max_iter: int) -> tuple[Array, Array]:
+def _lyapunov(A: Array, C: Array, max_iter: int, extra_step: bool = True
+              ) -> tuple[Array, Array]:
     """``A^T X + X A + C = 0`` for Hurwitz ``A``; returns ``(X, A_is_hurwitz)``.
 
     ``sign([[A^T, C], [0, -A]]) = [[-I, 2X], [0, I]]``; ``A`` is Hurwitz iff ``sign(A^T) = -I``.
     """
     tol = _tol(A.dtype)
-    E, C_inf, _, converged = _sign_iteration(A.T, max_iter, tol, C0=C)
+    E, C_inf, _, converged = _sign_iteration(A.T, max_iter, tol, C0=C, extra_step=extra_step)
     n = A.shape[0]
     hurwitz = converged & (jnp.max(jnp.abs(E + jnp.eye(n, dtype=E.dtype))) < 1e-3)
     return 0.5 * C_inf, hurwitz
@@ -266,7 +267,10 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
 
     def refine_body(state):
         P, _, k, res, _ = state
-        dP, hurwitz = _lyapunov(A - G @ P, care_residual(P, A, B, Q, R), max_iter)
+        # dP is a correction ~1e-8 of P: the sign iteration's stopping test already leaves it
+        # ~1e-14 accurate, so its extra squaring step is skipped here.
+        dP, hurwitz = _lyapunov(A - G @ P, care_residual(P, A, B, Q, R), max_iter,
+                                extra_step=False)
         P_new = P + 0.5 * (dP + dP.T)
         res_new = relative_residual(P_new, A, B, Q, R)
         accept = hurwitz & (res_new < res)  # False for a NaN residual
