@@ -261,8 +261,9 @@ def bench_large_q(contrax):
 
 def bench_breakdown(batch: int, repeats: int):
     """Where jglocal's batched solve spends its time (tuner workload): the Hamiltonian sign
-    iteration alone, the forward pass without refinement, and with 1, 2 and 4 refinement
-    steps (the default is at most 4, stopping once the residual reaches ~100 eps)."""
+    iteration alone, the forward pass without refinement (its one Lyapunov solve is then the
+    Hurwitz check), with at most 1 and 2 refinement steps, and the default (at most 4,
+    stopping at 1e-12 or where a step no longer halves the residual: D13)."""
     from jglocal import riccati
 
     args = tuple(jnp.asarray(M) for M in tuner_batch(batch))
@@ -276,8 +277,9 @@ def bench_breakdown(batch: int, repeats: int):
         return lambda A, B, Q, R: riccati._care_forward(A, B, Q, R, 100, refine, 1e-6).P
 
     parts = {"sign iteration only": sign_only, "forward, no refinement": forward(0),
-             "forward, 1 refinement step": forward(1), "forward, 2 refinement steps": forward(2),
-             "forward, up to 4 (default)": forward(4)}
+             "forward, <= 1 refinement step": forward(1),
+             "forward, <= 2 refinement steps": forward(2),
+             "forward, default (<= 4 steps)": forward(4)}
     out = {}
     print(f"\n[where the time goes] jglocal, tuner workload, batch {batch}")
     for name, fn in parts.items():
