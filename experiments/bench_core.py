@@ -128,10 +128,16 @@ def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
     import scipy.linalg as sl
 
     contrax = _contrax()
+    import importlib.util
     from importlib.metadata import version
 
+    slycot = importlib.util.find_spec("slycot") is not None
     result = {"contrax": None if contrax is None else version("contrax"),
-              "python_control": control.__version__, "workloads": {}}
+              "python_control": control.__version__, "slycot": slycot, "workloads": {}}
+    print("peers: " + (f"contrax {result['contrax']}" if contrax else
+                       "contrax not installed (python3 -m pip install -e '.[bench]')")
+          + f"; python-control {control.__version__} "
+          + ("on SLICOT (slycot)" if slycot else "without slycot, on scipy's solver"))
     jg = jax.jit(jax.vmap(lambda a, b, q, r: solve_care(a, b, q, r, check=False)))
     # value and gradient of a scalar of P (a weighted sum, as a tuning loss would use P)
     jg_vg = jax.jit(jax.vmap(jax.value_and_grad(
