@@ -1,0 +1,200 @@
+"""Tire forces, slips and body velocity from what the sensors measure (docs/design.md#D19).
+
+Two Kalman filters run side by side on the simulation's time grid, both pure ``lax.scan``,
+jittable, vmappable and differentiable in their rates:
+
+* **per wheel, the spin and the tire force**: state ``(omega_i, F_i)`` with eq. (1) of the
+  paper, ``I_w d omega/dt = T - r sin(alpha) F``, driven by the measured torque (averaged over
+  each step), and the tire
+  force a random walk of intensity ``force_rate`` [N^2/s] (the filter's one tuning knob: how
+  fast it lets the force move; the unknown input of an unknown-input observer). The encoder
+  is its measurement. The force's random walk enters the spin through the integrated process
+  noise
+  ``q [[c^2 dt^3 / 3, -c dt^2 / 2], [-c dt^2 / 2, dt]]``, ``c = r sin(alpha) / I_w``;
+* **the body velocity** in the body frame, ``dv/dt = a - phi_dot J v`` (``J`` the 90 degree
+  rotation), predicted from the IMU's acceleration and yaw rate, corrected by the
+  body-velocity sensor (odometry or optical flow) at its own rate.
+
+The slip of each wheel then follows from the estimated wheel speed and the estimated ground
+speed of its contact point (the plant's own ``slip_ratio``), with a first-order standard
+deviation from the two filters' covariances (taken as independent).
+
+What the filters cannot know. A torque bias and a tire force enter eq. (1) the same way, so an
+uncalibrated torque bias ``b`` reads as a force offset ``b / (r sin alpha)``; an encoder bias
+as a spin offset. The filters subtract the biases of the sensor model they are given
+(calibration); the tests show both effects. A force is only seen through the spin it changes:
+at constant speed and constant torque the estimate still converges (eq. (1) balances), but a
+slip that barely changes leaves the friction curve unexcited: that is the friction estimator's
+problem (issue 12, not built yet), not this module's.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from jglocal import sensors as sn
+from jglocal import vehicle as vh
+from jglocal.params import Vehicle, is_concrete
+
+__all__ = ["EstimatorConfig", "Estimate", "check_config", "estimate"]
+
+
+class EstimatorConfig(NamedTuple):
+    """The filters' own rates (differentiable: pass arrays to tune them).
+
+    force_rate: random-walk intensity of each tire force [N^2/s]: the larger, the faster the
+      force estimate follows a change and the noisier it is. ``2e5`` lets the force move by
+      about ``sqrt(2e5 * 0.01) = 45 N`` in 10 ms, the tires' relaxation time scale.
+    force_std0, omega_std0: initial standard deviations of the force [N] and spin [rad/s].
+    velocity_std0: initial standard deviation of each body-velocity component [m/s].
+    """
+
+    force_rate: float | Array = 2e5
+    force_std0: float | Array = 200.0
+    omega_std0: float | Array = 1.0
+    velocity_std0: float | Array = 1.0
+
+
+class Estimate(NamedTuple):
+    """Estimates at each step (after that step's measurements) and their standard deviations.
+
+    omega, omega_std, F, F_std, slip, slip_std: ``[T+1, N]``; velocity ``[T+1, 2]`` and
+    velocity_cov ``[T+1, 2, 2]``: body-frame velocity.
+    """
+
+    omega: Array
+    omega_std: Array
+    F: Array
+    F_std: Array
+    velocity: Array
+    velocity_cov: Array
+    slip: Array
+    slip_std: Array
+
+
+def check_config(config: EstimatorConfig) -> None:
+    """Raise ``ValueError`` naming the field unless every rate and initial spread is finite
+    and > 0 (concrete values only; traced values are the caller's)."""
+    for name, value in zip(EstimatorConfig._fields, config, strict=True):
+        if not is_concrete(value):
+            continue
+        v = float(np.asarray(value))
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"EstimatorConfig.{name} must be finite and > 0, got {v}")
+
+
+def _floor(std: float) -> float:
+    """A noiseless sensor still needs a positive variance in the filter (numerically)."""
+    return max(float(std), 1e-9)
+
+
+def estimate(meas: sn.Measurements, vehicle: Vehicle, sensors: sn.Sensors, dt: float,
+             config: EstimatorConfig | None = None) -> Estimate:
+    """Run both filters over ``meas`` (from :func:`jglocal.sensors.measure`). ``sensors`` is
+    the noise model the filters assume (and whose biases they subtract); it may differ from
+    the sensors that produced ``meas``. Pure and jittable (``sensors``, ``dt`` static; both
+    are validated in Python, and ``config`` where its values are concrete).
+
+    Each step predicts from the previous one with the torque, acceleration and yaw rate of
+    both ends averaged (the plant's lower layer is continuous feedback, so its torque moves
+    within a step), then corrects with the step's fresh encoder and velocity samples."""
+    config = EstimatorConfig() if config is None else config
+    sn.check_sensors(sensors, dt)
+    check_config(config)
+    dtype = meas.omega.dtype
+    n = meas.omega.shape[-1]
+    c = vehicle.r * jnp.sin(vehicle.alpha) / vehicle.I_w
+    b = dt / vehicle.I_w
+    q = jnp.asarray(config.force_rate, dtype)
+    one, zero = jnp.ones((), dtype), jnp.zeros((), dtype)
+    A = jnp.stack([jnp.stack([one, -c * dt * one]), jnp.stack([zero, one])])
+    Qf = q * jnp.stack([jnp.stack([c * c * dt**3 / 3, -c * dt**2 / 2]),
+                        jnp.stack([-c * dt**2 / 2, jnp.asarray(dt, dtype)])])
+    # the averaged torque of two samples has half a sample's noise variance
+    Qt = jnp.zeros((2, 2), dtype).at[0, 0].set((b * _floor(sensors.torque.noise)) ** 2 / 2)
+    Q_wheel = Qf + Qt
+    r_enc = _floor(sensors.encoder.noise) ** 2
+    r_vel = _floor(sensors.body_velocity.noise) ** 2
+    s_acc = _floor(sensors.imu_accel.noise) ** 2
+    s_yaw = _floor(sensors.imu_yaw_rate.noise) ** 2
+    J = jnp.array([[0.0, -1.0], [1.0, 0.0]], dtype)
+    eye2 = jnp.eye(2, dtype=dtype)
+
+    def wheel_update(s, P, y, fresh):
+        S = P[:, 0, 0] + r_enc                                   # [N]
+        K = P[:, :, 0] / S[:, None]                              # [N, 2]
+        s_new = s + K * (y - s[:, 0])[:, None]
+        P_new = P - K[:, :, None] * K[:, None, :] * S[:, None, None]
+        keep = fresh
+        return jnp.where(keep, s_new, s), jnp.where(keep, P_new, P)
+
+    def velocity_update(v, Pv, y, fresh):
+        S = Pv + r_vel * eye2
+        K = Pv @ jnp.linalg.inv(S)
+        v_new = v + K @ (y - v)
+        P_new = (eye2 - K) @ Pv
+        P_new = 0.5 * (P_new + P_new.T)
+        return jnp.where(fresh, v_new, v), jnp.where(fresh, P_new, Pv)
+
+    def predict(s, P, v, Pv, prev, now):
+        """From step k to k + 1 with the inputs of both ends averaged (trapezoid): the plant's
+        lower layer is continuous feedback, so its torque moves within a step."""
+        T = 0.5 * (prev[0] + now[0]) - sensors.torque.bias
+        s = s @ A.T + jnp.stack([b * T, jnp.zeros_like(T)], axis=-1)
+        P = A @ P @ A.T + Q_wheel
+        a = 0.5 * (prev[1] + now[1]) - sensors.imu_accel.bias
+        psi = 0.5 * (prev[2] + now[2]) - sensors.imu_yaw_rate.bias
+        Fv = eye2 - dt * psi * J
+        Jv = J @ v
+        v = Fv @ v + dt * a
+        Pv = Fv @ Pv @ Fv.T + dt * dt * (s_acc * eye2 + s_yaw * jnp.outer(Jv, Jv)) / 2
+        return s, P, v, Pv
+
+    def update(s, P, v, Pv, now):
+        _, _, _, omega_y, vel_y, f_enc, f_vel = now
+        s, P = wheel_update(s, P, omega_y - sensors.encoder.bias, f_enc)
+        v, Pv = velocity_update(v, Pv, vel_y - sensors.body_velocity.bias, f_vel)
+        return s, P, v, Pv
+
+    def step(carry, inputs):
+        prev, now = inputs
+        s, P, v, Pv = update(*predict(*carry, prev, now), now)
+        return (s, P, v, Pv), (s, P, v, Pv)
+
+    s0 = jnp.stack([jnp.zeros(n, dtype), jnp.zeros(n, dtype)], axis=-1)
+    P0 = jnp.broadcast_to(jnp.diag(jnp.stack([jnp.asarray(config.omega_std0, dtype) ** 2,
+                                              jnp.asarray(config.force_std0, dtype) ** 2])),
+                          (n, 2, 2))
+    v0 = jnp.zeros(2, dtype)
+    Pv0 = jnp.asarray(config.velocity_std0, dtype) ** 2 * eye2
+    # inputs per step: torque, accel, yaw rate (averaged over a step), then what is measured
+    xs = (meas.torque, meas.accel, meas.yaw_rate, meas.omega, meas.velocity,
+          meas.fresh_encoder, meas.fresh_body_velocity)
+    first = jax.tree.map(lambda a: a[0], xs)
+    state0 = update(s0, P0, v0, Pv0, first)
+    _, traj = jax.lax.scan(step, state0, (jax.tree.map(lambda a: a[:-1], xs),
+                                          jax.tree.map(lambda a: a[1:], xs)))
+    s, P, v, Pv = (jnp.concatenate([x0[None], x]) for x0, x in zip(state0, traj, strict=True))
+    psi = meas.yaw_rate - sensors.imu_yaw_rate.bias
+
+    # slip from the estimated wheel and contact-point ground speeds
+    M = vh.force_map(vehicle)                                    # [3, N]
+    rs = vehicle.r * jnp.sin(vehicle.alpha)
+    v_w = rs * s[..., 0]                                          # [T+1, N]
+    v_t = v @ M[:2] + psi[:, None] * M[2]                         # [T+1, N]
+    slip = vh.slip_ratio(v_w, v_t, vehicle.v_eps)
+    d_vw, d_vt = jax.vmap(jax.vmap(jax.grad(vh.slip_ratio, argnums=(0, 1)),
+                                   in_axes=(0, 0, None)), in_axes=(0, 0, None))(
+        v_w, v_t, vehicle.v_eps)
+    var_vw = rs * rs * P[..., 0, 0]
+    var_vt = jnp.einsum("in,tij,jn->tn", M[:2], Pv, M[:2]) + s_yaw * M[2] ** 2
+    slip_std = jnp.sqrt(d_vw**2 * var_vw + d_vt**2 * var_vt)
+    return Estimate(omega=s[..., 0], omega_std=jnp.sqrt(P[..., 0, 0]), F=s[..., 1],
+                    F_std=jnp.sqrt(P[..., 1, 1]), velocity=v, velocity_cov=Pv, slip=slip,
+                    slip_std=slip_std)
