@@ -34,6 +34,18 @@ def test_readme_vehicle_example_runs():
     assert 0 < float(m.rms_path_error) < 1.0 and float(m.peak_torque) <= 6.0
 
 
+def test_readme_estimation_example_runs():
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+    block = next(b for b in blocks if "estimation.estimate" in b)
+    namespace: dict = {}
+    exec(compile(blocks[0].split("lin = ")[0] + blocks[1] + block, "README.md", "exec"),  # noqa: S102
+         namespace)
+    est, F_true = namespace["est"], np.asarray(namespace["F_true"])
+    assert est.F.shape == F_true.shape and np.all(np.isfinite(np.asarray(est.F_std)))
+    err = np.abs(np.asarray(est.F) - F_true)[100:]  # after 0.2 s
+    assert np.mean(err < 3 * np.asarray(est.F_std)[100:]) > 0.99
+
+
 def test_readme_tuner_example_runs():
     blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
     tuner = next(b for b in blocks if "objectives.build" in b)
