@@ -255,11 +255,11 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
     # cuts the residual by orders of magnitude per step until it meets its rounding floor;
     # a step that does not halve it has met that floor, so the loop stops there (D13) and
     # keeps the better of the two iterates. The floor is often above 100 eps: on the tuner's
-    # wheels it is ~1e-13, reached in one step, where a fixed target ran all 4 steps. The
-    # target is 1e-12 in float64 (100 eps in float32): six orders below the accepted residual,
-    # and where the tuner's wheels land after one step, so a batch of them needs no second
-    # step to find its floor.
-    target = max(100 * float(jnp.finfo(dtype).eps), 1e-12)
+    # wheels it is ~1e-13, reached in one step (the second, not halving it, ends the loop),
+    # where the target alone ran all 4 steps. (A looser target, 1e-12, saved that second
+    # step but left P short of its floor, and a vmapped design then differed from a looped
+    # one by 1e-12 instead of by rounding: D13.)
+    target = 100 * jnp.finfo(dtype).eps
 
     def refine_cond(state):
         _, _, k, res, go = state
