@@ -84,9 +84,12 @@ def check_config(config: EstimatorConfig) -> None:
     for name, value in zip(EstimatorConfig._fields, config, strict=True):
         if not is_concrete(value):
             continue
-        v = float(np.asarray(value))
-        if not (math.isfinite(v) and v > 0):
-            raise ValueError(f"EstimatorConfig.{name} must be finite and > 0, got {v}")
+        v = np.asarray(value, dtype=float)
+        if v.ndim != 0:
+            raise ValueError(f"EstimatorConfig.{name} must be a scalar (one value for every "
+                             f"wheel), got shape {v.shape}")
+        if not (math.isfinite(float(v)) and float(v) > 0):
+            raise ValueError(f"EstimatorConfig.{name} must be finite and > 0, got {float(v)}")
 
 
 def _floor(std: float) -> float:

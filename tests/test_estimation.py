@@ -103,6 +103,8 @@ def test_bad_estimator_configuration_is_named():
         est.check_config(est.EstimatorConfig(force_rate=-1.0))
     with pytest.raises(ValueError, match=r"EstimatorConfig\.force_std0"):
         est.check_config(est.EstimatorConfig(force_std0=float("nan")))
+    with pytest.raises(ValueError, match=r"EstimatorConfig\.force_rate must be a scalar"):
+        est.check_config(est.EstimatorConfig(force_rate=np.ones(4)))
     est.check_config(est.EstimatorConfig())
 
 
