@@ -112,11 +112,11 @@ def estimate(meas: sn.Measurements, vehicle: Vehicle, sensors: sn.Sensors, dt: f
     check_config(config)
     dtype = meas.omega.dtype
     n = meas.omega.shape[-1]
-    c = vehicle.r * jnp.sin(vehicle.alpha) / vehicle.I_w
+    rs = vehicle.r * jnp.sin(vehicle.alpha)  # wheel speed per rad/s along the force axis
+    c = rs / vehicle.I_w
     b = dt / vehicle.I_w
     q = jnp.asarray(config.force_rate, dtype)
-    one, zero = jnp.ones((), dtype), jnp.zeros((), dtype)
-    A = jnp.stack([jnp.stack([one, -c * dt * one]), jnp.stack([zero, one])])
+    A = jnp.array([[1.0, -c * dt], [0.0, 1.0]], dtype)
     Qf = q * jnp.stack([jnp.stack([c * c * dt**3 / 3, -c * dt**2 / 2]),
                         jnp.stack([-c * dt**2 / 2, jnp.asarray(dt, dtype)])])
     # the averaged torque of two samples has half a sample's noise variance
@@ -134,8 +134,7 @@ def estimate(meas: sn.Measurements, vehicle: Vehicle, sensors: sn.Sensors, dt: f
         K = P[:, :, 0] / S[:, None]                              # [N, 2]
         s_new = s + K * (y - s[:, 0])[:, None]
         P_new = P - K[:, :, None] * K[:, None, :] * S[:, None, None]
-        keep = fresh
-        return jnp.where(keep, s_new, s), jnp.where(keep, P_new, P)
+        return jnp.where(fresh, s_new, s), jnp.where(fresh, P_new, P)
 
     def velocity_update(v, Pv, y, fresh):
         S = Pv + r_vel * eye2
@@ -156,6 +155,7 @@ def estimate(meas: sn.Measurements, vehicle: Vehicle, sensors: sn.Sensors, dt: f
         Fv = eye2 - dt * psi * J
         Jv = J @ v
         v = Fv @ v + dt * a
+        # the IMU inputs are means of two samples: half a sample's noise variance each
         Pv = Fv @ Pv @ Fv.T + dt * dt * (s_acc * eye2 + s_yaw * jnp.outer(Jv, Jv)) / 2
         return s, P, v, Pv
 
@@ -170,7 +170,7 @@ def estimate(meas: sn.Measurements, vehicle: Vehicle, sensors: sn.Sensors, dt: f
         s, P, v, Pv = update(*predict(*carry, prev, now), now)
         return (s, P, v, Pv), (s, P, v, Pv)
 
-    s0 = jnp.stack([jnp.zeros(n, dtype), jnp.zeros(n, dtype)], axis=-1)
+    s0 = jnp.zeros((n, 2), dtype)
     P0 = jnp.broadcast_to(jnp.diag(jnp.stack([jnp.asarray(config.omega_std0, dtype) ** 2,
                                               jnp.asarray(config.force_std0, dtype) ** 2])),
                           (n, 2, 2))
@@ -188,7 +188,6 @@ def estimate(meas: sn.Measurements, vehicle: Vehicle, sensors: sn.Sensors, dt: f
 
     # slip from the estimated wheel and contact-point ground speeds
     M = vh.force_map(vehicle)                                    # [3, N]
-    rs = vehicle.r * jnp.sin(vehicle.alpha)
     v_w = rs * s[..., 0]                                          # [T+1, N]
     v_t = v @ M[:2] + psi[:, None] * M[2]                         # [T+1, N]
     slip = vh.slip_ratio(v_w, v_t, vehicle.v_eps)
