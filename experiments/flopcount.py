@@ -60,7 +60,8 @@ def _lapack_flops(name: str, invars, params) -> float:
     if name == "lu":
         *batch, m, n = shape
         k = min(m, n)
-        return math.prod(batch) * (m * n * k - (m + n) * k**2 / 2 + k**3 / 3)
+        # multiply-add pairs m n k - (m + n) k^2 / 2 + k^3 / 3, two flops each (2 n^3 / 3 square)
+        return math.prod(batch) * 2 * (m * n * k - (m + n) * k**2 / 2 + k**3 / 3)
     if name == "triangular_solve":
         a, b = invars[0].aval.shape, invars[1].aval.shape
         m = a[-1]

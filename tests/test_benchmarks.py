@@ -7,6 +7,7 @@ import json
 import math
 
 import numpy as np
+import pytest
 from test_experiments import run_script
 
 
@@ -80,3 +81,32 @@ def test_bench_tuning_quick(tmp_path):
         assert all(math.isfinite(r[k]) for k in ("forward_us", "backward_us", "us", "share"))
     assert math.isfinite(split["total_us"]) and split["total_us"] > 0
     assert "where a scenario-gradient goes" in proc.stdout
+
+
+def test_flop_counter_counts_loops_as_often_as_they_run():
+    """The counter behind every benchmark's GFLOP/s: a 100-step scan of 64 x 64 products is
+    100 x 2 * 64^3 flops (XLA's cost analysis says one step's), a while loop counts its actual
+    trip count, LAPACK is counted (XLA says 0), and on a loop-free function without LAPACK the
+    count agrees with XLA's."""
+    import sys
+    from pathlib import Path
+
+    import jax
+    import jax.numpy as jnp
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import flopcount  # experiments/flopcount.py (and its common.py)
+
+    x = jnp.ones((64, 64))
+    scan = flopcount.count_flops(
+        lambda x: jax.lax.scan(lambda c, _: (c @ x, None), x, None, length=100)[0], x)
+    assert scan["matmul"] == 100 * 2 * 64**3
+
+    def doubling(v):  # runs until v >= 1000: 10 trips from 1
+        return jax.lax.while_loop(lambda v: v < 1000.0, lambda v: v * 2.0, v)
+
+    assert flopcount.count_flops(doubling, jnp.ones(()))["elementwise"] == 10 + 11  # body, cond
+    lu = flopcount.count_flops(lambda a: jax.scipy.linalg.lu_factor(a)[0], x + 64 * jnp.eye(64))
+    assert lu["lapack"] == pytest.approx(2 * 64**3 / 3, rel=0.01)
+    check = flopcount.check_against_xla(lambda a: jnp.tanh(a @ a) + a, x)
+    assert check["ratio"] == pytest.approx(1.0, rel=0.02) and check["lapack"] == 0
