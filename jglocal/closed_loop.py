@@ -39,7 +39,7 @@ from jglocal.rollout import rosenbrock2_step
 from jglocal.status import StatusFlags
 from jglocal.trajectory import Trajectory, check_trajectory, reference_at
 from jglocal.upper import TrackingGains, UpperCommand, upper_layer
-from jglocal.vehicle import Road, check_road, check_vehicle, outputs, vehicle_field
+from jglocal.vehicle import Road, check_road, check_vehicle, local_road, outputs, vehicle_field
 
 __all__ = [
     "Controller",
@@ -262,7 +262,7 @@ def simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks: int, block_len:
     def sample(z, gain, phi_s):
         x, t = z[:-1], z[-1]
         ref = reference_at(traj, t)
-        cmd = upper_layer(x, ref, ctrl.tracking, vehicle, ctrl.belief)
+        cmd = upper_layer(x, ref, ctrl.tracking, vehicle, local_road(ctrl.belief, x, vehicle))
         T = lower_layer_torque(x, cmd, vehicle, road, ctrl, gain, phi_s)
         slip = outputs(x, vehicle, road).slip
         return cmd, (x, t, ref.pose, T, slip, cmd.F_ref, cmd.slip_ref)

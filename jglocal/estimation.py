@@ -42,7 +42,8 @@ from jglocal import sensors as sn
 from jglocal import vehicle as vh
 from jglocal.params import Vehicle, is_concrete
 
-__all__ = ["EstimatorConfig", "Estimate", "check_config", "estimate"]
+__all__ = ["EstimatorConfig", "Estimate", "check_config", "estimate", "velocity_predict",
+           "velocity_update", "slip_estimate"]
 
 
 class EstimatorConfig(NamedTuple):
@@ -97,6 +98,49 @@ def _floor(std: float) -> float:
     return max(float(std), 1e-9)
 
 
+def velocity_predict(v: Array, Pv: Array, accel: Array, yaw_rate: Array, dt,
+                     var_accel, var_yaw) -> tuple[Array, Array]:
+    """One step of the body-velocity filter: ``dv/dt = a - phi_dot J v`` (``J`` the 90 degree
+    rotation) from the IMU's acceleration ``[2]`` and yaw rate, whose noise variances per
+    sample are ``var_accel`` and ``var_yaw``. Returns the predicted mean and covariance."""
+    J = jnp.array([[0.0, -1.0], [1.0, 0.0]], v.dtype)
+    eye2 = jnp.eye(2, dtype=v.dtype)
+    Fv = eye2 - dt * yaw_rate * J
+    Jv = J @ v
+    v_next = Fv @ v + dt * accel
+    Pv_next = Fv @ Pv @ Fv.T + dt * dt * (var_accel * eye2 + var_yaw * jnp.outer(Jv, Jv))
+    return v_next, Pv_next
+
+
+def velocity_update(v: Array, Pv: Array, y: Array, fresh, var_velocity) -> tuple[Array, Array]:
+    """Correct the body velocity with a sample ``y [2]`` of the velocity sensor (noise variance
+    ``var_velocity`` per axis) where ``fresh``; unchanged otherwise."""
+    eye2 = jnp.eye(2, dtype=v.dtype)
+    S = Pv + var_velocity * eye2
+    K = Pv @ jnp.linalg.inv(S)
+    v_new = v + K @ (y - v)
+    P_new = (eye2 - K) @ Pv
+    P_new = 0.5 * (P_new + P_new.T)
+    return jnp.where(fresh, v_new, v), jnp.where(fresh, P_new, Pv)
+
+
+def slip_estimate(omega: Array, omega_var: Array, v: Array, Pv: Array, yaw_rate: Array,
+                  var_yaw, vehicle: Vehicle) -> tuple[Array, Array]:
+    """Slip ``[N]`` from estimated wheel spins ``omega [N]`` (variances ``omega_var``) and body
+    velocity ``v [2]`` (covariance ``Pv``) at yaw rate ``yaw_rate`` (noise variance ``var_yaw``),
+    with its first-order standard deviation (the two estimates taken as independent)."""
+    rs = vehicle.r * jnp.sin(vehicle.alpha)
+    M = vh.force_map(vehicle)                                    # [3, N]
+    v_w = rs * omega
+    v_t = v @ M[:2] + yaw_rate * M[2]
+    slip = vh.slip_ratio(v_w, v_t, vehicle.v_eps)
+    d_vw, d_vt = jax.vmap(jax.grad(vh.slip_ratio, argnums=(0, 1)), in_axes=(0, 0, None))(
+        v_w, v_t, vehicle.v_eps)
+    var_vw = rs * rs * omega_var
+    var_vt = jnp.einsum("in,ij,jn->n", M[:2], Pv, M[:2]) + var_yaw * M[2] ** 2
+    return slip, jnp.sqrt(d_vw**2 * var_vw + d_vt**2 * var_vt)
+
+
 def estimate(meas: sn.Measurements, vehicle: Vehicle, sensors: sn.Sensors, dt: float,
              config: EstimatorConfig | None = None) -> Estimate:
     """Run both filters over ``meas`` (from :func:`jglocal.sensors.measure`). ``sensors`` is
@@ -126,7 +170,6 @@ def estimate(meas: sn.Measurements, vehicle: Vehicle, sensors: sn.Sensors, dt: f
     r_vel = _floor(sensors.body_velocity.noise) ** 2
     s_acc = _floor(sensors.imu_accel.noise) ** 2
     s_yaw = _floor(sensors.imu_yaw_rate.noise) ** 2
-    J = jnp.array([[0.0, -1.0], [1.0, 0.0]], dtype)
     eye2 = jnp.eye(2, dtype=dtype)
 
     def wheel_update(s, P, y, fresh):
@@ -136,13 +179,6 @@ def estimate(meas: sn.Measurements, vehicle: Vehicle, sensors: sn.Sensors, dt: f
         P_new = P - K[:, :, None] * K[:, None, :] * S[:, None, None]
         return jnp.where(fresh, s_new, s), jnp.where(fresh, P_new, P)
 
-    def velocity_update(v, Pv, y, fresh):
-        S = Pv + r_vel * eye2
-        K = Pv @ jnp.linalg.inv(S)
-        v_new = v + K @ (y - v)
-        P_new = (eye2 - K) @ Pv
-        P_new = 0.5 * (P_new + P_new.T)
-        return jnp.where(fresh, v_new, v), jnp.where(fresh, P_new, Pv)
 
     def predict(s, P, v, Pv, prev, now):
         """From step k to k + 1 with the inputs of both ends averaged (trapezoid): the plant's
@@ -152,17 +188,14 @@ def estimate(meas: sn.Measurements, vehicle: Vehicle, sensors: sn.Sensors, dt: f
         P = A @ P @ A.T + Q_wheel
         a = 0.5 * (prev[1] + now[1]) - sensors.imu_accel.bias
         psi = 0.5 * (prev[2] + now[2]) - sensors.imu_yaw_rate.bias
-        Fv = eye2 - dt * psi * J
-        Jv = J @ v
-        v = Fv @ v + dt * a
         # the IMU inputs are means of two samples: half a sample's noise variance each
-        Pv = Fv @ Pv @ Fv.T + dt * dt * (s_acc * eye2 + s_yaw * jnp.outer(Jv, Jv)) / 2
+        v, Pv = velocity_predict(v, Pv, a, psi, dt, s_acc / 2, s_yaw / 2)
         return s, P, v, Pv
 
     def update(s, P, v, Pv, now):
         _, _, _, omega_y, vel_y, f_enc, f_vel = now
         s, P = wheel_update(s, P, omega_y - sensors.encoder.bias, f_enc)
-        v, Pv = velocity_update(v, Pv, vel_y - sensors.body_velocity.bias, f_vel)
+        v, Pv = velocity_update(v, Pv, vel_y - sensors.body_velocity.bias, f_vel, r_vel)
         return s, P, v, Pv
 
     def step(carry, inputs):
@@ -186,17 +219,8 @@ def estimate(meas: sn.Measurements, vehicle: Vehicle, sensors: sn.Sensors, dt: f
     s, P, v, Pv = (jnp.concatenate([x0[None], x]) for x0, x in zip(state0, traj, strict=True))
     psi = meas.yaw_rate - sensors.imu_yaw_rate.bias
 
-    # slip from the estimated wheel and contact-point ground speeds
-    M = vh.force_map(vehicle)                                    # [3, N]
-    v_w = rs * s[..., 0]                                          # [T+1, N]
-    v_t = v @ M[:2] + psi[:, None] * M[2]                         # [T+1, N]
-    slip = vh.slip_ratio(v_w, v_t, vehicle.v_eps)
-    d_vw, d_vt = jax.vmap(jax.vmap(jax.grad(vh.slip_ratio, argnums=(0, 1)),
-                                   in_axes=(0, 0, None)), in_axes=(0, 0, None))(
-        v_w, v_t, vehicle.v_eps)
-    var_vw = rs * rs * P[..., 0, 0]
-    var_vt = jnp.einsum("in,tij,jn->tn", M[:2], Pv, M[:2]) + s_yaw * M[2] ** 2
-    slip_std = jnp.sqrt(d_vw**2 * var_vw + d_vt**2 * var_vt)
+    slip, slip_std = jax.vmap(slip_estimate, in_axes=(0, 0, 0, 0, 0, None, None))(
+        s[..., 0], P[..., 0, 0], v, Pv, psi, s_yaw, vehicle)
     return Estimate(omega=s[..., 0], omega_std=jnp.sqrt(P[..., 0, 0]), F=s[..., 1],
                     F_std=jnp.sqrt(P[..., 1, 1]), velocity=v, velocity_cov=Pv, slip=slip,
                     slip_std=slip_std)

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
@@ -54,11 +55,18 @@ from jglocal.params import (
 
 __all__ = [
     "Road",
+    "Patch",
+    "PATCH_EDGE",
+    "patch_weights",
+    "road_mu",
+    "local_road",
+    "contact_points_world",
     "VehicleState",
     "road_from_scenario",
     "uniform_road",
     "check_vehicle",
     "check_road",
+    "check_patch",
     "pack",
     "unpack",
     "rest_state",
@@ -79,13 +87,33 @@ __all__ = [
 ]
 
 
+class Patch(NamedTuple):
+    """A change of surface along the way (docs/design.md#D20): a band of the world across
+    ``x_start <= X <= x_end`` (m, world X of a wheel's contact point) where wheel i stands on
+    ``coeffs[i]`` instead of the road's own curve (an ice patch: every wheel ``ice``; a patch
+    under one side only: the other wheels keep the road's coefficients). ``x_start, x_end``
+    are scalars (a batch adds a leading axis); both must be finite (a batch with and without
+    patches puts the empty ones far away, e.g. at 1e9 m)."""
+
+    coeffs: friction.Burckhardt
+    x_start: Array
+    x_end: Array
+
+
+#: Width [m] of the logistic edge of a :class:`Patch`: the surface changes over ~1 cm, so the
+#: plant's field stays smooth (Rosenbrock steps and gradients see no jump).
+PATCH_EDGE = 2e-3
+
+
 class Road(NamedTuple):
     """What each wheel stands on (every field ``[N]``): Burckhardt curves ``coeffs``, static
-    normal loads ``F_N`` [N] and tire relaxation times ``tau`` [s]."""
+    normal loads ``F_N`` [N] and tire relaxation times ``tau`` [s]; ``patch`` an optional
+    :class:`Patch` (a surface change along the way; ``None``: the same road everywhere)."""
 
     coeffs: friction.Burckhardt
     F_N: Array
     tau: Array
+    patch: Patch | None = None
 
 
 class VehicleState(NamedTuple):
@@ -169,6 +197,34 @@ def check_road(road: Road, num_wheels: int = 4, name: str = "road") -> None:
     _finite_positive(f"{name}.coeffs.c1", road.coeffs.c1)
     _finite_positive(f"{name}.coeffs.c2", road.coeffs.c2)
     _finite_positive(f"{name}.coeffs.c3", road.coeffs.c3, allow_zero=True)
+    if road.patch is not None:
+        check_patch(road.patch, num_wheels, name=f"{name}.patch")
+
+
+def check_patch(patch: Patch, num_wheels: int = 4, name: str = "road.patch") -> None:
+    """Patch coefficients ``[N]`` like a road's; ``x_start <= x_end``, both finite scalars."""
+    if not isinstance(patch, Patch):
+        raise TypeError(f"{name} must be a jglocal.vehicle.Patch or None, got "
+                        f"{type(patch).__name__}")
+    for k, v in zip(friction.Burckhardt._fields, patch.coeffs, strict=True):
+        if tuple(np.shape(v)) != (num_wheels,):
+            raise ValueError(f"{name}.coeffs.{k} must have shape ({num_wheels},), got "
+                             f"{np.shape(v)}")
+    for k in ("x_start", "x_end"):
+        if np.ndim(getattr(patch, k)) != 0:
+            raise ValueError(f"{name}.{k} must be a scalar, got shape "
+                             f"{np.shape(getattr(patch, k))}")
+    if not is_concrete(patch):
+        return
+    _finite_positive(f"{name}.coeffs.c1", patch.coeffs.c1)
+    _finite_positive(f"{name}.coeffs.c2", patch.coeffs.c2)
+    _finite_positive(f"{name}.coeffs.c3", patch.coeffs.c3, allow_zero=True)
+    a, b = float(patch.x_start), float(patch.x_end)
+    if not (np.isfinite(a) and np.isfinite(b)):
+        raise ValueError(f"{name}.x_start and x_end must be finite (put an unused patch far "
+                         f"away, e.g. at 1e9 m), got {a}, {b}")
+    if a > b:
+        raise ValueError(f"{name}.x_start = {a} must be <= x_end = {b}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -303,7 +359,7 @@ def outputs(x: Array, vehicle: Vehicle, road: Road) -> PlantOutputs:
     v_w, v_t = contact_speeds(vehicle, state)
     lam = slip_ratio(v_w, v_t, vehicle.v_eps)
     F_N = normal_loads(vehicle, road, state.F)
-    F_ss = F_N * friction.mu(road.coeffs, lam)
+    F_ss = F_N * road_mu(road, x, vehicle, lam)
     return PlantOutputs(slip=lam, F_N=F_N, F_ss=F_ss, v_w=v_w, v_t=v_t,
                         wrench=force_map(vehicle) @ state.F)
 
@@ -317,6 +373,49 @@ def vehicle_field(x: Array, T: Array, vehicle: Vehicle, road: Road) -> Array:
     acc_world = rotation(state.pose[2]) @ out.wrench[:2] / vehicle.m
     yaw_acc = out.wrench[2] / vehicle.I_z
     return jnp.concatenate([state.twist, acc_world, yaw_acc[None], omega_dot, F_dot])
+
+
+# ----------------------------------------------------------------------------------------------
+# Surface changes along the way (D20)
+
+
+def contact_points_world(x: Array, vehicle: Vehicle) -> Array:
+    """``[N, 2]`` world positions of the wheels' contact points at state ``x``."""
+    state = unpack(x)
+    return state.pose[:2] + wheel_positions(vehicle) @ rotation(state.pose[2]).T
+
+
+def patch_weights(road: Road, x: Array, vehicle: Vehicle) -> Array:
+    """``[N]`` how much of wheel i stands on ``road.patch`` (0 off it, 1 on it, a logistic edge
+    of width :data:`PATCH_EDGE` at each end); zeros when the road has no patch."""
+    if road.patch is None:
+        return jnp.zeros_like(road.F_N)
+    X = contact_points_world(x, vehicle)[:, 0]
+    p = road.patch
+    return (jax.nn.sigmoid((X - p.x_start) / PATCH_EDGE)
+            * jax.nn.sigmoid((p.x_end - X) / PATCH_EDGE))
+
+
+def road_mu(road: Road, x: Array, vehicle: Vehicle, lam: Array) -> Array:
+    """``[N]`` friction coefficients at slips ``lam`` under each wheel at state ``x``: the
+    road's curve, blended into the patch's by :func:`patch_weights`."""
+    base = friction.mu(road.coeffs, lam)
+    if road.patch is None:
+        return base
+    w = patch_weights(road, x, vehicle)
+    return (1.0 - w) * base + w * friction.mu(road.patch.coeffs, lam)
+
+
+def local_road(road: Road, x: Array, vehicle: Vehicle) -> Road:
+    """The road as it is under the wheels at state ``x``, without a patch: each wheel gets the
+    patch's coefficients where it is mostly on the patch (what a controller that knows the road
+    believes). The road itself when it has no patch."""
+    if road.patch is None:
+        return road
+    on = patch_weights(road, x, vehicle) > 0.5
+    coeffs = friction.Burckhardt(*(jnp.where(on, b, a) for a, b in
+                                   zip(road.coeffs, road.patch.coeffs, strict=True)))
+    return Road(coeffs=coeffs, F_N=road.F_N, tau=road.tau)
 
 
 # ----------------------------------------------------------------------------------------------

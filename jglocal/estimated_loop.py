@@ -1,0 +1,388 @@
+"""The closed loop on what the robot measures: ``belief = "estimated"`` (docs/design.md#D20).
+
+:mod:`jglocal.closed_loop` gives the controller the plant's state and a road to believe in.
+Here the controller sees only its sensors (:mod:`jglocal.sensors`) and what it estimates
+from them, and learns the road as it drives:
+
+* **lower layer** (continuous, like the plant): each wheel's tire force comes from a
+  steady-state Kalman-Bucy observer on eq. (1), ``I_w d omega/dt = T - r sin(alpha) F``,
+  with the force a random walk of intensity ``force_rate`` (the same model as the sampled
+  filter of :mod:`jglocal.estimation`; its gains in closed form, :func:`observer_gains`),
+  driven by the commanded torque and corrected by the encoder. The observer is integrated with
+  the plant (it is as fast as the torque loop, so it has to be). The slip is the observer's
+  wheel speed against the estimated ground speed of the contact point;
+* **upper layer** (sampled once per step): the pose is dead reckoning (the heading integrates
+  the IMU's yaw rate, the position the estimated body velocity), the body velocity is the IMU +
+  velocity-sensor filter of :mod:`jglocal.estimation`, and the road is the friction bank of
+  :mod:`jglocal.friction_estimation`: allocation limits and slip references use its
+  conservative curve, per wheel, updated every step from the estimated force and slip.
+
+The encoder's noise is drawn once per encoder period and held (what a sampled encoder feeds
+a fast torque loop); the other sensors are sampled at their periods. The plant runs exactly the
+commanded torque, so the observer uses the command (the torque sensor, which the offline
+filter uses, is not needed here). Noise comes from one ``jax.random`` key per run.
+
+Everything is pure, jittable, vmappable over scenarios and keys and differentiable in the
+estimator's rates and the bank's knobs. Not supported here: the scheduled lower layer (its
+design plant's tire model would have to follow the bank).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+
+from jglocal import friction
+from jglocal import friction_estimation as fe
+from jglocal import sensors as sn
+from jglocal import vehicle as vh
+from jglocal.closed_loop import (
+    DEFAULT_DT,
+    Controller,
+    RunMetrics,
+    RunStatus,
+    VehicleRun,
+    _check,
+    _check_time,
+    _flag_step,
+    num_steps_for,
+    run_metrics,
+)
+from jglocal.estimation import (
+    EstimatorConfig,
+    check_config,
+    slip_estimate,
+    velocity_predict,
+    velocity_update,
+)
+from jglocal.lower import feedforward, torque_command, wheel_coordinates
+from jglocal.params import Vehicle
+from jglocal.rollout import rosenbrock2_step
+from jglocal.trajectory import Trajectory, reference_at
+from jglocal.upper import upper_layer
+
+__all__ = ["ObserverGains", "observer_gains", "Estimation", "EstimatedTrace", "check_estimation",
+           "simulate_estimated", "simulate_estimated_core", "estimated_metrics",
+           "ENCODER_STD_FLOOR", "LOOP_FORCE_RATE", "SLIP_TRUST"]
+
+#: The loop's default force random-walk intensity [N^2/s]: the forces of the default 50 kg
+#: vehicle move by ~10 N in 10 ms (sqrt(2e4 * 0.01) = 14 N), ten times less than the offline
+#: filter's default allows (``EstimatorConfig``); the observer is correspondingly quieter.
+LOOP_FORCE_RATE = 2e4
+
+#: Slip uncertainty [-] at which the lower layer feeds back half of the estimated slip error
+#: (``trust = s^2 / (s^2 + slip_std^2)``).
+SLIP_TRUST = 2e-3
+
+#: The observer is designed for an encoder noise of at least this (rad/s): a noiseless
+#: encoder would ask for infinitely fast gains.
+ENCODER_STD_FLOOR = 1e-3
+
+
+class ObserverGains(NamedTuple):
+    """Steady-state Kalman-Bucy observer of one wheel's ``(omega, F)``: gains ``L_omega``
+    [1/s] and ``L_F`` [N s/rad per s], and the stationary standard deviations of both
+    estimates."""
+
+    L_omega: Array
+    L_F: Array
+    omega_std: Array
+    F_std: Array
+
+
+def observer_gains(vehicle: Vehicle, force_rate, encoder_std, encoder_period) -> ObserverGains:
+    """Closed form of the filter Riccati equation of ``d omega/dt = -c F + T / I_w``,
+    ``dF/dt = w`` (intensity ``force_rate``), ``y = omega + v`` (intensity
+    ``encoder_std^2 * encoder_period``), ``c = r sin(alpha) / I_w``. In ``z = -c F`` it is a
+    double integrator with acceleration intensity ``q = c^2 force_rate``, whose gains are
+    ``(sqrt(2) (q/R)^(1/4), (q/R)^(1/2))`` and whose covariance has
+    ``P_omega = sqrt(2) q^(1/4) R^(3/4)``, ``P_z = sqrt(2) q^(3/4) R^(1/4)``
+    (tests check it against scipy's ``solve_continuous_are``)."""
+    c = vehicle.r * jnp.sin(vehicle.alpha) / vehicle.I_w
+    q = c * c * force_rate
+    std = jnp.maximum(encoder_std, ENCODER_STD_FLOOR)
+    R = std * std * encoder_period
+    w = (q / R) ** 0.25
+    return ObserverGains(L_omega=jnp.sqrt(2.0) * w, L_F=-(w * w) / c,
+                         omega_std=jnp.sqrt(jnp.sqrt(2.0) * q ** 0.25 * R ** 0.75),
+                         F_std=jnp.sqrt(jnp.sqrt(2.0) * q ** 0.75 * R ** 0.25) / c)
+
+
+class Estimation(NamedTuple):
+    """What the estimated belief runs on: the sensors (noise the plant's measurements get and
+    the filters assume), the force observer's rates, the friction bank and its curves
+    (:func:`jglocal.friction_estimation.bank_surfaces`)."""
+
+    sensors: sn.Sensors
+    observer: EstimatorConfig
+    bank: fe.BankConfig
+    surfaces: friction.Burckhardt
+
+    @staticmethod
+    def default() -> Estimation:
+        """Default sensors (D19), observer and bank (D20), every known surface in the bank."""
+        return Estimation(sensors=sn.default_sensors(),
+                          observer=EstimatorConfig(force_rate=LOOP_FORCE_RATE),
+                          bank=fe.BankConfig(), surfaces=fe.bank_surfaces())
+
+
+class EstimatedTrace(NamedTuple):
+    """What the controller believed at each sample (``[T+1, ...]``, wheels last): estimated
+    force ``F_hat`` and its std ``F_std``, slip ``slip_hat`` and ``slip_std``, the bank's peak
+    friction (posterior ``peak_mean``, and ``peak_low`` the controller uses), the true peak
+    friction under each wheel ``peak_true`` (the patch counted), the posterior ``prob
+    [T+1, N, K]``, and the estimated pose ``pose_hat [T+1, 3]``."""
+
+    F_hat: Array
+    F_std: Array
+    slip_hat: Array
+    slip_std: Array
+    peak_mean: Array
+    peak_low: Array
+    peak_true: Array
+    prob: Array
+    pose_hat: Array
+    velocity_hat: Array
+    omega_hat: Array
+
+
+def _noise(key, k, every, shape, std, dtype):
+    """Gaussian noise of one sample period: the same draw for the ``every`` steps it holds."""
+    return std * jax.random.normal(jax.random.fold_in(key, k // every), shape, dtype)
+
+
+def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Estimation, key,
+                            dt: float, num_steps: int) -> tuple[VehicleRun, EstimatedTrace]:
+    """The traced simulation (no validation): ``num_steps`` steps of ``dt``. ``dt`` and the
+    sensor model ``est.sensors`` are Python numbers (they fix the sample periods); everything
+    else may be traced. Pure; vmappable over roads, keys and controllers; differentiable in
+    every float leaf."""
+    every = dict(zip(sn.Sensors._fields, _statics(est, dt), strict=True))
+    return _core(x0, traj, vehicle, road, ctrl, est, key, jnp.asarray(dt, dtype=float),
+                 num_steps, every, road.F_N.shape[0], jnp.asarray(dt, dtype=float).dtype)
+
+
+def _core(x0, traj, vehicle, road, ctrl, est, key, dt, num_steps, every, N, dtype):
+    s = est.sensors
+    keys = dict(zip(sn.Sensors._fields, jax.random.split(key, len(sn.Sensors._fields)),
+                    strict=True))
+    rs = vehicle.r * jnp.sin(vehicle.alpha)
+    gains = observer_gains(vehicle, jnp.asarray(est.observer.force_rate, dtype),
+                           s.encoder.noise, every["encoder"] * dt)
+    var_enc_obs = gains.omega_std ** 2
+    var_acc = max(float(s.imu_accel.noise), 1e-9) ** 2
+    var_yaw = max(float(s.imu_yaw_rate.noise), 1e-9) ** 2
+    var_vel = max(float(s.body_velocity.noise), 1e-9) ** 2
+    M = vh.force_map(vehicle)
+    F_N_belief = ctrl.belief.F_N
+    F_std = jnp.broadcast_to(gains.F_std, (N,))
+
+    def field(z, T_fn, omega_noise):
+        """Plant and observer: ``z = [x (6 + 2N), omega_hat (N), F_hat (N)]``."""
+        x, om_hat, F_hat = z[:6 + 2 * N], z[6 + 2 * N:6 + 3 * N], z[6 + 3 * N:]
+        T = T_fn(om_hat, F_hat)
+        e = x[6:6 + N] + omega_noise - om_hat
+        d_om = (T - rs * F_hat) / vehicle.I_w + gains.L_omega * e
+        d_F = gains.L_F * e
+        return jnp.concatenate([vh.vehicle_field(x, T, vehicle, road), d_om, d_F])
+
+    def step(carry, k):
+        z, v, Pv, pose, bank = carry
+        x, om_hat, F_hat = z[:6 + 2 * N], z[6 + 2 * N:6 + 3 * N], z[6 + 3 * N:]
+        t = k * dt
+        state = vh.unpack(x)
+        # what the sensors report at step k
+        psi = state.twist[2] + s.imu_yaw_rate.bias + _noise(
+            keys["imu_yaw_rate"], k, every["imu_yaw_rate"], (), s.imu_yaw_rate.noise, dtype)
+        v_true = vh.rotation(state.pose[2]).T @ state.twist[:2]
+        v_meas = v_true + s.body_velocity.bias + _noise(
+            keys["body_velocity"], k, every["body_velocity"], (2,), s.body_velocity.noise,
+            dtype)
+        om_noise = s.encoder.bias + _noise(keys["encoder"], k, every["encoder"], (N,),
+                                           s.encoder.noise, dtype)
+        # the filters subtract the biases of their sensor model (calibration, D19)
+        psi_c = psi - s.imu_yaw_rate.bias
+        v, Pv = velocity_update(v, Pv, v_meas - s.body_velocity.bias,
+                                (k % every["body_velocity"]) == 0, var_vel)
+        v_t_hat = v @ M[:2] + psi_c * M[2]
+        slip_hat, slip_std = slip_estimate(om_hat, jnp.broadcast_to(var_enc_obs, (N,)), v, Pv,
+                                           psi_c, var_yaw, vehicle)
+        bank = fe.bank_update(bank, est.bank, est.surfaces, dt, slip_hat, slip_std, F_hat,
+                              F_std, F_N_belief)
+        peaks = fe.peak_bounds(bank, est.bank, est.surfaces)
+        belief = vh.Road(coeffs=fe.belief_coeffs(bank, est.bank, est.surfaces),
+                         F_N=F_N_belief, tau=ctrl.belief.tau)
+        # the upper layer on the estimated state
+        twist_hat = jnp.concatenate([vh.rotation(pose[2]) @ v, psi_c[None]])
+        x_hat = jnp.concatenate([pose, twist_hat, om_hat, F_hat])
+        ref = reference_at(traj, t)
+        cmd = upper_layer(x_hat, ref, ctrl.tracking, vehicle, belief)
+        ff = feedforward(cmd.F_ref, vehicle.r, vehicle.alpha)
+        trust = SLIP_TRUST ** 2 / (SLIP_TRUST ** 2 + slip_std ** 2)
+        xw_ref = wheel_coordinates(cmd.F_ref, cmd.slip_ref, 0.0, vehicle.alpha)
+
+        def torque(om_h, F_h, limit=ctrl.torque_limit):
+            # the slip error counts as far as the slip is known: at low speed the estimated
+            # ground speed's error is a large slip error, and the loop would feed it back
+            slip = vh.slip_ratio(rs * om_h, v_t_hat, vehicle.v_eps)
+            slip = cmd.slip_ref + (slip - cmd.slip_ref) * trust
+            xw = wheel_coordinates(F_h, slip, 0.0, vehicle.alpha)
+            return torque_command(ctrl.gain, xw, xw_ref, ff, limit)
+
+        f = partial(field, T_fn=torque, omega_noise=om_noise)
+        unlimited = partial(field, T_fn=partial(torque, limit=jnp.inf), omega_noise=om_noise)
+        z_next = rosenbrock2_step(f, z, dt, J=jax.jacfwd(unlimited)(z))
+        ok = jnp.all(jnp.isfinite(z_next))
+        z_next = jnp.where(ok, z_next, z)
+        # the IMU reports each step's mean acceleration and yaw rate (delta-velocity and
+        # delta-angle outputs): the tire forces move within a step, so a sample at its start
+        # would integrate to a velocity that lags
+        x_next = z_next[:6 + 2 * N]
+        phi1 = x_next[2]
+        v1 = vh.rotation(phi1).T @ x_next[3:5]
+        psi_mean = (phi1 - state.pose[2]) / dt
+        J = jnp.array([[0.0, -1.0], [1.0, 0.0]], dtype)
+        a_mean = (v1 - v_true) / dt + psi_mean * (J @ (0.5 * (v_true + v1)))
+        a_meas = a_mean + _noise(keys["imu_accel"], k, 1, (2,), s.imu_accel.noise, dtype)
+        psi_meas = psi_mean + _noise(jax.random.fold_in(keys["imu_yaw_rate"], 1), k, 1, (),
+                                     s.imu_yaw_rate.noise, dtype)
+        v_next, Pv_next = velocity_predict(v, Pv, a_meas, psi_meas, dt, var_acc, var_yaw)
+        pose_next = pose + dt * jnp.concatenate(
+            [vh.rotation(pose[2] + 0.5 * dt * psi_meas) @ (0.5 * (v + v_next)), psi_meas[None]])
+        local = vh.local_road(road, x, vehicle)
+        rec = (x, t, ref.pose, torque(om_hat, F_hat), vh.outputs(x, vehicle, road).slip,
+               cmd.F_ref, cmd.slip_ref, F_hat, slip_hat, slip_std, peaks.mean, peaks.low,
+               friction.peak_friction(local.coeffs), jnp.exp(bank.log_p), x_hat[:3], v, om_hat)
+        return (z_next, v_next, Pv_next, pose_next, bank), (rec, ok)
+
+    x0 = jnp.asarray(x0, dtype)
+    state0 = vh.unpack(x0)
+    z0 = jnp.concatenate([x0, state0.omega, jnp.zeros((N,), dtype)])
+    v0 = vh.rotation(state0.pose[2]).T @ state0.twist[:2]
+    Pv0 = jnp.asarray(est.observer.velocity_std0, dtype) ** 2 * jnp.eye(2, dtype=dtype)
+    bank0 = fe.bank_init(est.bank, est.surfaces, N, dtype)
+    carry0 = (z0, v0, Pv0, state0.pose, bank0)
+    _, (recs, ok) = jax.lax.scan(step, carry0, jnp.arange(num_steps + 1))
+    (x, t, ref, T, slip, F_ref, slip_ref, F_hat, slip_hat, slip_std, peak_mean, peak_low,
+     peak_true, prob, pose_hat, v_hat, om_hat) = recs
+    # the scan ran one extra step to record the last sample; its state update is discarded
+    status = jnp.where(jnp.all(ok[:-1]), 0, int(RunStatus.NONFINITE)).astype(jnp.int32)
+    run = VehicleRun(t=t, x=x, ref=ref, torque=T, slip=slip, F_ref=F_ref, slip_ref=slip_ref,
+                     status=status)
+    trace = EstimatedTrace(F_hat=F_hat, F_std=jnp.broadcast_to(F_std, F_hat.shape),
+                           slip_hat=slip_hat, slip_std=slip_std, peak_mean=peak_mean,
+                           peak_low=peak_low, peak_true=peak_true, prob=prob,
+                           pose_hat=pose_hat, velocity_hat=v_hat, omega_hat=om_hat)
+    return run, trace
+
+
+def check_estimation(est: Estimation, dt: float) -> None:
+    """Sensors (:func:`jglocal.sensors.check_sensors`), observer rates
+    (:func:`jglocal.estimation.check_config`) and bank (:func:`check_bank`), naming the bad
+    quantity."""
+    if not isinstance(est, Estimation):
+        raise TypeError(f"est must be a jglocal.estimated_loop.Estimation, got "
+                        f"{type(est).__name__}")
+    sn.check_sensors(est.sensors, dt)
+    for name in ("imu_accel", "imu_yaw_rate"):
+        period = float(getattr(est.sensors, name).period)
+        if abs(period - float(dt)) > 1e-9 * float(dt):
+            raise ValueError(f"{name}.period = {period:g} s: in the closed loop the IMU reports "
+                             f"every step's mean (dt = {float(dt):g} s); set its period to dt")
+    check_config(est.observer)
+    fe.check_bank(est.bank, est.surfaces)
+
+
+def _statics(est: Estimation, dt: float) -> tuple:
+    every = tuple(sn.steps_per_sample(spec.period, dt) for spec in est.sensors)
+    return every
+
+
+@partial(jax.jit, static_argnums=(6, 7, 9))
+def _simulate(x0, traj, vehicle, road, ctrl, est_arrays, num_steps, est_static, key, dt):
+    return simulate_estimated_core(x0, traj, vehicle, road, ctrl, est_static.rebuild(est_arrays),
+                                   key, dt, num_steps)
+
+
+class _Static(NamedTuple):
+    """The sensor model is static (its noise levels set shapes of nothing, but are read as
+    Python floats); the rest of :class:`Estimation` travels as arrays."""
+
+    sensors: sn.Sensors
+
+    def rebuild(self, arrays):
+        observer, bank, surfaces = arrays
+        return Estimation(sensors=self.sensors, observer=observer, bank=bank, surfaces=surfaces)
+
+
+def _split(est: Estimation):
+    sensors = sn.Sensors(*(sn.SensorSpec(*(float(v) for v in spec)) for spec in est.sensors))
+    arrays = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=float),
+                                    (est.observer, est.bank, est.surfaces))
+    return arrays, _Static(sensors)
+
+
+def simulate_estimated(x0: Array, traj: Trajectory, vehicle: Vehicle, road: vh.Road,
+                       ctrl: Controller, *, key: Array, est: Estimation | None = None,
+                       dt: float = DEFAULT_DT,
+                       num_steps: int | None = None) -> tuple[VehicleRun, EstimatedTrace]:
+    """Simulate the closed loop on sensors and estimates (module docstring) from
+    ``x0 [6 + 2N]``. ``ctrl`` is a fixed-gain controller (:func:`jglocal.closed_loop.
+    make_controller`); its ``belief`` supplies only the static normal loads and relaxation times
+    (the curves come from the bank). ``key`` seeds every sensor's noise. Inputs are validated
+    in Python, errors naming the quantity."""
+    est = Estimation.default() if est is None else est
+    _check_time(traj, dt)
+    if num_steps is None:
+        num_steps = num_steps_for(traj, dt)
+    _check(x0, traj, vehicle, road, ctrl, dt, num_steps, 1)
+    check_estimation(est, dt)
+    arrays, static = _split(est)
+    run, trace = _simulate(x0, traj, vehicle, road, ctrl, arrays, num_steps, static, key,
+                           float(dt))
+    return run._replace(status=_flag_step(run.status, ctrl, dt)), trace
+
+
+def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys: Array, *,
+                      est: Estimation | None = None, dt: float = DEFAULT_DT,
+                      num_steps: int | None = None, chunk_size: int = 256
+                      ) -> tuple[RunMetrics, Array]:
+    """``(RunMetrics [B], status [B])`` of the estimated belief on a batch of roads ``[B, N]``
+    with one key per scenario (``keys [B, 2]``), vmapped in chunks (metrics only, so memory
+    stays flat)."""
+    est = Estimation.default() if est is None else est
+    _check_time(traj, dt)
+    if num_steps is None:
+        num_steps = num_steps_for(traj, dt)
+    B = int(np.shape(roads.F_N)[0])
+    road0 = jax.tree_util.tree_map(lambda a: a[0], roads)
+    _check(x0, traj, vehicle, road0, ctrl, dt, num_steps, 1)
+    check_estimation(est, dt)
+    if np.shape(keys)[0] != B:
+        raise ValueError(f"keys must have one key per road ({B}), got {np.shape(keys)[0]}")
+    arrays, static = _split(est)
+    chunk = min(int(chunk_size), B)
+    out = []
+    for start in range(0, B, chunk):
+        idx = np.arange(start, start + chunk) % B  # the last chunk is padded by wrapping
+        r = jax.tree_util.tree_map(lambda a, i=idx: a[i], roads)
+        out.append(_metrics_chunk(x0, traj, vehicle, r, ctrl, arrays, num_steps, static,
+                                  keys[idx], float(dt)))
+    metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:B], *[m for m, _ in out])
+    status = np.concatenate([s for _, s in out])[:B]
+    return metrics, status
+
+
+@partial(jax.jit, static_argnums=(6, 7, 9))
+def _metrics_chunk(x0, traj, vehicle, roads, ctrl, est_arrays, num_steps, est_static, keys, dt):
+    def one(road, key):
+        run, _ = simulate_estimated_core(x0, traj, vehicle, road, ctrl,
+                                         est_static.rebuild(est_arrays), key, dt, num_steps)
+        return run_metrics(run), run.status
+
+    return jax.vmap(one)(roads, keys)

@@ -1,0 +1,287 @@
+"""Surface changes in the plant, the friction bank and the estimated-belief loop (D20)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+
+from jglocal import closed_loop as cl
+from jglocal import estimated_loop as el
+from jglocal import friction, params
+from jglocal import friction_estimation as fe
+from jglocal import sensors as sn
+from jglocal import trajectory as tr
+from jglocal import vehicle as vh
+
+N = 4
+DT = 2e-3
+
+
+def full(surface_name):
+    return friction.Burckhardt(*(jnp.full(N, c) for c in friction.surface(surface_name)))
+
+
+@pytest.fixture(scope="module")
+def veh():
+    return params.default_vehicle()
+
+
+@pytest.fixture(scope="module")
+def concrete(veh):
+    return vh.uniform_road("dry_concrete", veh)
+
+
+def ice_patch(x_start=0.3, x_end=0.8):
+    return vh.Patch(coeffs=full("ice"), x_start=jnp.asarray(x_start), x_end=jnp.asarray(x_end))
+
+
+# ----------------------------------------------------------------------------------------------
+# The plant's surface change
+
+
+def test_patch_changes_the_curve_under_the_wheels_that_stand_on_it(veh, concrete):
+    road = concrete._replace(patch=ice_patch(0.2, 1.0))
+    lam = jnp.full(N, 0.05)
+    # X = 0.45 m puts the front wheels (l_x = 0.25) at 0.70 m (on), the rear at 0.20 m (edge)
+    x_on = vh.rest_state(pose=(0.6, 0.0, 0.0))      # front 0.85 (on), rear 0.35 (on)
+    x_half = vh.rest_state(pose=(0.9, 0.0, 0.0))    # front 1.15 (off), rear 0.65 (on)
+    x_off = vh.rest_state(pose=(2.0, 0.0, 0.0))
+    mu_ice = float(friction.mu(friction.surface("ice"), 0.05))
+    mu_dry = float(friction.mu(friction.surface("dry_concrete"), 0.05))
+    np.testing.assert_allclose(vh.road_mu(road, x_on, veh, lam), mu_ice, rtol=1e-9)
+    np.testing.assert_allclose(vh.road_mu(road, x_off, veh, lam), mu_dry, rtol=1e-9)
+    half = np.asarray(vh.road_mu(road, x_half, veh, lam))
+    front, rear = [0, 1], [2, 3]
+    np.testing.assert_allclose(half[front], mu_dry, rtol=1e-9)
+    np.testing.assert_allclose(half[rear], mu_ice, rtol=1e-9)
+    # the controller that knows the road sees the same split
+    local = vh.local_road(road, x_half, veh)
+    assert local.patch is None
+    np.testing.assert_allclose(np.asarray(friction.peak_friction(local.coeffs))[rear],
+                               float(friction.peak_friction(friction.surface("ice"))))
+    # and the plant's steady-state force follows it
+    x = x_half.at[6 + N:].set(0.0)
+    out = vh.outputs(x.at[6:6 + N].set(10.0), veh, road)
+    assert np.all(np.abs(np.asarray(out.F_ss)[rear]) <= 0.0501 * np.asarray(road.F_N)[rear])
+    assert np.all(np.abs(np.asarray(out.F_ss)[front]) > 0.5 * np.asarray(road.F_N)[front])
+
+
+def test_known_belief_on_an_ice_patch_beats_the_unaware_one(veh, concrete):
+    road = concrete._replace(patch=ice_patch())
+    traj = tr.straight()
+    x0 = vh.rest_state()
+    known = cl.run_metrics(cl.simulate(x0, traj, veh, road,
+                                       cl.make_controller(params.vehicle_weights(), road)))
+    nominal = cl.run_metrics(cl.simulate(x0, traj, veh, road,
+                                         cl.make_controller(params.vehicle_weights(), concrete)))
+    plain = cl.run_metrics(cl.simulate(x0, traj, veh, concrete,
+                                       cl.make_controller(params.vehicle_weights(), concrete)))
+    # the patch costs the unaware controller accuracy; knowing it gives it back
+    assert float(nominal.max_path_error) > 1.3 * float(plain.max_path_error)
+    assert float(known.max_path_error) < 1.05 * float(plain.max_path_error)
+    assert float(known.peak_slip) > float(plain.peak_slip)
+
+
+@pytest.mark.parametrize("patch, match", [
+    (vh.Patch(full("ice"), jnp.asarray(1.0), jnp.asarray(0.5)), "x_start = 1.0 must be <="),
+    (vh.Patch(full("ice"), jnp.asarray(0.0), jnp.asarray(np.inf)), "must be finite"),
+    (vh.Patch(friction.Burckhardt(jnp.ones(3), jnp.ones(3), jnp.ones(3)), jnp.asarray(0.0),
+              jnp.asarray(1.0)), r"patch.coeffs.c1 must have shape \(4,\)"),
+    (vh.Patch(full("ice")._replace(c2=-jnp.ones(N)), jnp.asarray(0.0), jnp.asarray(1.0)),
+     "patch.coeffs.c2 must be > 0"),
+])
+def test_bad_patches_are_named(concrete, patch, match):
+    with pytest.raises(ValueError, match=match):
+        vh.check_road(concrete._replace(patch=patch))
+
+
+# ----------------------------------------------------------------------------------------------
+# The bank
+
+
+SURFACES = fe.bank_surfaces()
+NAMES = friction.surface_names()
+PEAKS = np.asarray(friction.peak_friction(SURFACES))
+
+
+def feed(state, cfg, slips, mus, F_N=100.0, slip_std=1e-4, F_std=0.1):
+    """Feed the bank one [N] sample per step; returns the final state and the MAP per step."""
+    def step(s, sample):
+        lam, mu = sample
+        s = fe.bank_update(s, cfg, SURFACES, DT, lam, jnp.full(N, slip_std), mu * F_N,
+                           jnp.full(N, F_std), jnp.full(N, F_N))
+        return s, jnp.argmax(s.log_p, axis=-1)
+    return jax.lax.scan(step, state, (slips, mus))
+
+
+def sweep(surface_name, steps=1000):
+    """Rich excitation: the slip sweeps from 0 to twice the surface's peak slip, back, and up
+    again (it ends excited: an unexcited end would hand the posterior back to the prior)."""
+    c = friction.surface(surface_name)
+    peak = float(friction.peak_slip(c))
+    lam = 2 * peak * np.abs(np.sin(np.linspace(0, 1.5 * np.pi, steps)))
+    lam = np.stack([lam, lam, -lam, 0.5 * lam], axis=-1)  # both signs, another amplitude
+    return jnp.asarray(lam), friction.mu(c, jnp.asarray(lam))
+
+
+@pytest.mark.parametrize("surface_name", NAMES)
+def test_noise_off_rich_excitation_finds_the_surface_and_its_peak(surface_name):
+    cfg = fe.BankConfig()
+    lam, mu = sweep(surface_name)
+    state, _ = feed(fe.bank_init(cfg, SURFACES, N), cfg, lam, mu)
+    k = NAMES.index(surface_name)
+    prob = np.exp(np.asarray(state.log_p))
+    assert np.all(prob[:, k] > 0.98), prob[:, k]  # the switch prior keeps ~h K out
+    bounds = fe.peak_bounds(state, cfg, SURFACES)
+    np.testing.assert_allclose(bounds.low, PEAKS[k], rtol=0.02)
+    # the controller's curve peaks where the bound says
+    np.testing.assert_allclose(friction.peak_friction(fe.belief_coeffs(state, cfg, SURFACES)),
+                               bounds.low, rtol=1e-9)
+
+
+def test_unexcited_wheels_stay_at_the_prior_and_the_bound_stays_low():
+    cfg = fe.BankConfig()
+    zeros = jnp.zeros((2500, N))  # 5 s of straight cruise: no force, no slip
+    state, _ = feed(fe.bank_init(cfg, SURFACES, N), cfg, zeros, zeros)
+    np.testing.assert_allclose(np.exp(np.asarray(state.log_p)), 1.0 / len(NAMES), atol=1e-12)
+    bounds = fe.peak_bounds(state, cfg, SURFACES)
+    np.testing.assert_allclose(bounds.low, PEAKS.min(), rtol=1e-12)   # the lowest surface
+    assert np.all(np.asarray(bounds.std) > 0.3)    # and it says that it does not know
+
+
+def test_a_change_of_surface_is_detected_and_forgotten_evidence_fades():
+    cfg = fe.BankConfig()
+    lam_dry, mu_dry = sweep("dry_concrete", 1000)
+    lam_ice, mu_ice = sweep("ice", 1000)
+    state, map_dry = feed(fe.bank_init(cfg, SURFACES, N), cfg, lam_dry, mu_dry)
+    assert np.all(np.asarray(map_dry[-1]) == NAMES.index("dry_concrete"))
+    state, map_ice = feed(state, cfg, lam_ice, mu_ice)
+    on_ice = np.asarray(map_ice) == NAMES.index("ice")
+    assert np.all(on_ice[-1])
+    first = np.argmax(np.all(on_ice, axis=-1))
+    detection_time = first * DT
+    assert detection_time < 0.25, detection_time  # measured: D20 reports it
+    # the bound follows down: the controller asks for no more than ice gives
+    np.testing.assert_allclose(fe.peak_bounds(state, cfg, SURFACES).low, PEAKS[-1], rtol=0.02)
+
+
+def test_bank_accepts_a_prior_and_names_bad_knobs():
+    prior = np.zeros(len(NAMES))
+    prior[NAMES.index("dry_concrete")] = 1.0
+    cfg = fe.BankConfig(prior=prior)
+    state = fe.bank_init(cfg, SURFACES, N)
+    np.testing.assert_allclose(fe.peak_bounds(state, cfg, SURFACES).low,
+                               PEAKS[NAMES.index("dry_concrete")])
+    for bad, match in ((fe.BankConfig(memory=0.0), "BankConfig.memory must be finite and > 0"),
+                       (fe.BankConfig(model_std=np.nan), "BankConfig.model_std"),
+                       (fe.BankConfig(confidence=-1.0), "confidence must be finite and >= 0"),
+                       (fe.BankConfig(prior=np.ones(3)), r"prior must have shape \(7,\)"),
+                       (fe.BankConfig(prior=-np.ones(7)), "prior must be finite, >= 0")):
+        with pytest.raises(ValueError, match=match):
+            fe.check_bank(bad, SURFACES)
+    with pytest.raises(ValueError, match="unknown surface 'tarmac'"):
+        fe.bank_surfaces(["dry_concrete", "tarmac"])
+
+
+# ----------------------------------------------------------------------------------------------
+# The loop
+
+
+def test_observer_gains_solve_the_filter_riccati_equation(veh):
+    q, std, period = 2e4, 0.05, DT
+    g = el.observer_gains(veh, q, std, period)
+    c = float(veh.r * np.sin(veh.alpha) / veh.I_w)
+    A = np.array([[0.0, -c], [0.0, 0.0]])
+    C = np.array([[1.0, 0.0]])
+    R = np.array([[std ** 2 * period]])
+    P = scipy.linalg.solve_continuous_are(A.T, C.T, np.diag([0.0, q]), R)
+    L = P @ C.T / R[0, 0]
+    np.testing.assert_allclose([float(g.L_omega), float(g.L_F)], L[:, 0], rtol=1e-9)
+    np.testing.assert_allclose([float(g.omega_std) ** 2, float(g.F_std) ** 2], np.diag(P),
+                               rtol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def loop_setup(veh, concrete):
+    ctrl = cl.make_controller(params.vehicle_weights(), concrete)
+    return dict(x0=vh.rest_state(), traj=tr.straight(), ctrl=ctrl)
+
+
+def test_noiseless_loop_estimates_match_the_plant(veh, concrete, loop_setup):
+    est = el.Estimation.default()._replace(sensors=sn.noiseless(sn.default_sensors()))
+    run, trace = el.simulate_estimated(loop_setup["x0"], loop_setup["traj"], veh, concrete,
+                                       loop_setup["ctrl"], key=jax.random.key(0), est=est,
+                                       num_steps=600)
+    assert int(run.status) == 0
+    F = np.asarray(run.x[:, 6 + N:])
+    # force: within the observer's lag of the force's own change per step
+    err = np.abs(np.asarray(trace.F_hat) - F)
+    assert err.max() < 0.05 * np.abs(F).max() + 0.05, err.max()
+    np.testing.assert_allclose(trace.slip_hat, run.slip, atol=2e-4)
+    # dead reckoning (a trapezoid per step against the plant's Rosenbrock steps) stays within
+    # 0.1 % of the distance travelled (measured 0.07 %: 0.23 mm in 0.32 m)
+    travelled = np.linalg.norm(np.asarray(run.x[:, :2]), axis=-1)
+    drift = np.linalg.norm(np.asarray(trace.pose_hat[:, :2] - run.x[:, :2]), axis=-1)
+    assert travelled[-1] > 0.3 and drift.max() < 1e-3 * travelled[-1], drift.max()
+    np.testing.assert_allclose(trace.pose_hat[:, 2], run.x[:, 2], atol=1e-9)
+
+
+def test_noisy_loop_is_reproducible_per_key_and_stays_finite(veh, concrete, loop_setup):
+    args = (loop_setup["x0"], loop_setup["traj"], veh, concrete._replace(patch=ice_patch()),
+            loop_setup["ctrl"])
+    a, ta = el.simulate_estimated(*args, key=jax.random.key(1))
+    b, tb = el.simulate_estimated(*args, key=jax.random.key(1))
+    c, _ = el.simulate_estimated(*args, key=jax.random.key(2))
+    np.testing.assert_array_equal(a.x, b.x)
+    assert not np.array_equal(np.asarray(a.x), np.asarray(c.x))
+    assert int(a.status) == 0 and np.all(np.isfinite(np.asarray(a.x)))
+    # the controller never uses more friction than the bank allows it to believe in
+    f_max = 0.9 * np.asarray(ta.peak_low) * np.asarray(loop_setup["ctrl"].belief.F_N)
+    assert np.all(np.abs(np.asarray(a.F_ref)) <= f_max * (1 + 1e-9) + 1e-12)
+    # the wheels on the ice patch leave it believing in ice more than when they entered it
+    road = args[3]
+    on = np.asarray(jax.vmap(vh.patch_weights, in_axes=(None, 0, None))(road, a.x, veh)) > 0.5
+    prob_ice = np.asarray(ta.prob)[..., NAMES.index("ice")]
+    gained = []
+    for i in range(N):
+        steps = np.nonzero(on[:, i])[0]
+        assert steps.size > 50, i  # every wheel crosses the patch
+        gained.append(prob_ice[steps[-1], i] - prob_ice[steps[0], i])
+    print("P(ice) gained on the patch, per wheel:", np.round(gained, 3))
+    assert np.mean(gained) > 0.2 and min(gained) > 0.0, gained
+
+
+def test_estimated_metrics_equal_single_runs(veh, concrete, loop_setup):
+    roads = jax.tree_util.tree_map(lambda *a: jnp.stack(a), concrete,
+                                   vh.uniform_road("wet_asphalt", veh), concrete)
+    keys = jax.random.split(jax.random.key(3), 3)
+    metrics, status = el.estimated_metrics(loop_setup["x0"], loop_setup["traj"], veh, roads,
+                                           loop_setup["ctrl"], keys, num_steps=300,
+                                           chunk_size=2)
+    one, _ = el.simulate_estimated(loop_setup["x0"], loop_setup["traj"], veh,
+                                   vh.uniform_road("wet_asphalt", veh), loop_setup["ctrl"],
+                                   key=keys[1], num_steps=300)
+    np.testing.assert_allclose(metrics.max_path_error[1],
+                               cl.run_metrics(one).max_path_error, rtol=1e-10)
+    assert metrics.max_path_error.shape == (3,) and np.all(status == 0)
+
+
+def test_bad_loop_configurations_are_named(veh, concrete, loop_setup):
+    args = (loop_setup["x0"], loop_setup["traj"], veh, concrete, loop_setup["ctrl"])
+    s = sn.default_sensors()
+    bad = [
+        (el.Estimation.default()._replace(sensors=s._replace(imu_accel=sn.SensorSpec(
+            0.05, 0.0, 4e-3))), "imu_accel.period = 0.004 s"),
+        (el.Estimation.default()._replace(sensors=s._replace(encoder=sn.SensorSpec(
+            -1.0, 0.0, 2e-3))), "encoder.noise must be finite and >= 0"),
+        (el.Estimation.default()._replace(sensors=s._replace(body_velocity=sn.SensorSpec(
+            0.02, 0.0, 3e-3))), "body_velocity.period = 0.003 s is not a whole number"),
+        (el.Estimation.default()._replace(bank=fe.BankConfig(memory=-1.0)),
+         "BankConfig.memory"),
+    ]
+    for est, match in bad:
+        with pytest.raises(ValueError, match=match):
+            el.simulate_estimated(*args, key=jax.random.key(0), est=est, num_steps=10)
