@@ -134,7 +134,8 @@ class Estimation(NamedTuple):
 class EstimatedTrace(NamedTuple):
     """What the controller believed at each sample (``[T+1, ...]``, wheels last): estimated
     force ``F_hat`` and its std ``F_std``, slip ``slip_hat`` and ``slip_std``, the bank's peak
-    friction (posterior ``peak_mean``, and ``peak_low`` the controller uses), the true peak
+    friction (posterior ``peak_mean``, and ``peak_limit`` the controller uses,
+    :func:`jglocal.friction_estimation.peak_bounds`), the true peak
     friction under each wheel ``peak_true`` (the patch counted), the posterior ``prob
     [T+1, N, K]``, and the estimated pose ``pose_hat [T+1, 3]``."""
 
@@ -143,7 +144,7 @@ class EstimatedTrace(NamedTuple):
     slip_hat: Array
     slip_std: Array
     peak_mean: Array
-    peak_low: Array
+    peak_limit: Array
     peak_true: Array
     prob: Array
     pose_hat: Array
@@ -256,7 +257,7 @@ def _core(x0, traj, vehicle, road, ctrl, est, key, dt, num_steps, every, N, dtyp
             [vh.rotation(pose[2] + 0.5 * dt * psi_meas) @ (0.5 * (v + v_next)), psi_meas[None]])
         local = vh.local_road(road, x, vehicle)
         rec = (x, t, ref.pose, torque(om_hat, F_hat), vh.outputs(x, vehicle, road).slip,
-               cmd.F_ref, cmd.slip_ref, F_hat, slip_hat, slip_std, peaks.mean, peaks.low,
+               cmd.F_ref, cmd.slip_ref, F_hat, slip_hat, slip_std, peaks.mean, peaks.limit,
                friction.peak_friction(local.coeffs), jnp.exp(bank.log_p), x_hat[:3], v, om_hat)
         return (z_next, v_next, Pv_next, pose_next, bank), (rec, ok)
 
@@ -268,7 +269,7 @@ def _core(x0, traj, vehicle, road, ctrl, est, key, dt, num_steps, every, N, dtyp
     bank0 = fe.bank_init(est.bank, est.surfaces, N, dtype)
     carry0 = (z0, v0, Pv0, state0.pose, bank0)
     _, (recs, ok) = jax.lax.scan(step, carry0, jnp.arange(num_steps + 1))
-    (x, t, ref, T, slip, F_ref, slip_ref, F_hat, slip_hat, slip_std, peak_mean, peak_low,
+    (x, t, ref, T, slip, F_ref, slip_ref, F_hat, slip_hat, slip_std, peak_mean, peak_limit,
      peak_true, prob, pose_hat, v_hat, om_hat) = recs
     # the scan ran one extra step to record the last sample; its state update is discarded
     status = jnp.where(jnp.all(ok[:-1]), 0, int(RunStatus.NONFINITE)).astype(jnp.int32)
@@ -276,7 +277,7 @@ def _core(x0, traj, vehicle, road, ctrl, est, key, dt, num_steps, every, N, dtyp
                      status=status)
     trace = EstimatedTrace(F_hat=F_hat, F_std=jnp.broadcast_to(F_std, F_hat.shape),
                            slip_hat=slip_hat, slip_std=slip_std, peak_mean=peak_mean,
-                           peak_low=peak_low, peak_true=peak_true, prob=prob,
+                           peak_limit=peak_limit, peak_true=peak_true, prob=prob,
                            pose_hat=pose_hat, velocity_hat=v_hat, omega_hat=om_hat)
     return run, trace
 

@@ -65,15 +65,20 @@ class BankConfig(NamedTuple):
     memory: float | Array = 1.0
     correlation_time: float | Array = 0.02
     model_std: float | Array = 0.02
-    confidence: float | Array = 2.0
+    quantile: float | Array = 0.05
     slip_gate: float | Array = 5e-3
+    probe: float | Array = 0.5
+    probe_step: float | Array = 0.05
     prior: Array | None = None
 
 
 class BankState(NamedTuple):
-    """``log_p [N, K]``: normalized log posterior of each wheel over the bank's surfaces."""
+    """``log_p [N, K]``: normalized log posterior of each wheel over the bank's surfaces;
+    ``demonstrated [N]``: the friction each wheel has been seen to transmit
+    (``|F_hat| / F_N``, its running maximum fading like the evidence)."""
 
     log_p: Array
+    demonstrated: Array
 
 
 def bank_surfaces(names=None) -> friction.Burckhardt:
@@ -92,16 +97,22 @@ def check_bank(config: BankConfig, surfaces: friction.Burckhardt) -> None:
     ``model_std`` are finite and > 0, ``confidence`` finite and >= 0, and the prior (if any)
     ``[K]``, finite, >= 0 and not all zero."""
     K = int(np.shape(surfaces.c1)[0])
-    for name in ("memory", "correlation_time", "model_std", "confidence", "slip_gate"):
+    if is_concrete(config.quantile):
+        q = np.asarray(config.quantile, dtype=float)
+        if q.ndim != 0 or not (0.0 < float(q) < 0.5):
+            raise ValueError(f"BankConfig.quantile must be a scalar in (0, 0.5), got {q}")
+    for name in ("memory", "correlation_time", "model_std", "slip_gate", "probe",
+                 "probe_step"):
         value = getattr(config, name)
         if not is_concrete(value):
             continue
         v = np.asarray(value, dtype=float)
         if v.ndim != 0:
             raise ValueError(f"BankConfig.{name} must be a scalar, got shape {v.shape}")
-        ok = v >= 0 if name == "confidence" else v > 0
+        nonneg = name in ("probe", "probe_step")
+        ok = v >= 0 if nonneg else v > 0
         if not (math.isfinite(float(v)) and ok):
-            bound = ">= 0" if name == "confidence" else "> 0"
+            bound = ">= 0" if nonneg else "> 0"
             raise ValueError(f"BankConfig.{name} must be finite and {bound}, got {float(v)}")
     if config.prior is not None and is_concrete(config.prior):
         p = np.asarray(config.prior, dtype=float)
@@ -123,7 +134,8 @@ def bank_init(config: BankConfig, surfaces: friction.Burckhardt, num_wheels: int
               dtype=float) -> BankState:
     """Every wheel at the prior."""
     K = surfaces.c1.shape[0]
-    return BankState(jnp.broadcast_to(_log_prior(config, K, dtype), (num_wheels, K)))
+    return BankState(jnp.broadcast_to(_log_prior(config, K, dtype), (num_wheels, K)),
+                     jnp.zeros((num_wheels,), dtype))
 
 
 def bank_update(state: BankState, config: BankConfig, surfaces: friction.Burckhardt, dt,
@@ -146,35 +158,59 @@ def bank_update(state: BankState, config: BankConfig, surfaces: friction.Burckha
     h = jnp.minimum(dt / config.memory, 1.0)
     log_p = jnp.logaddexp(jnp.log1p(-h) + state.log_p, jnp.log(h) + log_prior)
     log_p = log_p + (dt / config.correlation_time) * log_lik
-    return BankState(log_p - jax.scipy.special.logsumexp(log_p, axis=-1, keepdims=True))
+    log_p = log_p - jax.scipy.special.logsumexp(log_p, axis=-1, keepdims=True)
+    # what the wheel has been seen to transmit (noise in F_hat counts: subtracting F_std made
+    # the limit lag the demand on dry roads, 42 mm against 7.5 mm on the straight run, D20)
+    demonstrated = jnp.maximum((1.0 - h) * state.demonstrated, jnp.abs(F) / F_N[:, 0])
+    return BankState(log_p, demonstrated)
 
 
 class PeakBounds(NamedTuple):
-    """Per wheel ``[N]``: the posterior mean and standard deviation of the peak friction, and
-    the lower bound the controller uses."""
+    """Per wheel ``[N]``: the posterior mean and standard deviation of the peak friction, its
+    lower and upper confidence bounds, and ``limit``, the peak the controller may use."""
 
     mean: Array
     std: Array
     low: Array
+    high: Array
+    limit: Array
+
+
+def _quantile(p: Array, values: Array, q) -> Array:
+    """The ``q``-quantile of the discrete distribution ``p [..., K]`` over ``values [K]``: the
+    smallest value whose cumulative probability reaches ``q`` (piecewise constant in ``p``:
+    its gradient with respect to the posterior is zero almost everywhere)."""
+    order = jnp.argsort(values)
+    v, w = values[order], p[..., order]
+    index = jnp.sum(jnp.cumsum(w, axis=-1) < q, axis=-1)
+    return v[jnp.minimum(index, v.shape[0] - 1)]
 
 
 def peak_bounds(state: BankState, config: BankConfig,
                 surfaces: friction.Burckhardt) -> PeakBounds:
-    """The posterior's peak friction per wheel (module docstring)."""
+    """The posterior's peak friction per wheel and the controller's limit (module
+    docstring)::
+
+        low, high = the quantile and 1 - quantile of the posterior's peak friction
+        limit = clip((1 + probe) * demonstrated + probe_step, low, high)
+    """
     p = jnp.exp(state.log_p)
     peaks = friction.peak_friction(surfaces)                         # [K]
     mean = p @ peaks
     std = jnp.sqrt(jnp.maximum(p @ peaks ** 2 - mean ** 2, 0.0))
-    low = jnp.maximum(mean - config.confidence * std, jnp.min(peaks))
-    return PeakBounds(mean=mean, std=std, low=low)
+    low = _quantile(p, peaks, config.quantile)
+    high = _quantile(p, peaks, 1.0 - config.quantile)
+    probe = (1.0 + config.probe) * state.demonstrated + config.probe_step
+    return PeakBounds(mean=mean, std=std, low=low, high=high,
+                      limit=jnp.clip(probe, low, high))
 
 
 def belief_coeffs(state: BankState, config: BankConfig,
                   surfaces: friction.Burckhardt) -> friction.Burckhardt:
     """``[N]`` Burckhardt curves the controller is told: the posterior mean of the bank's
-    coefficients, ``c1`` and ``c3`` scaled so that the curve's peak is the lower bound of
+    coefficients, ``c1`` and ``c3`` scaled so that the curve's peak is the limit of
     :func:`peak_bounds` (the peak slip is unchanged by that scaling)."""
     p = jnp.exp(state.log_p)
     mean = friction.Burckhardt(*(p @ c for c in surfaces))
-    scale = peak_bounds(state, config, surfaces).low / friction.peak_friction(mean)
+    scale = peak_bounds(state, config, surfaces).limit / friction.peak_friction(mean)
     return friction.Burckhardt(mean.c1 * scale, mean.c2, mean.c3 * scale)

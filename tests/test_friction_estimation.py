@@ -136,10 +136,13 @@ def test_noise_off_rich_excitation_finds_the_surface_and_its_peak(surface_name):
     prob = np.exp(np.asarray(state.log_p))
     assert np.all(prob[:, k] > 0.98), prob[:, k]  # the switch prior keeps ~h K out
     bounds = fe.peak_bounds(state, cfg, SURFACES)
-    np.testing.assert_allclose(bounds.low, PEAKS[k], rtol=0.02)
-    # the controller's curve peaks where the bound says
+    for b in (bounds.low, bounds.high, bounds.limit):
+        np.testing.assert_allclose(b, PEAKS[k], rtol=1e-12)
+    # the mean keeps the switch prior's few percent on the other surfaces
+    np.testing.assert_allclose(bounds.mean, PEAKS[k], atol=0.02)
+    # the controller's curve peaks at the limit
     np.testing.assert_allclose(friction.peak_friction(fe.belief_coeffs(state, cfg, SURFACES)),
-                               bounds.low, rtol=1e-9)
+                               bounds.limit, rtol=1e-9)
 
 
 def test_unexcited_wheels_stay_at_the_prior_and_the_bound_stays_low():
@@ -150,6 +153,8 @@ def test_unexcited_wheels_stay_at_the_prior_and_the_bound_stays_low():
     bounds = fe.peak_bounds(state, cfg, SURFACES)
     np.testing.assert_allclose(bounds.low, PEAKS.min(), rtol=1e-12)   # the lowest surface
     assert np.all(np.asarray(bounds.std) > 0.3)    # and it says that it does not know
+    # nothing demonstrated: the controller may ask for the probe step, no more
+    np.testing.assert_allclose(bounds.limit, cfg.probe_step, rtol=1e-12)
 
 
 def test_a_change_of_surface_is_detected_and_forgotten_evidence_fades():
@@ -164,8 +169,10 @@ def test_a_change_of_surface_is_detected_and_forgotten_evidence_fades():
     first = np.argmax(np.all(on_ice, axis=-1))
     detection_time = first * DT
     assert detection_time < 0.25, detection_time  # measured: D20 reports it
-    # the bound follows down: the controller asks for no more than ice gives
-    np.testing.assert_allclose(fe.peak_bounds(state, cfg, SURFACES).low, PEAKS[-1], rtol=0.02)
+    # the limit follows down, although the wheel demonstrated dry concrete's grip a moment
+    # ago: the controller asks for no more than ice gives
+    np.testing.assert_allclose(fe.peak_bounds(state, cfg, SURFACES).limit, PEAKS[-1],
+                               rtol=1e-12)
 
 
 def test_bank_accepts_a_prior_and_names_bad_knobs():
@@ -177,7 +184,8 @@ def test_bank_accepts_a_prior_and_names_bad_knobs():
                                PEAKS[NAMES.index("dry_concrete")])
     for bad, match in ((fe.BankConfig(memory=0.0), "BankConfig.memory must be finite and > 0"),
                        (fe.BankConfig(model_std=np.nan), "BankConfig.model_std"),
-                       (fe.BankConfig(confidence=-1.0), "confidence must be finite and >= 0"),
+                       (fe.BankConfig(quantile=0.5), r"quantile must be a scalar in \(0, 0.5\)"),
+                       (fe.BankConfig(probe=-0.1), "probe must be finite and >= 0"),
                        (fe.BankConfig(prior=np.ones(3)), r"prior must have shape \(7,\)"),
                        (fe.BankConfig(prior=-np.ones(7)), "prior must be finite, >= 0")):
         with pytest.raises(ValueError, match=match):
@@ -239,7 +247,7 @@ def test_noisy_loop_is_reproducible_per_key_and_stays_finite(veh, concrete, loop
     assert not np.array_equal(np.asarray(a.x), np.asarray(c.x))
     assert int(a.status) == 0 and np.all(np.isfinite(np.asarray(a.x)))
     # the controller never uses more friction than the bank allows it to believe in
-    f_max = 0.9 * np.asarray(ta.peak_low) * np.asarray(loop_setup["ctrl"].belief.F_N)
+    f_max = 0.9 * np.asarray(ta.peak_limit) * np.asarray(loop_setup["ctrl"].belief.F_N)
     assert np.all(np.abs(np.asarray(a.F_ref)) <= f_max * (1 + 1e-9) + 1e-12)
     # the wheels on the ice patch leave it believing in ice more than when they entered it
     road = args[3]
