@@ -18,7 +18,16 @@ The closed loop is :mod:`jglocal.closed_loop` with the fixed lower layer of
   the default, as in the library's experiments, :mod:`jglocal.upper`);
 * ``nominal``: dry concrete with static loads on every wheel, whatever the road is (an unaware
   controller): the robustness of the lower layer to a wrong friction model;
-* ``both``: the two above, on the same scenarios.
+* ``estimated``: told nothing; it runs on the default sensors and learns the road as it
+  drives (:func:`jglocal.estimated_loop.estimated_metrics`: force observer, velocity filter,
+  dead reckoning, friction bank, docs/design.md#D20), each scenario with its own noise seed;
+* ``both``: true and nominal, on the same scenarios; ``all``: the three.
+
+``--patch-fraction F`` gives a seeded fraction F of the Monte Carlo scenarios an ice patch
+mid-run: a band of world X, crossed by the wheels of one axle (front or rear, drawn), that
+starts 10 to 60 % of the maneuver's X range past that axle's start and is 15 to 35 % of it
+long, ice under every wheel (:class:`jglocal.vehicle.Patch`). The true belief is told about it
+(each wheel's curve where it stands); the summary breaks every run down by surface change.
 
 The simulation is :func:`jglocal.closed_loop.simulate_many` with a belief per scenario
 (``beliefs``: the scenarios' own roads, or the nominal road broadcast to the batch), compiled
@@ -31,12 +40,15 @@ Writes to ``--out``:
 * ``mc_metrics.npz``: per scenario (``[count]``) every :class:`~jglocal.closed_loop.RunMetrics`
   field and the status of each run (keys ``<controller>__<belief>__<metric>``, the named
   scenarios under ``<controller>__<belief>__named__<metric>``), and the scenarios (``c1, c2, c3,
-  F_N, tau_scale, lam0, mu_peak [count, 4]``, ``named_scenarios``);
+  F_N, tau_scale, lam0, mu_peak [count, 4]``, ``named_scenarios``, ``patched [count]``);
 * ``mc_summary.json`` and ``mc_summary.csv``: per run the median, p90, p99, max and mean of each
   metric, the fraction of scenarios whose max path error is within ``--tol`` (and, the pose
   fraction, whose max heading error is also within ``--tol-heading``: position alone flatters
   a controller that lets the vehicle spin), the fraction with a non-zero status, a breakdown by
-  the lowest per-wheel peak friction, and the named scenarios' metrics;
+  the lowest per-wheel peak friction and by surface change, and the named scenarios' metrics;
+  with the estimated belief, ``belief_comparison``: its within-tolerance fractions minus the
+  nominal's and the true's (percentage points) and its median and p90 max path error over
+  theirs;
 * ``mc_distributions.png`` (histograms and CDFs of max path error, peak slip, peak torque) and
   ``mc_friction.png`` (max path error against the lowest per-wheel peak friction).
 
@@ -60,7 +72,8 @@ Every scenario's metrics are those of the one-device run (the same per-scenario 
 Usage::
 
     python experiments/monte_carlo.py --out results/monte_carlo [--quick] [--count 10000]
-        [--seed 0] [--maneuver diagonal] [--belief true|nominal|both] [--tol 0.05]
+        [--seed 0] [--maneuver diagonal] [--belief true|nominal|estimated|both|all]
+        [--patch-fraction 0] [--tol 0.05]
         [--tol-heading 0.1]
         [--gains results/tune-gains/gains.json] [--chunk 1024]
         [--coordinator HOST:PORT --num-processes N --process-id K]
@@ -87,6 +100,7 @@ import numpy as np  # noqa: E402
 from jglocal import (  # noqa: E402
     closed_loop,
     distributed,
+    estimated_loop,
     friction,
     params,
     trajectory,
@@ -99,7 +113,11 @@ from tuning.scenarios import named_batch, sample_scenarios  # noqa: E402
 plt = common.pyplot()
 
 METRICS = RunMetrics._fields
-BELIEFS = ("true", "nominal")
+BELIEFS = ("true", "nominal", "estimated")
+BELIEF_SETS = {"both": ("true", "nominal"), "all": BELIEFS}
+#: Where a road without a surface change keeps its (unused) patch [m]: every road of a batch
+#: has one, so that all share one compiled simulation.
+FAR = 1e9
 #: Bins of the lowest per-wheel peak friction coefficient ``min_i mu_peak,i`` (snow 0.19, wet
 #: cobblestone 0.38, wet asphalt 0.80, dry concrete 1.09 on the D12 curves).
 FRICTION_BINS = ((0.0, 0.2, "a wheel on ice/snow"), (0.2, 0.6, "a wheel on wet ground"),
@@ -123,8 +141,11 @@ def build_parser():
     parser.add_argument("--maneuver", default="diagonal", choices=sorted(trajectory.MANEUVERS))
     parser.add_argument("--time-scale", type=float, default=None,
                         help="maneuver time scale s (coordinates by s^2; default 1, --quick 0.3)")
-    parser.add_argument("--belief", default="true", choices=(*BELIEFS, "both"),
+    parser.add_argument("--belief", default="true", choices=(*BELIEFS, *BELIEF_SETS),
                         help="the road the controller assumes (module docstring)")
+    parser.add_argument("--patch-fraction", type=float, default=0.0,
+                        help="fraction of the Monte Carlo scenarios whose road changes mid-run "
+                             "(an ice patch across the path; module docstring)")
     parser.add_argument("--tol", type=float, default=0.05,
                         help="tracking tolerance on the max path error [m]")
     parser.add_argument("--tol-heading", type=float, default=0.1,
@@ -148,7 +169,31 @@ def parse_args(argv):
         if not getattr(args, name) > 0:
             parser.error(f"--{name.replace('_', '-')} must be positive, got "
                          f"{getattr(args, name)}")
+    if not 0.0 <= args.patch_fraction <= 1.0:
+        parser.error(f"--patch-fraction must be in [0, 1], got {args.patch_fraction}")
     return args
+
+
+def add_patches(roads, seed: int, count: int, fraction: float, x_extent: float,
+                axle: float):
+    """Every road with a :class:`jglocal.vehicle.Patch`: a seeded ``fraction`` of the first
+    ``count`` (Monte Carlo) roads get ice on every wheel over a band of world X that the wheels
+    of one axle (front or rear, drawn; ``axle`` = l_x, m) drive through: it starts U(0.1, 0.6)
+    and is U(0.15, 0.35) long, both times ``x_extent`` (the maneuver's X range), past that
+    axle's starting point. The others (and the named scenarios) keep their own curves there
+    and the band far away. Returns the roads and the ``[B]`` mask of patched ones."""
+    B = np.shape(roads.F_N)[0]
+    rng = np.random.default_rng([seed, 12])
+    patched = np.zeros(B, dtype=bool)
+    patched[:count] = rng.random(count) < fraction
+    start = rng.choice([-axle, axle], B) + x_extent * rng.uniform(0.1, 0.6, B)
+    end = start + x_extent * rng.uniform(0.15, 0.35, B)
+    ice = friction.surface("ice")
+    coeffs = friction.Burckhardt(*(np.where(patched[:, None], c_ice, np.asarray(c))
+                                   for c_ice, c in zip(ice, roads.coeffs, strict=True)))
+    patch = vehicle.Patch(coeffs=coeffs, x_start=np.where(patched, start, FAR),
+                          x_end=np.where(patched, end, FAR))
+    return roads._replace(patch=patch), patched
 
 
 def draw_roads(seed: int, count: int, cfg: ScenarioConfig, chassis):
@@ -231,6 +276,17 @@ def run_batch(simulate, roads, beliefs, ctrl, label: str) -> dict:
     return {"per_scenario": per, "wall_s": time.perf_counter() - start}
 
 
+def estimated_batch(x0, traj, chassis, keys, roads, ctrl, *, beliefs, dt, num_steps,
+                    chunk_size, progress=None):
+    """The estimated belief's metrics (:func:`jglocal.estimated_loop.estimated_metrics`): the
+    controller's own belief (the nominal road) gives only its static loads; the curves come
+    from its friction bank. Not sharded over devices (it runs on the first)."""
+    metrics, status = estimated_loop.estimated_metrics(
+        x0, traj, chassis, roads, ctrl, keys, dt=dt, num_steps=num_steps,
+        chunk_size=chunk_size, progress=progress)
+    return metrics, closed_loop._flag_step(status, ctrl, dt)
+
+
 def quantiles(values: np.ndarray) -> dict:
     v = np.asarray(values, dtype=float)
     return {"median": float(np.median(v)), "p90": float(np.percentile(v, 90)),
@@ -248,7 +304,7 @@ def spearman(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def summarize(per: dict, count: int, mu_peak: np.ndarray, named_names: list[str],
-              tol: float, tol_heading: float) -> dict:
+              tol: float, tol_heading: float, patched: np.ndarray | None = None) -> dict:
     """Statistics of the first ``count`` (Monte Carlo) scenarios; the named ones apart."""
     mc = {k: v[:count] for k, v in per.items()}
     err = mc["max_path_error"]
@@ -270,8 +326,17 @@ def summarize(per: dict, count: int, mu_peak: np.ndarray, named_names: list[str]
                  if (~within).any() else None}
     named = {name: {k: float(per[k][count + i]) for k in METRICS} | {
         "status": int(per["status"][count + i])} for i, name in enumerate(named_names)}
+    pose_ok = within & (mc["max_heading_error"] <= tol_heading)
+    patched = np.zeros(count, dtype=bool) if patched is None else patched
+    by_patch = [{"what": what, "count": int(sel.sum()),
+                 "fraction_within_tol": float(np.mean(within[sel])) if sel.any() else None,
+                 "fraction_within_pose_tol": float(np.mean(pose_ok[sel])) if sel.any() else None,
+                 "median_max_path_error": float(np.median(err[sel])) if sel.any() else None}
+                for what, sel in (("no surface change", ~patched),
+                                  ("an ice patch mid-run", patched))]
     return {
         "count": int(count),
+        "by_surface_change": by_patch,
         "fraction_within_tol": float(np.mean(within)),
         "fraction_within_pose_tol": float(np.mean(within & (mc["max_heading_error"]
                                                             <= tol_heading))),
@@ -291,6 +356,7 @@ def run_config(args, cfg, named_names, beliefs, ctrls, duration, num_steps, dt) 
             "num_steps": num_steps, "tol_max_path_error_m": args.tol,
             "tol_max_heading_error_rad": args.tol_heading,
             "beliefs": list(beliefs), "controllers": list(ctrls),
+            "patch_fraction": args.patch_fraction,
             "gains": None if args.gains is None else str(args.gains),
             "chunk": args.chunk, "quick": args.quick,
             "scenario_config": dataclasses.asdict(cfg),
@@ -300,7 +366,8 @@ def run_config(args, cfg, named_names, beliefs, ctrls, duration, num_steps, dt) 
 
 
 # -------------------------------------------------------------------------------- outputs
-def write_npz(path: Path, scenarios, mu_peak, named_names, runs, count: int) -> None:
+def write_npz(path: Path, scenarios, mu_peak, named_names, runs, count: int,
+              patched: np.ndarray) -> None:
     """Per scenario every metric of every run and the scenarios themselves."""
     c = scenarios.coeffs
     arrays = {"c1": c.c1, "c2": c.c2, "c3": c.c3, "F_N": scenarios.F_N,
@@ -308,11 +375,36 @@ def write_npz(path: Path, scenarios, mu_peak, named_names, runs, count: int) -> 
     arrays = {k: np.asarray(v)[:count] for k, v in arrays.items()}
     arrays["mu_peak"] = mu_peak[:count]
     arrays["named_scenarios"] = np.asarray(named_names)
+    arrays["patched"] = np.asarray(patched)[:count]
     for r in runs:
         for k, v in r["per"].items():
             arrays[f"{r['key']}__{k}"] = v[:count]
             arrays[f"{r['key']}__named__{k}"] = v[count:]
     np.savez_compressed(path, **arrays)
+
+
+def compare_beliefs(summaries: list[dict]) -> list[dict]:
+    """Per controller, the estimated belief against the nominal and the true one: differences
+    of the within-tolerance fractions (percentage points, estimated minus the other) and ratios
+    of the median and p90 max path errors (estimated over the other)."""
+    rows = []
+    by = {(s["controller"], s["belief"]): s for s in summaries}
+    for (cname, belief), est in by.items():
+        if belief != "estimated":
+            continue
+        for other in ("nominal", "true"):
+            o = by.get((cname, other))
+            if o is None:
+                continue
+            q_e, q_o = est["metrics"]["max_path_error"], o["metrics"]["max_path_error"]
+            rows.append({
+                "controller": cname, "estimated_vs": other,
+                "within_tol_pp": 100 * (est["fraction_within_tol"] - o["fraction_within_tol"]),
+                "within_pose_tol_pp": 100 * (est["fraction_within_pose_tol"]
+                                             - o["fraction_within_pose_tol"]),
+                "median_max_path_error_ratio": q_e["median"] / max(q_o["median"], 1e-300),
+                "p90_max_path_error_ratio": q_e["p90"] / max(q_o["p90"], 1e-300)})
+    return rows
 
 
 def write_csv(path: Path, summaries: list[dict]) -> None:
@@ -343,6 +435,11 @@ def print_table(summaries: list[dict], tol: float, tol_heading: float) -> None:
                 print(f"{'':34}   {row['what']:22} n = {row['count']:5d}: median max path "
                       f"error {row['median_max_path_error']:.3g} m, within tol "
                       f"{row['fraction_within_tol']:.1%}")
+        for row in s["by_surface_change"]:
+            if row["count"] and any(r["count"] for r in s["by_surface_change"][1:]):
+                print(f"{'':34}   {row['what']:22} n = {row['count']:5d}: within tol "
+                      f"{row['fraction_within_tol']:.1%}, with heading "
+                      f"{row['fraction_within_pose_tol']:.1%}")
         named = {k: v["max_path_error"] for k, v in s["named"].items()}
         print(f"{'':34}   named: dry concrete {named['uniform_dry_concrete']:.3g} m, ice "
               f"{named['uniform_ice']:.3g} m, split left ice {named['split_left_ice']:.3g} m "
@@ -415,11 +512,14 @@ def main(argv=None) -> int:
     count, chassis, cfg = args.count, params.default_vehicle(), ScenarioConfig()
     scenarios, roads, named_names, mu_peak = draw_roads(args.seed, count, cfg, chassis)
     traj = trajectory.time_scaled(trajectory.maneuver(args.maneuver), args.time_scale)
+    x_extent = float(np.ptp(np.asarray(traj.pose)[:, 0])) or 1.0
+    roads, patched = add_patches(roads, args.seed, count, args.patch_fraction, x_extent,
+                                 float(chassis.l_x))
     dt, duration = closed_loop.DEFAULT_DT, trajectory.duration(traj)
     num_steps = closed_loop.num_steps_for(traj, dt)
     nominal_road = vehicle.uniform_road("dry_concrete", chassis)
     ctrls = controllers(args.gains, nominal_road)
-    beliefs = BELIEFS if args.belief == "both" else (args.belief,)
+    beliefs = BELIEF_SETS.get(args.belief, (args.belief,))
     title = (f"{args.maneuver} (time scale {args.time_scale:g}, {duration:g} s, {num_steps} "
              f"steps of {dt * 1e3:g} ms), {count} friction scenarios (seed {args.seed}); "
              "default chassis, fixed lower layer")
@@ -445,10 +545,16 @@ def main(argv=None) -> int:
     step = min(args.chunk, B)  # scenarios per chunk, rounded up to a multiple of the devices
     step = devices * -(-step // devices)
     runs, summaries = [], []
+    keys = jax.random.split(jax.random.fold_in(jax.random.key(args.seed), 7), B)
     for (cname, ctrl), belief in ((c, b) for c in ctrls.items() for b in beliefs):
         label = f"{cname}, belief {belief}"
-        r = run_batch(simulate, roads, belief_roads[belief], ctrl, label)
-        s = summarize(r["per_scenario"], count, mu_peak, named_names, args.tol, args.tol_heading)
+        if belief == "estimated":  # on sensors and estimates, D20 (one device)
+            r = run_batch(partial(estimated_batch, vehicle.rest_state(), traj, chassis, keys,
+                                  **bound), roads, None, ctrl, label)
+        else:
+            r = run_batch(simulate, roads, belief_roads[belief], ctrl, label)
+        s = summarize(r["per_scenario"], count, mu_peak, named_names, args.tol, args.tol_heading,
+                      patched[:count])
         s.update(controller=cname, belief=belief, wall_s=r["wall_s"],
                  padded_scenarios=-(-B // step) * step,
                  vehicle_seconds_per_s=B * duration / r["wall_s"])
@@ -462,16 +568,22 @@ def main(argv=None) -> int:
     if not main_process:  # process 0 writes the outputs
         return 0
 
-    write_npz(args.out / "mc_metrics.npz", scenarios, mu_peak, named_names, runs, count)
+    write_npz(args.out / "mc_metrics.npz", scenarios, mu_peak, named_names, runs, count,
+              patched)
     total_s = time.perf_counter() - t_start
     common.write_json(args.out / "mc_summary.json", {
         "config": run_config(args, cfg, named_names, beliefs, ctrls, duration, num_steps, dt),
         "wall_time_s": total_s, "compile_s": compile_s, "devices": devices,
-        "processes": jax.process_count(), "runs": summaries})
+        "processes": jax.process_count(), "runs": summaries,
+        "belief_comparison": compare_beliefs(summaries)})
     write_csv(args.out / "mc_summary.csv", summaries)
     plot_distributions(runs, args.tol, args.out / "mc_distributions.png")
     plot_friction(runs, mu_peak[:count], args.tol, args.out / "mc_friction.png")
     print_table(summaries, args.tol, args.tol_heading)
+    for row in compare_beliefs(summaries):
+        print(f"{row['controller']}: estimated against {row['estimated_vs']} belief: within tol "
+              f"{row['within_tol_pp']:+.1f} pp, with heading {row['within_pose_tol_pp']:+.1f} pp,"
+              f" median max path error x{row['median_max_path_error_ratio']:.2f}")
     print(f"wrote {args.out} in {total_s:.1f} s")
     return 0
 

@@ -70,10 +70,13 @@ __all__ = ["ObserverGains", "observer_gains", "Estimation", "EstimatedTrace", "c
            "simulate_estimated", "simulate_estimated_core", "estimated_metrics",
            "ENCODER_STD_FLOOR", "LOOP_FORCE_RATE", "SLIP_TRUST"]
 
-#: The loop's default force random-walk intensity [N^2/s]: the forces of the default 50 kg
-#: vehicle move by ~10 N in 10 ms (sqrt(2e4 * 0.01) = 14 N), ten times less than the offline
-#: filter's default allows (``EstimatorConfig``); the observer is correspondingly quieter.
-LOOP_FORCE_RATE = 2e4
+#: The loop's default force random-walk intensity [N^2/s], 400 times below the offline filter's
+#: (``EstimatorConfig``): the lower layer feeds the force estimate back with up to 0.33 N m per
+#: N (wheels 2 and 4 of ``vehicle_weights``), so the observer's noise becomes torque noise.
+#: Measured on 16 Monte Carlo roads of the diagonal maneuver (D20): 2e4 (F_std 6.5 N) left
+#: 44 % within 5 cm and wheels spinning at the torque limit, 2e3 88 %, 5e2 (F_std 1.6 N) 94 %,
+#: 2e2 and 1e2 88 % (the estimate lags the force).
+LOOP_FORCE_RATE = 5e2
 
 #: Slip uncertainty [-] at which the lower layer feeds back half of the estimated slip error
 #: (``trust = s^2 / (s^2 + slip_std^2)``).
@@ -351,11 +354,12 @@ def simulate_estimated(x0: Array, traj: Trajectory, vehicle: Vehicle, road: vh.R
 
 def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys: Array, *,
                       est: Estimation | None = None, dt: float = DEFAULT_DT,
-                      num_steps: int | None = None, chunk_size: int = 256
-                      ) -> tuple[RunMetrics, Array]:
-    """``(RunMetrics [B], status [B])`` of the estimated belief on a batch of roads ``[B, N]``
-    with one key per scenario (``keys [B, 2]``), vmapped in chunks (metrics only, so memory
-    stays flat)."""
+                      num_steps: int | None = None, chunk_size: int = 256,
+                      progress=None) -> tuple[RunMetrics, Array]:
+    """``(RunMetrics [B], status [B])`` (numpy) of the estimated belief on a batch of roads
+    ``[B, N]`` with one key per scenario (``keys [B]``), vmapped in chunks of ``chunk_size``
+    (metrics only, so memory stays flat; the last chunk is padded). ``progress(done, total)``
+    is called after each chunk."""
     est = Estimation.default() if est is None else est
     _check_time(traj, dt)
     if num_steps is None:
@@ -372,8 +376,10 @@ def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys:
     for start in range(0, B, chunk):
         idx = np.arange(start, start + chunk) % B  # the last chunk is padded by wrapping
         r = jax.tree_util.tree_map(lambda a, i=idx: a[i], roads)
-        out.append(_metrics_chunk(x0, traj, vehicle, r, ctrl, arrays, num_steps, static,
-                                  keys[idx], float(dt)))
+        out.append(jax.device_get(_metrics_chunk(x0, traj, vehicle, r, ctrl, arrays,
+                                                 num_steps, static, keys[idx], float(dt))))
+        if progress is not None:
+            progress(min(start + chunk, B), B)
     metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:B], *[m for m, _ in out])
     status = np.concatenate([s for _, s in out])[:B]
     return metrics, status

@@ -25,7 +25,7 @@ as a spin offset. The filters subtract the biases of the sensor model they are g
 (calibration); the tests show both effects. A force is only seen through the spin it changes:
 at constant speed and constant torque the estimate still converges (eq. (1) balances), but a
 slip that barely changes leaves the friction curve unexcited: that is the friction estimator's
-problem (issue 12, not built yet), not this module's.
+problem (:mod:`jglocal.friction_estimation`, docs/design.md#D20), not this module's.
 """
 
 from __future__ import annotations

@@ -293,3 +293,63 @@ def test_bad_loop_configurations_are_named(veh, concrete, loop_setup):
     for est, match in bad:
         with pytest.raises(ValueError, match=match):
             el.simulate_estimated(*args, key=jax.random.key(0), est=est, num_steps=10)
+
+
+# ----------------------------------------------------------------------------------------------
+# experiments/estimation.py
+
+
+@pytest.fixture(scope="module")
+def estimation_run(tmp_path_factory):
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path_factory.mktemp("estimation")
+    proc = subprocess.run([sys.executable, str(root / "experiments" / "estimation.py"),
+                           "--out", str(out), "--quick", "--seed", "2"],
+                          capture_output=True, text=True, timeout=600, cwd=root,
+                          env=dict(os.environ, MPLBACKEND="Agg"), check=False)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, proc, json.loads((out / "estimation.json").read_text())
+
+
+def test_estimation_experiment_writes_its_files(estimation_run):
+    out, proc, result = estimation_run
+    for name in ("estimation_ice_patch.png", "estimation_split_friction.png"):
+        assert (out / name).stat().st_size > 50_000, name  # 13 panels of curves
+    rows = (out / "estimation.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 2 * 3  # header, 2 cases x 3 beliefs
+    assert result["config"]["quick"] is True and result["config"]["seed"] == 2
+    assert "convergence of the bank's peak" in proc.stdout
+
+
+def test_estimation_experiment_numbers_hang_together(estimation_run):
+    _, _, result = estimation_run
+    b = result["config"]["patch_x_m"][1]
+    for case, record in result["cases"].items():
+        for belief in ("known", "estimated", "nominal"):
+            m = record[belief]
+            assert m["status"] == 0, (case, belief)
+            assert 0 <= m["rms_path_error"] <= m["max_path_error"] < 5.0, (case, belief)
+        for c in record["convergence"]:
+            assert c["t_start"] < c["t_end"] and c["true_peak"] > 0
+            if c["mean_converged_after_s"] is not None:
+                assert 0 <= c["mean_converged_after_s"] <= c["t_end"] - c["t_start"] + 1e-12
+                assert 0 < c["mean_stays_within"] <= 1
+        e = record["estimation_errors"]
+        assert e["force_rms_N"] > 0 and e["slip_rms"] > 0 and e["pose_drift_m"] >= 0
+    # knowing the road is worth something on the ice patch
+    patch = result["cases"]["ice_patch"]
+    assert patch["known"]["max_path_error"] < patch["nominal"]["max_path_error"]
+    # every wheel whose contact point crosses the patch has an ice stretch, and a wheel that
+    # starts past it (the quick run's patch is at a quarter of the distance) has none
+    ice = {c["wheel"] for c in patch["convergence"] if c["true_peak"] < 0.1}
+    assert ice == {3, 4} if b < params.default_vehicle().l_x else ice == {1, 2, 3, 4}
+    # split friction: wheels 1 and 4 on ice all the way, 2 and 3 on dry concrete
+    split = result["cases"]["split_friction"]["convergence"]
+    assert sorted((c["wheel"], c["true_peak"] < 0.1) for c in split) == [
+        (1, True), (2, False), (3, False), (4, True)]

@@ -46,6 +46,23 @@ def test_readme_estimation_example_runs():
     assert np.mean(err < 3 * np.asarray(est.F_std)[100:]) > 0.99
 
 
+def test_readme_estimated_loop_example_runs():
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+    block = next(b for b in blocks if "simulate_estimated" in b)
+    vehicle_block = next(b for b in blocks if "closed_loop.simulate(" in b)
+    namespace: dict = {}
+    exec(compile(blocks[0].split("lin = ")[0] + vehicle_block.split("sched = ")[0] + block,  # noqa: S102
+                 "README.md", "exec"), namespace)
+    run, limit, truth = namespace["run"], np.asarray(namespace["limit"]), namespace["truth"]
+    assert int(run.status) == 0
+    from jglocal.closed_loop import run_metrics
+
+    assert float(run_metrics(run).max_path_error) < 0.02   # what the comment says, with room
+    on_ice = np.asarray(truth) < 0.1
+    assert on_ice.any() and (limit[on_ice] < 0.1).any()    # it learned the patch somewhere
+    assert np.all(limit[0] <= 0.05 + 1e-12)                # and claimed nothing at the start
+
+
 def test_readme_tuner_example_runs():
     blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
     tuner = next(b for b in blocks if "objectives.build" in b)

@@ -37,7 +37,7 @@ def run_script(name: str, *args: str, timeout: int = 600) -> subprocess.Complete
 def mc(tmp_path_factory):
     out = tmp_path_factory.mktemp("monte_carlo")
     proc = run_script("monte_carlo.py", "--out", str(out), "--quick", "--count", str(COUNT),
-                      "--seed", str(SEED), "--belief", "both")
+                      "--seed", str(SEED), "--belief", "all", "--patch-fraction", "0.5")
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads((out / "mc_summary.json").read_text())
     return out, proc, summary
@@ -56,7 +56,9 @@ def test_monte_carlo_summary_is_ordered_and_counted(mc):
     assert cfg["count"] == COUNT and cfg["seed"] == SEED and cfg["dt"] == 2e-3
     assert cfg["num_steps"] == math.ceil(cfg["duration_s"] / cfg["dt"] - 1e-9)
     assert [(r["controller"], r["belief"]) for r in summary["runs"]] == [
-        ("vehicle_weights", "true"), ("vehicle_weights", "nominal")]
+        ("vehicle_weights", "true"), ("vehicle_weights", "nominal"),
+        ("vehicle_weights", "estimated")]
+    assert cfg["patch_fraction"] == 0.5
     for run in summary["runs"]:
         assert run["count"] == COUNT
         assert 0.0 <= run["fraction_within_pose_tol"] <= run["fraction_within_tol"] <= 1.0
@@ -90,13 +92,39 @@ def test_monte_carlo_belief_plumbing(mc):
     both controllers run the same closed loop: the metrics agree to rounding (vmapped versus
     broadcast belief, 1e-9 relative)."""
     _, _, summary = mc
-    true_run, nominal_run = summary["runs"]
+    true_run, nominal_run, _ = summary["runs"]
     a, b = true_run["named"]["uniform_dry_concrete"], nominal_run["named"]["uniform_dry_concrete"]
     for name in RunMetrics._fields:
         assert a[name] == pytest.approx(b[name], rel=1e-9, abs=1e-15), name
     # ... and on ice they differ: the nominal controller's allocation believes in dry concrete
     assert true_run["named"]["uniform_ice"]["peak_slip"] != pytest.approx(
         nominal_run["named"]["uniform_ice"]["peak_slip"], rel=1e-6)
+
+
+def test_monte_carlo_surface_changes_and_belief_comparison(mc):
+    """A seeded half of the scenarios cross an ice patch; every run's breakdown counts them;
+    the estimated belief's comparison rows are the differences of the runs' own numbers."""
+    out, proc, summary = mc
+    patched = np.load(out / "mc_metrics.npz")["patched"]
+    assert patched.shape == (COUNT,) and 0 < patched.sum() < COUNT
+    for run in summary["runs"]:
+        rows = {r["what"]: r for r in run["by_surface_change"]}
+        assert rows["an ice patch mid-run"]["count"] == int(patched.sum())
+        assert rows["no surface change"]["count"] == COUNT - int(patched.sum())
+    runs = {r["belief"]: r for r in summary["runs"]}
+    rows = {r["estimated_vs"]: r for r in summary["belief_comparison"]}
+    assert set(rows) == {"nominal", "true"}
+    for other, row in rows.items():
+        assert row["within_tol_pp"] == pytest.approx(
+            100 * (runs["estimated"]["fraction_within_tol"] - runs[other]["fraction_within_tol"]))
+        assert row["median_max_path_error_ratio"] == pytest.approx(
+            runs["estimated"]["metrics"]["max_path_error"]["median"]
+            / runs[other]["metrics"]["max_path_error"]["median"])
+    assert "estimated against nominal belief" in proc.stdout
+    # the patch changes what the knowing controller does (it is told about the ice)
+    data = np.load(out / "mc_metrics.npz")
+    slip_true = data["vehicle_weights__true__peak_slip"]
+    assert np.median(slip_true[patched]) > np.median(slip_true[~patched])
 
 
 def test_monte_carlo_npz_matches_summary_and_seed(mc):
