@@ -353,3 +353,27 @@ def test_estimation_experiment_numbers_hang_together(estimation_run):
     split = result["cases"]["split_friction"]["convergence"]
     assert sorted((c["wheel"], c["true_peak"] < 0.1) for c in split) == [
         (1, True), (2, False), (3, False), (4, True)]
+
+
+def test_loop_gradient_in_the_estimators_rates_matches_central_differences(veh, concrete,
+                                                                            loop_setup):
+    """The estimated belief is differentiable in the observer's force rate and the bank's
+    memory (what a tuner of the estimator would follow), through the noisy loop of one key."""
+    arrays, static = el._split(el.Estimation.default())
+    obs, bank, surfaces = arrays
+
+    def loss(log_rate, log_memory):
+        est = static.rebuild((obs._replace(force_rate=jnp.exp(log_rate)),
+                              bank._replace(memory=jnp.exp(log_memory)), surfaces))
+        run, _ = el.simulate_estimated_core(loop_setup["x0"], loop_setup["traj"], veh,
+                                            concrete, loop_setup["ctrl"], est,
+                                            jax.random.key(0), DT, 250)
+        return cl.run_metrics(run).rms_path_error
+
+    at = (np.log(el.LOOP_FORCE_RATE), 0.0)
+    grad = jax.jit(jax.grad(loss, argnums=(0, 1)))(*at)
+    f, h = jax.jit(loss), 1e-4
+    fd = ((f(at[0] + h, at[1]) - f(at[0] - h, at[1])) / (2 * h),
+          (f(at[0], at[1] + h) - f(at[0], at[1] - h)) / (2 * h))
+    assert abs(float(grad[0])) > 0 and abs(float(grad[1])) > 0
+    np.testing.assert_allclose([float(g) for g in grad], [float(d) for d in fd], rtol=1e-5)
