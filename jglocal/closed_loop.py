@@ -76,6 +76,10 @@ class RunStatus(StatusFlags):
     DESIGN_FAILED = 2
     #: ``dt * (fastest lower-layer pole) > MAX_STEP_RATIO``: the results are not trusted.
     STEP_TOO_LONG = 4
+    #: A step changed a wheel's spin by more than the torque limit and twice the largest tire
+    #: force could in two steps (an integrator failure, not physics); it was not taken.
+    #: Checked by :mod:`jglocal.estimated_loop` (docs/design.md#D20).
+    DIVERGED = 8
 
 
 #: Largest ``dt * rho(A_cl)`` (rho: spectral radius of the lower layer's design closed loop)

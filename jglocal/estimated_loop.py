@@ -70,17 +70,15 @@ __all__ = ["ObserverGains", "observer_gains", "Estimation", "EstimatedTrace", "c
            "simulate_estimated", "simulate_estimated_core", "estimated_metrics",
            "ENCODER_STD_FLOOR", "LOOP_FORCE_RATE", "SLIP_TRUST"]
 
-#: The loop's default force random-walk intensity [N^2/s], 400 times below the offline filter's
+#: The loop's default force random-walk intensity [N^2/s], 20 times below the offline filter's
 #: (``EstimatorConfig``): the lower layer feeds the force estimate back with up to 0.33 N m per
 #: N (wheels 2 and 4 of ``vehicle_weights``), so the observer's noise becomes torque noise.
-#: Measured on 16 Monte Carlo roads of the diagonal maneuver (D20): 2e4 (F_std 6.5 N) left
-#: 44 % within 5 cm and wheels spinning at the torque limit, 2e3 88 %, 5e2 (F_std 1.6 N) 94 %,
-#: 2e2 and 1e2 88 % (the estimate lags the force).
-LOOP_FORCE_RATE = 5e2
+#: Chosen on 48 Monte Carlo roads of the diagonal maneuver, 30 % with an ice patch (D20).
+LOOP_FORCE_RATE = 1e4
 
 #: Slip uncertainty [-] at which the lower layer feeds back half of the estimated slip error
-#: (``trust = s^2 / (s^2 + slip_std^2)``).
-SLIP_TRUST = 2e-3
+#: (``trust = s^2 / (s^2 + slip_std^2)``); chosen with ``LOOP_FORCE_RATE`` (D20).
+SLIP_TRUST = 5e-3
 
 #: The observer is designed for an encoder noise of at least this (rad/s): a noiseless
 #: encoder would ask for infinitely fast gains.
@@ -185,6 +183,9 @@ def _core(x0, traj, vehicle, road, ctrl, est, key, dt, num_steps, every, N, dtyp
     M = vh.force_map(vehicle)
     F_N_belief = ctrl.belief.F_N
     F_std = jnp.broadcast_to(gains.F_std, (N,))
+    # what a step may do to a wheel's spin: the torque limit and a tire force of 1.5 times the
+    # largest normal load, twice over (a physical step stays far inside: < 1 rad/s here)
+    spin_bound = (2.0 * dt * (ctrl.torque_limit + rs * 1.5 * jnp.max(road.F_N)) / vehicle.I_w)
 
     def field(z, T_fn, omega_noise):
         """Plant and observer: ``z = [x (6 + 2N), omega_hat (N), F_hat (N)]``."""
@@ -242,7 +243,10 @@ def _core(x0, traj, vehicle, road, ctrl, est, key, dt, num_steps, every, N, dtyp
         unlimited = partial(field, T_fn=partial(torque, limit=jnp.inf), omega_noise=om_noise)
         z_next = rosenbrock2_step(f, z, dt, J=jax.jacfwd(unlimited)(z))
         ok = jnp.all(jnp.isfinite(z_next))
-        z_next = jnp.where(ok, z_next, z)
+        # a finite step can still be garbage: the wheels' spin cannot change faster than the
+        # torque limit and the largest tire force allow (DIVERGED, D20)
+        sane = jnp.all(jnp.abs(z_next[6:6 + N] - x[6:6 + N]) <= spin_bound)
+        z_next = jnp.where(ok & sane, z_next, z)
         # the IMU reports each step's mean acceleration and yaw rate (delta-velocity and
         # delta-angle outputs): the tire forces move within a step, so a sample at its start
         # would integrate to a velocity that lags
@@ -262,7 +266,7 @@ def _core(x0, traj, vehicle, road, ctrl, est, key, dt, num_steps, every, N, dtyp
         rec = (x, t, ref.pose, torque(om_hat, F_hat), vh.outputs(x, vehicle, road).slip,
                cmd.F_ref, cmd.slip_ref, F_hat, slip_hat, slip_std, peaks.mean, peaks.limit,
                friction.peak_friction(local.coeffs), jnp.exp(bank.log_p), x_hat[:3], v, om_hat)
-        return (z_next, v_next, Pv_next, pose_next, bank), (rec, ok)
+        return (z_next, v_next, Pv_next, pose_next, bank), (rec, ok, sane)
 
     x0 = jnp.asarray(x0, dtype)
     state0 = vh.unpack(x0)
@@ -271,11 +275,13 @@ def _core(x0, traj, vehicle, road, ctrl, est, key, dt, num_steps, every, N, dtyp
     Pv0 = jnp.asarray(est.observer.velocity_std0, dtype) ** 2 * jnp.eye(2, dtype=dtype)
     bank0 = fe.bank_init(est.bank, est.surfaces, N, dtype)
     carry0 = (z0, v0, Pv0, state0.pose, bank0)
-    _, (recs, ok) = jax.lax.scan(step, carry0, jnp.arange(num_steps + 1))
+    _, (recs, ok, sane) = jax.lax.scan(step, carry0, jnp.arange(num_steps + 1))
     (x, t, ref, T, slip, F_ref, slip_ref, F_hat, slip_hat, slip_std, peak_mean, peak_limit,
      peak_true, prob, pose_hat, v_hat, om_hat) = recs
     # the scan ran one extra step to record the last sample; its state update is discarded
-    status = jnp.where(jnp.all(ok[:-1]), 0, int(RunStatus.NONFINITE)).astype(jnp.int32)
+    status = (jnp.where(jnp.all(ok[:-1]), 0, int(RunStatus.NONFINITE))
+              + jnp.where(jnp.all(sane[:-1] | ~ok[:-1]), 0, int(RunStatus.DIVERGED))
+              ).astype(jnp.int32)
     run = VehicleRun(t=t, x=x, ref=ref, torque=T, slip=slip, F_ref=F_ref, slip_ref=slip_ref,
                      status=status)
     trace = EstimatedTrace(F_hat=F_hat, F_std=jnp.broadcast_to(F_std, F_hat.shape),

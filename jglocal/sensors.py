@@ -8,7 +8,7 @@ on the simulation's time grid) into what its sensors would report:
 =================  =====================================  ===========  ======  ==========
 sensor             measures                               noise (std)  bias    period
 =================  =====================================  ===========  ======  ==========
-``encoder``        wheel spins ``omega_i`` [rad/s]        0.05         0       2 ms
+``encoder``        wheel spins ``omega_i`` [rad/s]        0.01         0       2 ms
 ``torque``         motor torques ``T_i`` from current     0.05 N m     0       2 ms
 ``imu_accel``      body-frame acceleration [m/s^2], 2     0.05         0       2 ms
 ``imu_yaw_rate``   yaw rate ``phi_dot`` [rad/s]           0.005        0       2 ms
@@ -16,11 +16,14 @@ sensor             measures                               noise (std)  bias    p
 =================  =====================================  ===========  ======  ==========
 
 (:func:`default_sensors`; the values are typical of a small platform, assumed, not measured:
-a 1,000-line encoder differenced at 500 Hz, a current-sensed torque, a MEMS IMU, optical-flow
-odometry at 100 Hz.) Each sensor samples at its own period, which must be a whole number of
-simulation steps, and holds its last sample in between (zero-order hold); ``fresh`` says at
-which steps a new sample arrived. Noise is Gaussian, independent per sample and channel, drawn
-from a ``jax.random`` key: one key gives one realization, reproducibly.
+a 1,000-line quadrature encoder on the motor of a 20:1 geared drive, differenced at 500 Hz
+(one count is 0.79 rad/s at the motor, a quantization std of 0.23 rad/s, 0.011 rad/s at the
+wheel; a wheel-side encoder of that resolution would be 20 times noisier, and the closed loop on
+estimates needs the geared one, docs/design.md#D20), a current-sensed torque, a MEMS IMU,
+optical-flow odometry at 100 Hz.) Each sensor samples at its own period, which must be a whole
+number of simulation steps, and holds its last sample in between (zero-order hold); ``fresh``
+says at which steps a new sample arrived. Noise is Gaussian, independent per sample and
+channel, drawn from a ``jax.random`` key: one key gives one realization, reproducibly.
 
 :func:`check_sensors` validates a configuration in Python (negative or non-finite noise, a
 non-finite bias, a period that is not a positive whole number of steps), naming the quantity;
@@ -85,7 +88,7 @@ class Measurements(NamedTuple):
 
 def default_sensors() -> Sensors:
     """The table of the module docstring (assumed values, D19)."""
-    return Sensors(encoder=SensorSpec(0.05, 0.0, 2e-3), torque=SensorSpec(0.05, 0.0, 2e-3),
+    return Sensors(encoder=SensorSpec(0.01, 0.0, 2e-3), torque=SensorSpec(0.05, 0.0, 2e-3),
                    imu_accel=SensorSpec(0.05, 0.0, 2e-3),
                    imu_yaw_rate=SensorSpec(0.005, 0.0, 2e-3),
                    body_velocity=SensorSpec(0.02, 0.0, 1e-2))
