@@ -23,6 +23,9 @@ from tuning.scenarios import sample_scenarios
 ROOT = Path(__file__).resolve().parents[1]
 COUNT = 16  # Monte Carlo scenarios in the quick run (the named ones run alongside)
 SEED = 3
+#: The stated margin (docs/design.md#D20): the estimated belief's fractions within tolerance
+#: (position, and position with heading) are at most this far below the nominal belief's.
+MARGIN = 0.02
 
 
 def run_script(name: str, *args: str, timeout: int = 600) -> subprocess.CompletedProcess:
@@ -125,6 +128,32 @@ def test_monte_carlo_surface_changes_and_belief_comparison(mc):
     data = np.load(out / "mc_metrics.npz")
     slip_true = data["vehicle_weights__true__peak_slip"]
     assert np.median(slip_true[patched]) > np.median(slip_true[~patched])
+
+
+def assert_within_margin(summary) -> None:
+    runs = {r["belief"]: r for r in summary["runs"]}
+    est, nominal = runs["estimated"], runs["nominal"]
+    for key in ("fraction_within_tol", "fraction_within_pose_tol"):
+        assert est[key] >= nominal[key] - MARGIN, (key, est[key], nominal[key])
+
+
+def test_monte_carlo_estimated_belief_within_the_margin_of_the_nominal(mc):
+    assert_within_margin(mc[2])
+
+
+@pytest.mark.slow
+def test_monte_carlo_estimated_belief_margin_at_full_scale(tmp_path):
+    """The margin on 256 full-scale scenarios (the diagonal maneuver at time scale 1, a quarter
+    with an ice patch): the quick run's compressed maneuver is too gentle to separate the
+    beliefs. About 60 s."""
+    proc = run_script("monte_carlo.py", "--out", str(tmp_path), "--count", "256", "--seed", "11",
+                      "--belief", "all", "--patch-fraction", "0.25", "--time-scale", "1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads((tmp_path / "mc_summary.json").read_text())
+    assert_within_margin(summary)
+    runs = {r["belief"]: r for r in summary["runs"]}
+    # and the run is one where the beliefs differ: the nominal loses the heading somewhere
+    assert runs["nominal"]["fraction_within_pose_tol"] < runs["true"]["fraction_within_pose_tol"]
 
 
 def test_monte_carlo_npz_matches_summary_and_seed(mc):
