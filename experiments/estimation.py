@@ -18,7 +18,8 @@ and three beliefs:
 
 Writes to ``--out``:
 
-* ``estimation.json``: per case and belief every :class:`jglocal.closed_loop.RunMetrics` field;
+* ``estimation.json``: per case and belief every :class:`jglocal.closed_loop.RunMetrics` field
+  and the run's status (the estimated loop may flag ``DIVERGED``: a step it refused, D20);
   for the estimated runs, per wheel and per stretch of constant surface, the convergence time of
   the bank's peak estimate (first time its posterior mean is within 25 % of the true peak, and
   the fraction of the rest of the stretch it stays there) and of the controller's limit (first
@@ -219,11 +220,11 @@ def main(argv=None) -> int:
     common.write_json(args.out / "estimation.json", result)
     common.write_csv(args.out / "estimation.csv", table)
     print(f"{'case':16} {'belief':10} {'max path error':>15} {'final':>9} {'max heading':>12} "
-          f"{'peak slip':>10}")
+          f"{'peak slip':>10}  status")
     for row in table:
         print(f"{row['case']:16} {row['belief']:10} {row['max_path_error'] * 1e3:12.1f} mm "
               f"{row['final_error'] * 1e3:6.1f} mm {row['max_heading_error']:9.3f} rad "
-              f"{row['peak_slip']:10.3f}")
+              f"{row['peak_slip']:10.3f}  {cl.RunStatus.describe(row['status'])}")
     for case, record in result["cases"].items():
         print(f"{case}: convergence of the bank's peak (posterior mean within "
               f"{WITHIN:.0%} of the truth), per wheel and stretch:")

@@ -337,7 +337,9 @@ def test_estimation_experiment_numbers_hang_together(estimation_run):
     for case, record in result["cases"].items():
         for belief in ("known", "estimated", "nominal"):
             m = record[belief]
-            assert m["status"] == 0, (case, belief)
+            # the estimated loop may refuse a step (DIVERGED, D20); nothing else may fail
+            allowed = (0, int(cl.RunStatus.DIVERGED)) if belief == "estimated" else (0,)
+            assert m["status"] in allowed, (case, belief, m["status"])
             assert 0 <= m["rms_path_error"] <= m["max_path_error"] < 5.0, (case, belief)
         for c in record["convergence"]:
             assert c["t_start"] < c["t_end"] and c["true_peak"] > 0
