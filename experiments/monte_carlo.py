@@ -281,10 +281,9 @@ def estimated_batch(x0, traj, chassis, keys, roads, ctrl, *, beliefs, dt, num_st
     """The estimated belief's metrics (:func:`jglocal.estimated_loop.estimated_metrics`): the
     controller's own belief (the nominal road) gives only its static loads; the curves come
     from its friction bank. Not sharded over devices (it runs on the first)."""
-    metrics, status = estimated_loop.estimated_metrics(
-        x0, traj, chassis, roads, ctrl, keys, dt=dt, num_steps=num_steps,
-        chunk_size=chunk_size, progress=progress)
-    return metrics, closed_loop._flag_step(status, ctrl, dt)
+    return estimated_loop.estimated_metrics(x0, traj, chassis, roads, ctrl, keys, dt=dt,
+                                            num_steps=num_steps, chunk_size=chunk_size,
+                                            progress=progress)
 
 
 def quantiles(values: np.ndarray) -> dict:
@@ -568,6 +567,7 @@ def main(argv=None) -> int:
     if not main_process:  # process 0 writes the outputs
         return 0
 
+    comparison = compare_beliefs(summaries)
     write_npz(args.out / "mc_metrics.npz", scenarios, mu_peak, named_names, runs, count,
               patched)
     total_s = time.perf_counter() - t_start
@@ -575,12 +575,12 @@ def main(argv=None) -> int:
         "config": run_config(args, cfg, named_names, beliefs, ctrls, duration, num_steps, dt),
         "wall_time_s": total_s, "compile_s": compile_s, "devices": devices,
         "processes": jax.process_count(), "runs": summaries,
-        "belief_comparison": compare_beliefs(summaries)})
+        "belief_comparison": comparison})
     write_csv(args.out / "mc_summary.csv", summaries)
     plot_distributions(runs, args.tol, args.out / "mc_distributions.png")
     plot_friction(runs, mu_peak[:count], args.tol, args.out / "mc_friction.png")
     print_table(summaries, args.tol, args.tol_heading)
-    for row in compare_beliefs(summaries):
+    for row in comparison:
         print(f"{row['controller']}: estimated against {row['estimated_vs']} belief: within tol "
               f"{row['within_tol_pp']:+.1f} pp, with heading {row['within_pose_tol_pp']:+.1f} pp,"
               f" median max path error x{row['median_max_path_error_ratio']:.2f}")

@@ -76,8 +76,9 @@ class RunStatus(StatusFlags):
     DESIGN_FAILED = 2
     #: ``dt * (fastest lower-layer pole) > MAX_STEP_RATIO``: the results are not trusted.
     STEP_TOO_LONG = 4
-    #: A step changed a wheel's spin by more than the torque limit and twice the largest tire
-    #: force could in two steps (an integrator failure, not physics); it was not taken.
+    #: A step changed a wheel's spin by more than twice what the torque limit and a tire force
+    #: of 1.5 times the largest normal load could in one step (an integrator failure, not
+    #: physics); it was not taken.
     #: Checked by :mod:`jglocal.estimated_loop` (docs/design.md#D20).
     DIVERGED = 8
 

@@ -47,8 +47,10 @@ from jglocal.closed_loop import (
     RunMetrics,
     RunStatus,
     VehicleRun,
+    _batch_size,
     _check,
     _check_time,
+    _chunk,
     _flag_step,
     num_steps_for,
     run_metrics,
@@ -164,12 +166,10 @@ def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Esti
     sensor model ``est.sensors`` are Python numbers (they fix the sample periods); everything
     else may be traced. Pure; vmappable over roads, keys and controllers; differentiable in
     every float leaf."""
-    every = dict(zip(sn.Sensors._fields, _statics(est, dt), strict=True))
-    return _core(x0, traj, vehicle, road, ctrl, est, key, jnp.asarray(dt, dtype=float),
-                 num_steps, every, road.F_N.shape[0], jnp.asarray(dt, dtype=float).dtype)
-
-
-def _core(x0, traj, vehicle, road, ctrl, est, key, dt, num_steps, every, N, dtype):
+    every = dict(zip(sn.Sensors._fields, _sample_steps(est, dt), strict=True))
+    N = road.F_N.shape[0]
+    dt = jnp.asarray(dt, dtype=float)
+    dtype = dt.dtype
     s = est.sensors
     keys = dict(zip(sn.Sensors._fields, jax.random.split(key, len(sn.Sensors._fields)),
                     strict=True))
@@ -308,9 +308,9 @@ def check_estimation(est: Estimation, dt: float) -> None:
     fe.check_bank(est.bank, est.surfaces)
 
 
-def _statics(est: Estimation, dt: float) -> tuple:
-    every = tuple(sn.steps_per_sample(spec.period, dt) for spec in est.sensors)
-    return every
+def _sample_steps(est: Estimation, dt: float) -> tuple:
+    """Steps per sample of each sensor (static: they fix which steps draw new noise)."""
+    return tuple(sn.steps_per_sample(spec.period, dt) for spec in est.sensors)
 
 
 @partial(jax.jit, static_argnums=(6, 7, 9))
@@ -320,8 +320,8 @@ def _simulate(x0, traj, vehicle, road, ctrl, est_arrays, num_steps, est_static, 
 
 
 class _Static(NamedTuple):
-    """The sensor model is static (its noise levels set shapes of nothing, but are read as
-    Python floats); the rest of :class:`Estimation` travels as arrays."""
+    """The sensor model as a hashable static argument (its periods and noise levels are read as
+    Python numbers); the rest of :class:`Estimation` travels as arrays."""
 
     sensors: sn.Sensors
 
@@ -364,31 +364,37 @@ def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys:
                       progress=None) -> tuple[RunMetrics, Array]:
     """``(RunMetrics [B], status [B])`` (numpy) of the estimated belief on a batch of roads
     ``[B, N]`` with one key per scenario (``keys [B]``), vmapped in chunks of ``chunk_size``
-    (metrics only, so memory stays flat; the last chunk is padded). ``progress(done, total)``
-    is called after each chunk."""
+    (metrics only, so memory stays flat; the last chunk is padded), validated and flagged
+    (``STEP_TOO_LONG``) as :func:`jglocal.closed_loop.simulate_many` does.
+    ``progress(done, total)`` is called after each chunk."""
     est = Estimation.default() if est is None else est
     _check_time(traj, dt)
     if num_steps is None:
         num_steps = num_steps_for(traj, dt)
-    B = int(np.shape(roads.F_N)[0])
-    road0 = jax.tree_util.tree_map(lambda a: a[0], roads)
-    _check(x0, traj, vehicle, road0, ctrl, dt, num_steps, 1)
+    B = _batch_size(roads, "roads")
+    _check(x0, traj, vehicle, jax.tree_util.tree_map(lambda a: a[0], roads), ctrl, dt,
+           num_steps, 1)
     check_estimation(est, dt)
     if np.shape(keys)[0] != B:
         raise ValueError(f"keys must have one key per road ({B}), got {np.shape(keys)[0]}")
+    if int(chunk_size) < 1:
+        raise ValueError(f"chunk_size must be >= 1, got {chunk_size!r}")
     arrays, static = _split(est)
     chunk = min(int(chunk_size), B)
-    out = []
+    metrics, status = [], []
     for start in range(0, B, chunk):
-        idx = np.arange(start, start + chunk) % B  # the last chunk is padded by wrapping
-        r = jax.tree_util.tree_map(lambda a, i=idx: a[i], roads)
-        out.append(jax.device_get(_metrics_chunk(x0, traj, vehicle, r, ctrl, arrays,
-                                                 num_steps, static, keys[idx], float(dt))))
+        n = min(chunk, B - start)
+        # the last chunk is padded (closed_loop's padding; keys by repeating the first)
+        k = keys[start:start + n]
+        k = jnp.concatenate([k, jnp.repeat(k[:1], chunk - n, axis=0)]) if n < chunk else k
+        m, st = _metrics_chunk(x0, traj, vehicle, _chunk(roads, start, chunk), ctrl, arrays,
+                               num_steps, static, k, float(dt))
+        metrics.append(jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[:n], m))
+        status.append(np.asarray(st)[:n])
         if progress is not None:
-            progress(min(start + chunk, B), B)
-    metrics = jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:B], *[m for m, _ in out])
-    status = np.concatenate([s for _, s in out])[:B]
-    return metrics, status
+            progress(start + n, B)
+    merged = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *metrics)
+    return merged, _flag_step(np.concatenate(status), ctrl, dt)
 
 
 @partial(jax.jit, static_argnums=(6, 7, 9))

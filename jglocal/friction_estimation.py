@@ -93,9 +93,10 @@ def bank_surfaces(names=None) -> friction.Burckhardt:
 
 
 def check_bank(config: BankConfig, surfaces: friction.Burckhardt) -> None:
-    """Raise ``ValueError`` naming the field unless ``memory``, ``correlation_time`` and
-    ``model_std`` are finite and > 0, ``confidence`` finite and >= 0, and the prior (if any)
-    ``[K]``, finite, >= 0 and not all zero."""
+    """Raise ``ValueError`` naming the field unless ``memory``, ``correlation_time``,
+    ``model_std`` and ``slip_gate`` are finite and > 0, ``probe`` and ``probe_step`` finite and
+    >= 0, ``quantile`` in (0, 0.5), and the prior (if any) ``[K]``, finite, >= 0 and not all
+    zero."""
     K = int(np.shape(surfaces.c1)[0])
     if is_concrete(config.quantile):
         q = np.asarray(config.quantile, dtype=float)

@@ -184,21 +184,28 @@ def check_road(road: Road, num_wheels: int = 4, name: str = "road") -> None:
     """Shapes ``[N]``; friction coefficients finite with ``c1, c2 > 0``, ``c3 >= 0``; normal
     loads ``>= 0`` (a lifted wheel, ``F_N = 0``, is allowed: it transmits no force); ``tau > 0``.
     ``name`` prefixes the errors (``"controller.belief"`` for the controller's road)."""
-    for field, value in (("F_N", road.F_N), ("tau", road.tau),
-                         *((f"coeffs.{k}", v) for k, v in zip(
-                             friction.Burckhardt._fields, road.coeffs, strict=True))):
+    for field, value in (("F_N", road.F_N), ("tau", road.tau)):
         if tuple(np.shape(value)) != (num_wheels,):
             raise ValueError(f"{name}.{field} must have shape ({num_wheels},), got "
                              f"{np.shape(value)}")
-    if not is_concrete(road):
-        return
-    _finite_positive(f"{name}.F_N (normal load)", road.F_N, allow_zero=True)
-    _finite_positive(f"{name}.tau (tire relaxation time)", road.tau)
-    _finite_positive(f"{name}.coeffs.c1", road.coeffs.c1)
-    _finite_positive(f"{name}.coeffs.c2", road.coeffs.c2)
-    _finite_positive(f"{name}.coeffs.c3", road.coeffs.c3, allow_zero=True)
+    _check_curves(road.coeffs, num_wheels, f"{name}.coeffs")
+    if is_concrete(road):
+        _finite_positive(f"{name}.F_N (normal load)", road.F_N, allow_zero=True)
+        _finite_positive(f"{name}.tau (tire relaxation time)", road.tau)
     if road.patch is not None:
         check_patch(road.patch, num_wheels, name=f"{name}.patch")
+
+
+def _check_curves(coeffs: friction.Burckhardt, num_wheels: int, name: str) -> None:
+    """Per-wheel Burckhardt coefficients: shapes ``[N]``; ``c1, c2 > 0``, ``c3 >= 0``."""
+    for k, v in zip(friction.Burckhardt._fields, coeffs, strict=True):
+        if tuple(np.shape(v)) != (num_wheels,):
+            raise ValueError(f"{name}.{k} must have shape ({num_wheels},), got {np.shape(v)}")
+    if not is_concrete(coeffs):
+        return
+    _finite_positive(f"{name}.c1", coeffs.c1)
+    _finite_positive(f"{name}.c2", coeffs.c2)
+    _finite_positive(f"{name}.c3", coeffs.c3, allow_zero=True)
 
 
 def check_patch(patch: Patch, num_wheels: int = 4, name: str = "road.patch") -> None:
@@ -206,19 +213,13 @@ def check_patch(patch: Patch, num_wheels: int = 4, name: str = "road.patch") -> 
     if not isinstance(patch, Patch):
         raise TypeError(f"{name} must be a jglocal.vehicle.Patch or None, got "
                         f"{type(patch).__name__}")
-    for k, v in zip(friction.Burckhardt._fields, patch.coeffs, strict=True):
-        if tuple(np.shape(v)) != (num_wheels,):
-            raise ValueError(f"{name}.coeffs.{k} must have shape ({num_wheels},), got "
-                             f"{np.shape(v)}")
+    _check_curves(patch.coeffs, num_wheels, f"{name}.coeffs")
     for k in ("x_start", "x_end"):
         if np.ndim(getattr(patch, k)) != 0:
             raise ValueError(f"{name}.{k} must be a scalar, got shape "
                              f"{np.shape(getattr(patch, k))}")
     if not is_concrete(patch):
         return
-    _finite_positive(f"{name}.coeffs.c1", patch.coeffs.c1)
-    _finite_positive(f"{name}.coeffs.c2", patch.coeffs.c2)
-    _finite_positive(f"{name}.coeffs.c3", patch.coeffs.c3, allow_zero=True)
     a, b = float(patch.x_start), float(patch.x_end)
     if not (np.isfinite(a) and np.isfinite(b)):
         raise ValueError(f"{name}.x_start and x_end must be finite (put an unused patch far "
