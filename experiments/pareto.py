@@ -30,6 +30,7 @@ import jglocal  # noqa: E402
 from tuning import objectives, train  # noqa: E402
 from tuning import requirements as rq  # noqa: E402
 from tuning.config import ScenarioConfig, TunerConfig  # noqa: E402
+from tuning.parametrize import init_params  # noqa: E402
 
 #: metric -> (the ObjectiveConfig weight that pulls on it, axis label)
 METRICS = {"rise_time_ms": ("rise_weight", "rise time (ms)"),
@@ -52,9 +53,10 @@ def point(problem_cfg: TunerConfig, x: str, y: str, w: float | None) -> TunerCon
     return problem_cfg.replace(objective=dataclasses.replace(o, **changes))
 
 
-def measure(objective, weights, x: str, y: str) -> tuple[float, float]:
-    """Held-out medians of the worst wheel class and signal of metrics ``x`` and ``y``."""
-    batch, nominal = objective.exact(weights)
+def measure(objective, params, x: str, y: str) -> tuple[float, float]:
+    """Held-out medians of the worst wheel class and signal of metrics ``x`` and ``y`` of the
+    tunable parameters ``params``."""
+    batch, nominal = objective.exact(params)
     return tuple(float(rq.value_of(rq.Requirement(m, 0.0, "max", over="median"), batch,
                                    nominal)) for m in (x, y))
 
@@ -66,12 +68,13 @@ def sweep(cfg: TunerConfig, x: str, y: str, balances) -> list[dict]:
         run_cfg = point(cfg, x, y, w)
         objective = objectives.build(run_cfg)
         result = train.fit(run_cfg, objective, progress=False)
-        vx, vy = measure(objective, train.tuned_weights(result), x, y)
+        vx, vy = measure(objective, result.best_params, x, y)
         rows.append({"balance": w, "label": "default tuned" if w is None else f"w = {w:g}",
                      x: vx, y: vy, "best_loss": result.best_loss})
         print(f"{rows[-1]['label']:>14}: {x} {vx:10.4g}   {y} {vy:10.4g}", flush=True)
     for name in ("fig4", "fig5"):
-        vx, vy = measure(objective, jglocal.paper_weights(name), x, y)
+        vx, vy = measure(objective, init_params(jglocal.paper_weights(name),
+                                                objective.problem.spec), x, y)
         rows.append({"balance": None, "label": f"paper {name}", x: vx, y: vy,
                      "best_loss": None})
     return rows

@@ -211,6 +211,31 @@ def test_cli_vehicle_objective_end_to_end(tmp_path):
     assert "vehicle" in (out / "config.toml").read_text()
 
 
+@pytest.mark.slow
+def test_cli_tunes_the_estimator_rates_with_the_weights(tmp_path):
+    """``belief = "estimated"`` end to end: the estimator's rates move with the weights, and
+    gains.json reports them (tuned = the checkpoint's best, in log coordinates) with the
+    sensor model the loop ran on."""
+    cfg = tmp_path / "est.toml"
+    cfg.write_text('no_regret = false\n[vehicle]\nbelief = "estimated"\n'
+                   '[sensors]\nencoder_noise = 0.02\n'
+                   '[optimizer]\nschedule = "constant"\nlearning_rate = 0.05\n')
+    out = tmp_path / "run"
+    code = cli.main(["--objective", "vehicle", "--config", str(cfg), "--steps", "3",
+                     "--scenarios", "2", "--heldout", "4", "--out", str(out), "--quiet"])
+    assert code == 0
+    gains = json.loads((out / "gains.json").read_text())
+    est = gains["estimator"]
+    assert est["tuned_with_weights"] is True
+    assert est["sensors"]["encoder"]["noise"] == pytest.approx(0.02)
+    best = np.load(out / "checkpoint.npz")["best_3"]
+    np.testing.assert_allclose([est["tuned"]["force_rate"], est["tuned"]["bank_memory"]],
+                               np.exp(best), rtol=1e-12)
+    assert est["tuned"]["force_rate"] != pytest.approx(est["initial"]["force_rate"], rel=1e-3)
+    assert {r["weights"] for r in gains["heldout_summary"]} == {"initial", "fig4", "tuned"}
+    assert (out / "paths.png").stat().st_size > 100
+
+
 @pytest.mark.parametrize("name", ["vehicle", "fig4"])
 def test_spectral_radius_estimate_bounds_the_step_ratio(name):
     """The objective's smooth bound on the design closed loop's spectral radius is an upper
@@ -236,3 +261,143 @@ def test_objective_reports_the_step_ratio(problem, value_and_grad):
     ctrl = closed_loop.make_controller(initial_weights(cfg), setup.nominal_road)
     exact = closed_loop.step_ratio(ctrl, cfg.vehicle.dt)
     assert exact <= float(aux.step_ratio) <= 1.15 * exact
+
+
+# --------------------------------------------------------------------- the estimated belief
+#: A gentle straight (0.1 m in 0.5 s, 0.1 s hold: 300 steps) on dry concrete and wet asphalt,
+#: where the maneuver is feasible: on ice the wheels spin whatever the controller does, and
+#: the loss of a spinning wheel is too rough for finite differences to follow.
+EST_TRAJ = dict(distance=0.1, duration=0.5, hold=0.1)
+
+
+@pytest.fixture(scope="module")
+def estimated():
+    from tuning.objectives import vehicle as vo
+
+    cfg = make_cfg(vehicle={"belief": "estimated"})
+    objective = objectives.build(cfg)
+    p = objective.problem
+    setup = vehicle_setup(cfg, p.nominal.vehicle)._replace(
+        traj=trajectory.straight(**EST_TRAJ), num_steps=300)
+    F_N = static_load(p.nominal)
+    batch = jax.tree_util.tree_map(
+        lambda *a: jnp.stack(a), *(jglocal.friction.scenario(s, F_N=F_N)
+                                   for s in ("dry_concrete", "wet_asphalt")))
+
+    def f(params):
+        loss, (aux, _) = vo.vehicle_loss(params, batch, p, setup)
+        return loss, aux
+
+    return dict(cfg=cfg, problem=p, setup=setup, batch=batch, vo=vo,
+                value_and_grad=jax.jit(jax.value_and_grad(f, has_aux=True)),
+                value=jax.jit(lambda q: f(q)[0]))
+
+
+def test_estimated_belief_starts_from_the_default_estimator_rates(estimated):
+    from jglocal import estimated_loop as el
+
+    est = np.asarray(estimated["problem"].initial_params.est)
+    np.testing.assert_allclose(np.exp(est), [el.LOOP_FORCE_RATE,
+                                             el.Estimation.default().bank.memory])
+    # without tune_estimator the start carries no estimator leaves: only the weights are tuned
+    off = objectives.build(make_cfg(vehicle={"belief": "estimated", "tune_estimator": False}))
+    assert off.problem.initial_params.est is None
+    # the other beliefs carry none either
+    assert objectives.build(make_cfg()).problem.initial_params.est is None
+
+
+def test_estimated_objective_at_the_default_rates_is_the_untuned_estimator(estimated):
+    """The loss with ``est`` at the default rates equals the loss with no ``est`` at all (the
+    estimator's defaults), and moving a rate moves the loss."""
+    p, value = estimated["problem"], estimated["value"]
+    with_est = float(value(p.initial_params))
+    without = float(value(p.initial_params._replace(est=None)))
+    assert with_est == pytest.approx(without, rel=1e-12)
+    moved = p.initial_params._replace(est=p.initial_params.est + jnp.asarray([1.0, 0.0]))
+    assert abs(float(value(moved)) - with_est) > 1e-6 * with_est
+
+
+def test_estimated_objective_gradient_in_the_estimator_rates_matches_central_differences(
+        estimated):
+    """The gradient reaches the estimator's rates through the noisy loop (one key shared by
+    the training scenarios): each component against a central difference (h = 1e-4 in log
+    rate), and the weights' part along a random direction (5-point stencil, h = 1e-2)."""
+    p, vg, value = estimated["problem"], estimated["value_and_grad"], estimated["value"]
+    params0 = p.initial_params
+    (loss, aux), grads = vg(params0)
+    assert np.isfinite(float(loss)) and int(aux.failed) == 0
+    h = 1e-4
+    for i in range(2):
+        e = jnp.zeros(2).at[i].set(h)
+        fd = (float(value(params0._replace(est=params0.est + e)))
+              - float(value(params0._replace(est=params0.est - e)))) / (2 * h)
+        assert abs(float(grads.est[i])) > 1e-8
+        assert float(grads.est[i]) == pytest.approx(fd, rel=1e-3)
+    weights_only = params0._replace(est=None)
+    flat0, unravel = jax.flatten_util.ravel_pytree(weights_only)
+    direction = jax.random.normal(jax.random.PRNGKey(5), flat0.shape)
+    direction = direction / jnp.linalg.norm(direction)
+    analytic = float(jnp.dot(jax.flatten_util.ravel_pytree(grads._replace(est=None))[0],
+                             direction))
+    hw = 1e-2
+
+    def at(s):
+        return float(value(unravel(flat0 + s * direction)._replace(est=params0.est)))
+
+    fd = (-at(2 * hw) + 8 * at(hw) - 8 * at(-hw) + at(-2 * hw)) / (12 * hw)
+    assert analytic == pytest.approx(fd, rel=2e-2, abs=1e-8)
+
+
+def test_estimated_training_step_moves_the_rates_and_lowers_the_loss(estimated):
+    p, vg = estimated["problem"], estimated["value_and_grad"]
+    optimizer = train.make_optimizer(make_cfg(optimizer={"learning_rate": 0.02}).optimizer, 4)
+    state = train.init_state(p.initial_params, optimizer)
+    losses = []
+    for _ in range(4):
+        (loss, _), g = vg(state.params)
+        updates, opt_state = optimizer.update(g, state.opt_state, state.params)
+        state = state._replace(params=jax.tree_util.tree_map(jnp.add, state.params, updates),
+                               opt_state=opt_state)
+        losses.append(float(loss))
+    assert losses[-1] < losses[0]
+    assert np.all(np.abs(np.asarray(state.params.est - p.initial_params.est)) > 1e-3)
+
+
+def test_estimated_heldout_evaluation_runs_each_scenario_with_its_own_key_and_rates(
+        estimated):
+    """evaluate_weights under the estimated belief equals simulate_estimated scenario by
+    scenario, with the held-out key of its index and the given rates."""
+    from jglocal import estimated_loop as el
+
+    cfg, p, setup, vo = (estimated[k] for k in ("cfg", "problem", "setup", "vo"))
+    w = initial_weights(cfg)
+    rates = p.initial_params.est + jnp.asarray([0.5, -0.5])
+    res = vo.evaluate_weights(w, estimated["batch"], cfg, setup, p.nominal, estimator=rates)
+    keys = vo._heldout_keys(cfg, 2)
+    est = vo.estimation_of(p.initial_params._replace(est=rates), setup)
+    assert float(est.observer.force_rate) == pytest.approx(el.LOOP_FORCE_RATE * np.exp(0.5))
+    ctrl = closed_loop.make_controller(w, setup.nominal_road, design_plant=p.nominal,
+                                       torque_limit=cfg.robot.torque_limit)
+    for k in range(2):
+        sc = jax.tree_util.tree_map(lambda a, k=k: a[k], estimated["batch"])
+        road = jglocal.vehicle.road_from_scenario(sc, setup.tau)
+        run, _ = el.simulate_estimated(setup.x0, setup.traj, setup.vehicle, road, ctrl,
+                                       key=keys[k], est=est, dt=cfg.vehicle.dt,
+                                       num_steps=setup.num_steps)
+        m = closed_loop.run_metrics(run)
+        assert res["rms_path_error"][k] == pytest.approx(float(m.rms_path_error), rel=1e-9)
+        assert res["status"][k] == int(run.status)
+    assert res["rms_path_error"][0] != res["rms_path_error"][1]
+
+
+@pytest.mark.parametrize(("over", "named"), [
+    ({"sensors": {"encoder_period": 3e-3}}, "sensors.encoder_period"),
+    ({"sensors": {"body_velocity_noise": -0.1}}, "sensors.body_velocity_noise"),
+    ({"sensors": {"encoder_period": 0.0}}, "sensors.encoder_period"),
+    ({"vehicle": {"belief": "estimated", "dt": 3e-3}}, "sensors.encoder_period"),
+    ({"sensors": {"imu_period": 1e-3}}, "sensors.imu_period"),
+])
+def test_bad_sensor_config_names_the_key(over, named):
+    over = {**over, "vehicle": {"belief": "estimated", **over.get("vehicle", {})}}
+    with pytest.raises(ConfigError, match=named.replace(".", r"\.")):
+        make_cfg(**over)

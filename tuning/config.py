@@ -208,7 +208,10 @@ class VehicleConfig:
     """The closed-loop vehicle objective (``objective_kind = "vehicle"``,
     :mod:`tuning.vehicle_objective`): a maneuver of :mod:`jglocal.trajectory` simulated with
     step ``dt`` (s) on each scenario's road; the controller's friction ``belief`` is the
-    scenario's ``"true"`` road or the ``"nominal"`` dry one; ``torque_limit`` (N m).
+    scenario's ``"true"`` road, the ``"nominal"`` dry one, or ``"estimated"``: the controller
+    runs on the sensors of ``[sensors]`` and learns the road as it drives (docs/design.md#D20),
+    and with ``tune_estimator`` the observer's force rate and the friction bank's memory are
+    tuned with the weights; ``torque_limit`` (N m).
     Soft terms: RMS path error / ``path_scale_m``, RMS heading error / ``heading_scale_rad``,
     RMS torque / ``torque_scale``, each with its weight; hard term: soft peak of slip over the
     friction peak slip (temperature ``slip_temperature``) above ``slip_limit``, times
@@ -217,6 +220,7 @@ class VehicleConfig:
     maneuver: str = "diagonal"
     dt: float = 0.002
     belief: str = "true"
+    tune_estimator: bool = True
     path_weight: float = 1.0
     path_scale_m: float = 0.01
     heading_weight: float = 0.5
@@ -226,6 +230,42 @@ class VehicleConfig:
     slip_weight: float = 1.0
     slip_limit: float = 0.8
     slip_temperature: float = 0.05
+
+
+@dataclass(frozen=True)
+class SensorsConfig:
+    """What the robot measures, for ``vehicle.belief = "estimated"`` (docs/design.md#D19):
+    white-noise standard deviation, constant bias and sample period (s) of the wheel encoders
+    (rad/s), the body-velocity sensor (m/s, odometry or optical flow) and the IMU's yaw rate
+    (rad/s) and acceleration (m/s^2; noise only). In the closed loop the IMU reports every
+    step's mean, so its period is ``vehicle.dt``; the other periods must be whole multiples of
+    it. The estimators know the noise levels and subtract the biases (a calibration); a bias
+    they do not know is an API matter (:mod:`jglocal.sensors`)."""
+
+    encoder_noise: float = 0.01
+    encoder_bias: float = 0.0
+    encoder_period: float = 2e-3
+    imu_accel_noise: float = 0.05
+    imu_yaw_rate_noise: float = 0.005
+    imu_yaw_rate_bias: float = 0.0
+    body_velocity_noise: float = 0.02
+    body_velocity_bias: float = 0.0
+    body_velocity_period: float = 1e-2
+
+    def sensors(self, dt: float):
+        """The :class:`jglocal.sensors.Sensors` of this section at loop step ``dt`` (the
+        torque sensor, unused by the loop, keeps its default)."""
+        from jglocal import sensors as sn
+
+        torque = sn.default_sensors().torque
+        return sn.Sensors(
+            encoder=sn.SensorSpec(self.encoder_noise, self.encoder_bias, self.encoder_period),
+            torque=torque,
+            imu_accel=sn.SensorSpec(self.imu_accel_noise, 0.0, float(dt)),
+            imu_yaw_rate=sn.SensorSpec(self.imu_yaw_rate_noise, self.imu_yaw_rate_bias,
+                                       float(dt)),
+            body_velocity=sn.SensorSpec(self.body_velocity_noise, self.body_velocity_bias,
+                                        self.body_velocity_period))
 
 
 @dataclass(frozen=True)
@@ -260,6 +300,7 @@ class TunerConfig:
     scenarios: ScenarioConfig = field(default_factory=ScenarioConfig)
     objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    sensors: SensorsConfig = field(default_factory=SensorsConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
     optimizer: OptimizerConfig = field(default_factory=OptimizerConfig)
     #: ``[[requirements]]`` (:class:`tuning.requirements.Requirement`); none: the no-regret
@@ -285,6 +326,7 @@ _SECTIONS = {
     "scenarios": ScenarioConfig,
     "objective": ObjectiveConfig,
     "vehicle": VehicleConfig,
+    "sensors": SensorsConfig,
     "export": ExportConfig,
     "optimizer": OptimizerConfig,
 }
@@ -298,7 +340,7 @@ _CHOICES = {
     "optimizer.name": ("adam", "adamw", "sgd"),
     "optimizer.schedule": ("constant", "cosine", "warmup_cosine"),
     "vehicle.maneuver": ("straight", "diagonal", "rotate", "square"),
-    "vehicle.belief": ("true", "nominal"),
+    "vehicle.belief": ("true", "nominal", "estimated"),
 }
 
 _POSITIVE = {
@@ -310,6 +352,7 @@ _POSITIVE = {
     "optimizer.patience",
     "vehicle.dt", "vehicle.path_scale_m", "vehicle.heading_scale_rad", "vehicle.torque_scale",
     "vehicle.slip_limit", "vehicle.slip_temperature", "targets.fraction", "targets.slip",
+    "sensors.encoder_period", "sensors.body_velocity_period",
 }
 _NON_NEGATIVE = {
     "seed", "scenarios.load_transfer", "scenarios.named_fraction", "scenarios.heldout_seed_offset",
@@ -319,6 +362,8 @@ _NON_NEGATIVE = {
     "optimizer.warmup_steps", "optimizer.min_delta", "targets.force_N",
     "vehicle.path_weight", "vehicle.heading_weight",
     "vehicle.torque_weight", "vehicle.slip_weight",
+    "sensors.encoder_noise", "sensors.imu_accel_noise", "sensors.imu_yaw_rate_noise",
+    "sensors.body_velocity_noise",
 }
 
 
@@ -413,6 +458,17 @@ def _check_values(cfg: TunerConfig) -> None:
         raise ConfigError("scenarios.load_transfer must be < 0.5 (loads stay positive)")
     if not cfg.scenarios.named_fraction <= 1:
         raise ConfigError("scenarios.named_fraction must be <= 1")
+    if cfg.vehicle.belief == "estimated":
+        from jglocal import sensors as sn
+
+        try:
+            sn.check_sensors(cfg.sensors.sensors(cfg.vehicle.dt), cfg.vehicle.dt)
+        except ValueError as err:  # "encoder.period = ...": say it as the config's key
+            msg = str(err)
+            for name in ("encoder", "imu_accel", "imu_yaw_rate", "body_velocity"):
+                for what in ("noise", "bias", "period"):
+                    msg = msg.replace(f"{name}.{what}", f"sensors.{name}_{what}")
+            raise ConfigError(msg) from None
     from jglocal.export import check_export
 
     try:

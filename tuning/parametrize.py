@@ -45,11 +45,15 @@ class WeightSpec(NamedTuple):
 
 class TunableParams(NamedTuple):
     """q: ``[G, 4]`` log-diagonal (diag form) or ``[G, 4, 4]`` raw Cholesky factor (cholesky
-    form); log_R: ``[G]``; log_r: ``[4]`` = log of (r_g1, r_g2, r_pg1, r_pg2)."""
+    form); log_R: ``[G]``; log_r: ``[4]`` = log of (r_g1, r_g2, r_pg1, r_pg2); est: the logs of
+    the estimator's rates that are tuned with the weights (``vehicle.belief = "estimated"``,
+    :data:`tuning.objectives.vehicle.ESTIMATOR_NAMES`), or ``None`` (no leaves: nothing else
+    sees it)."""
 
     q: Array
     log_R: Array
     log_r: Array
+    est: Array | None = None
 
 
 def group_of_wheel(spec: WeightSpec) -> np.ndarray:
@@ -110,3 +114,4 @@ def param_names(spec: WeightSpec) -> list[str]:
     names += [f"log R_{g}" for g in labels]
     names += [f"log {n}" for n in GLOBAL_NAMES]
     return names
+

@@ -370,8 +370,6 @@ def judge(objective, result, evaluation, say=print) -> Judgement:
 
     Selecting on the held-out scenarios makes the verdict of a fallback optimistic by that
     choice (docs/design.md#D15)."""
-    from tuning.parametrize import to_weights
-
     problem = objective.problem
     reqs = exact_requirements(problem, evaluation)
     v = _verdict_of(reqs, evaluation)
@@ -382,7 +380,7 @@ def judge(objective, result, evaluation, say=print) -> Judgement:
     # than the tuned weights). Under no regret the initial weights meet every guard, so that
     # is the first candidate that meets them all.
     others = [(f"candidate {k + 2} by training loss ({loss:.4g})", params,
-               lambda p=params: objective.exact(to_weights(p, problem.spec)))
+               lambda p=params: objective.exact(p))
               for k, (loss, params) in enumerate(c for c in result.candidates
                                                  if c[1] is not result.best_params)]
     others.append(("the initial weights", result.initial_params,

@@ -98,7 +98,7 @@ class Objective(NamedTuple):
     progress: Callable[[dict], str]
     curves: tuple[tuple[str, str, float], ...]
     evaluate: Callable[..., Evaluation]
-    exact: Callable[[Weights], tuple[dict, dict]]
+    exact: Callable[[TunableParams], tuple[dict, dict]]
     report: Callable[..., tuple[str, ...]]
 
 

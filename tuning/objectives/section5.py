@@ -604,7 +604,7 @@ def build(problem: Problem) -> Objective:
                 ("overshoot_pct", "mean soft overshoot (10 %)", 0.1),
                 ("margin", "stability margin (10 rad/s)", 0.1)),
         evaluate=lambda result, say=print: _evaluate(problem, result, say),
-        exact=lambda weights: exact_values(problem, weights),
+        exact=lambda params: exact_values(problem, to_weights(params, problem.spec)),
         report=lambda out, result, ev: _report(problem, obj, Path(out), result, ev),
     )
     return obj

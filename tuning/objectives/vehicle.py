@@ -7,8 +7,16 @@ The same weights as the Section V objective (Q_i, R_i, r_g, r_pg through
 * the lower layer is designed once, on the nominal D8 plant at the Sec. V operating point, from
   the weights (a fixed design: the scheduled one redesigns inside the rollout and is left to
   evaluation, it is too costly to differentiate at every step);
-* each scenario runs the maneuver on its road, with the controller's belief either the true
-  road (``belief = "true"``: a friction estimator is assumed) or the nominal dry road;
+* each scenario runs the maneuver on its road, with the controller's belief the true road
+  (``belief = "true"``: a friction estimator is assumed), the nominal dry road, or
+  ``"estimated"``: the controller runs on the sensors of ``[sensors]`` and learns the road as
+  it drives (:mod:`jglocal.estimated_loop`, D20). With ``vehicle.tune_estimator`` the
+  estimator's own rates (:data:`ESTIMATOR_NAMES`: the force observer's random-walk intensity
+  and the friction bank's memory) are tuned with the weights, in log coordinates
+  (``TunableParams.est``). Training draws one noise realization (key ``seed``) that every
+  training scenario shares (common random numbers: the loss is a deterministic function of the
+  parameters, so Adam follows a gradient, not a sample of one, and a resumed run repeats);
+  the held-out evaluation draws a fresh key per scenario;
 * per scenario, smooth terms (all differentiable, no exact metric in the loss):
   ``path``: RMS position error / ``path_scale_m``; ``heading``: RMS heading error /
   ``heading_scale_rad``; ``slip``: soft peak (log-sum-exp over time and wheels) of
@@ -40,6 +48,7 @@ from jax import Array
 
 import jglocal
 from jglocal import closed_loop, friction, trajectory
+from jglocal import estimated_loop as el
 from jglocal.friction import Scenario
 from jglocal.hlqr import design_traced
 from jglocal.params import Plant, Vehicle, Weights, static_normal_load
@@ -51,9 +60,14 @@ from tuning.objectives import base
 from tuning.objectives.base import Evaluation, Objective, Problem, aggregate_of
 from tuning.parametrize import TunableParams, to_weights
 
+#: The estimator's rates tuned with the weights (``TunableParams.est``, logs, in this order):
+#: the force observer's random-walk intensity (N^2/s) and the friction bank's memory (s).
+ESTIMATOR_NAMES = ("force_rate", "bank_memory")
+
 __all__ = ["NAME", "INITIAL", "build", "VehicleAux", "VehicleTerms", "VehicleSetup",
            "vehicle_setup", "vehicle_loss", "spectral_radius_estimate", "VEHICLE_METRICS",
-           "NAMED_ROADS", "evaluate_weights", "vehicle_summary", "format_vehicle_table"]
+           "NAMED_ROADS", "evaluate_weights", "vehicle_summary", "format_vehicle_table",
+           "ESTIMATOR_NAMES", "estimation_of", "initial_estimator", "estimator_record"]
 
 NAME = "vehicle"
 INITIAL = "vehicle"  # jglocal.vehicle_weights(): scaled for the closed-loop vehicle
@@ -115,6 +129,7 @@ class VehicleSetup(NamedTuple):
     nominal_road: Road
     num_steps: int
     tau: float = 0.01
+    estimation: el.Estimation | None = None  # belief "estimated": sensors and default rates
 
 
 def vehicle_setup(cfg: TunerConfig, vehicle: Vehicle) -> VehicleSetup:
@@ -124,9 +139,46 @@ def vehicle_setup(cfg: TunerConfig, vehicle: Vehicle) -> VehicleSetup:
     traj = trajectory.maneuver(cfg.vehicle.maneuver)
     num_steps = closed_loop.num_steps_for(traj, cfg.vehicle.dt)
     tau = float(cfg.robot.tire_lag[0])
+    estimation = None
+    if cfg.vehicle.belief == "estimated":
+        estimation = el.Estimation.default()._replace(sensors=cfg.sensors.sensors(cfg.vehicle.dt))
+        el.check_estimation(estimation, cfg.vehicle.dt)
     return VehicleSetup(traj=traj, vehicle=vehicle, x0=rest_state(),
                         nominal_road=uniform_road(cfg.road.surface, vehicle, tau=tau),
-                        num_steps=num_steps, tau=tau)
+                        num_steps=num_steps, tau=tau, estimation=estimation)
+
+
+def initial_estimator(setup: VehicleSetup) -> Array:
+    """``TunableParams.est`` at the default rates (logs of :data:`ESTIMATOR_NAMES`)."""
+    est = setup.estimation
+    return jnp.log(jnp.asarray([est.observer.force_rate, est.bank.memory], dtype=float))
+
+
+def estimation_of(params: TunableParams | None, setup: VehicleSetup) -> el.Estimation:
+    """The :class:`~jglocal.estimated_loop.Estimation` the loop runs with: the setup's, with
+    the tuned rates of ``params.est`` where there are any (pure, differentiable)."""
+    est = setup.estimation
+    if params is None or params.est is None:
+        return est
+    rate, memory = jnp.exp(params.est[0]), jnp.exp(params.est[1])
+    return est._replace(observer=est.observer._replace(force_rate=rate),
+                        bank=est.bank._replace(memory=memory))
+
+
+def estimator_record(params: TunableParams | None, setup: VehicleSetup) -> dict:
+    """``{name: value}`` of :data:`ESTIMATOR_NAMES` for ``params`` (for gains.json)."""
+    est = estimation_of(params, setup)
+    return {"force_rate": float(est.observer.force_rate), "bank_memory": float(est.bank.memory)}
+
+
+def _training_key(cfg: TunerConfig) -> Array:
+    return jax.random.key(cfg.seed)
+
+
+def _heldout_keys(cfg: TunerConfig, count: int) -> Array:
+    """One noise key per held-out scenario (the nominal one riding first included)."""
+    seed = cfg.seed + cfg.scenarios.heldout_seed_offset
+    return jax.random.split(jax.random.fold_in(jax.random.key(seed), 1), count)
 
 
 def spectral_radius_estimate(A: Array, power: int = 64) -> Array:
@@ -161,13 +213,21 @@ def _soft_max(x: Array, temperature: float) -> Array:
 
 
 def _terms(weights: Weights, gain: Array, dstatus: Array, scenario: Scenario,
-           problem: Problem, setup: VehicleSetup) -> VehicleTerms:
+           problem: Problem, setup: VehicleSetup, params: TunableParams | None = None
+           ) -> VehicleTerms:
     vc = problem.config.vehicle
     road = road_from_scenario(scenario, setup.tau)
     belief = road if vc.belief == "true" else setup.nominal_road
     ctrl = _controller(weights, gain, problem.nominal, belief, problem.config)
-    run = closed_loop.simulate_core(setup.x0, setup.traj, setup.vehicle, road, ctrl,
-                                    jnp.asarray(vc.dt, dtype=float), 1, setup.num_steps, False)
+    if vc.belief == "estimated":  # the belief supplies only loads and tire lags
+        run, _ = el.simulate_estimated_core(setup.x0, setup.traj, setup.vehicle, road, ctrl,
+                                            estimation_of(params, setup),
+                                            _training_key(problem.config), vc.dt,
+                                            setup.num_steps)
+    else:
+        run = closed_loop.simulate_core(setup.x0, setup.traj, setup.vehicle, road, ctrl,
+                                        jnp.asarray(vc.dt, dtype=float), 1, setup.num_steps,
+                                        False)
     e = run.x[:, :2] - run.ref[:, :2]
     path = jnp.sqrt(jnp.mean(jnp.sum(e * e, axis=-1)) + 1e-12)
     dphi = run.x[:, 2] - run.ref[:, 2]
@@ -206,7 +266,7 @@ def vehicle_loss(params: TunableParams, scenarios: Scenario, problem: Problem,
     step_penalty = cfg.objective.penalty_weight * jax.nn.softplus(
         (ratio_dt - closed_loop.MAX_STEP_RATIO) / 0.05)
     t, nominal = base.split_nominal(jax.vmap(
-        lambda s: _terms(weights, gain, dstatus, s, problem, setup))(
+        lambda s: _terms(weights, gain, dstatus, s, problem, setup, params))(
         base.with_nominal_first(problem, scenarios)))
     hard, soft, values = base.requirement_penalty(problem, requirement_values(t),
                                              requirement_values(nominal), bounds)
@@ -239,10 +299,21 @@ def _eval_controller(weights: Weights, cfg: TunerConfig, setup: VehicleSetup,
 
 
 def evaluate_weights(weights: Weights, scenarios: Scenario, cfg: TunerConfig,
-                     setup: VehicleSetup, nominal: Plant, progress=None) -> dict:
+                     setup: VehicleSetup, nominal: Plant, progress=None,
+                     estimator: Array | None = None) -> dict:
     """Exact metrics of ``cfg.vehicle``'s maneuver for each scenario: a dict of numpy ``[S]``
-    arrays (the :class:`~jglocal.closed_loop.RunMetrics` fields and ``status``)."""
+    arrays (the :class:`~jglocal.closed_loop.RunMetrics` fields and ``status``). Under the
+    estimated belief the loop runs with the rates ``estimator`` (``TunableParams.est``; none:
+    the defaults) and one noise key per scenario (:func:`_heldout_keys`)."""
     roads = jax.vmap(lambda sc: road_from_scenario(sc, setup.tau))(scenarios)
+    if cfg.vehicle.belief == "estimated":
+        count = int(np.shape(scenarios.lam0)[0])
+        metrics, status = el.estimated_metrics(
+            setup.x0, setup.traj, setup.vehicle, roads,
+            _eval_controller(weights, cfg, setup, nominal), _heldout_keys(cfg, count),
+            est=_estimation_at(estimator, setup), dt=cfg.vehicle.dt,
+            num_steps=setup.num_steps, progress=progress)
+        return {**metrics._asdict(), "status": status}
     metrics, status = closed_loop.simulate_many(
         setup.x0, setup.traj, setup.vehicle, roads,
         _eval_controller(weights, cfg, setup, nominal), dt=cfg.vehicle.dt,
@@ -286,20 +357,28 @@ def format_vehicle_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def evaluate_with_nominal(problem: Problem, setup: VehicleSetup, weights: Weights
-                          ) -> tuple[dict, dict]:
+def _estimation_at(estimator: Array | None, setup: VehicleSetup) -> el.Estimation:
+    if estimator is None:
+        return setup.estimation
+    zero = jnp.zeros(3)
+    return estimation_of(TunableParams(zero, zero, zero, jnp.asarray(estimator)), setup)
+
+
+def evaluate_with_nominal(problem: Problem, setup: VehicleSetup, weights: Weights,
+                          estimator: Array | None = None) -> tuple[dict, dict]:
     """:func:`evaluate_weights` on the held-out batch with the nominal road riding first:
     ``(held-out results, nominal results)`` (the nominal one's arrays have one entry)."""
     res = evaluate_weights(weights, base.with_nominal_first(problem, problem.heldout, np),
-                           problem.config, setup, problem.nominal)
+                           problem.config, setup, problem.nominal, estimator=estimator)
     return ({k: np.asarray(v)[1:] for k, v in res.items()},
             {k: np.asarray(v)[:1] for k, v in res.items()})
 
 
-def exact_values(problem: Problem, setup: VehicleSetup, weights: Weights) -> tuple[dict, dict]:
-    """The exact requirement values of ``weights`` (held-out per scenario, nominal)."""
-    return base.requirement_pair(exact_requirement_values,
-                                 *evaluate_with_nominal(problem, setup, weights))
+def exact_values(problem: Problem, setup: VehicleSetup, params: TunableParams
+                 ) -> tuple[dict, dict]:
+    """The exact requirement values of ``params`` (held-out per scenario, nominal)."""
+    return base.requirement_pair(exact_requirement_values, *evaluate_with_nominal(
+        problem, setup, to_weights(params, problem.spec), params.est))
 
 
 def _evaluate(problem: Problem, setup: VehicleSetup, result, say=print) -> Evaluation:
@@ -308,11 +387,16 @@ def _evaluate(problem: Problem, setup: VehicleSetup, result, say=print) -> Evalu
     weights = {"initial": to_weights(result.initial_params, problem.spec),
                "fig4": jglocal.paper_weights("fig4"),
                "tuned": to_weights(result.best_params, problem.spec)}
-    def one(w):
-        say(f"tune-gains: held-out evaluation ({cfg.scenarios.heldout} scenarios)")
-        return evaluate_with_nominal(problem, setup, w)
+    # under the estimated belief each set runs with its own estimator rates (Fig. 4 and the
+    # initial set with the defaults)
+    rates = {"initial": result.initial_params.est, "fig4": None,
+             "tuned": result.best_params.est}
 
-    both = base.evaluate_sets(weights, one)
+    def one(pair):
+        say(f"tune-gains: held-out evaluation ({cfg.scenarios.heldout} scenarios)")
+        return evaluate_with_nominal(problem, setup, *pair)
+
+    both = base.evaluate_sets({k: (w, rates[k]) for k, w in weights.items()}, one)
     results = {name: held for name, (held, _) in both.items()}
     values = {name: base.requirement_pair(exact_requirement_values, *pair)
               for name, pair in both.items()}
@@ -320,16 +404,30 @@ def _evaluate(problem: Problem, setup: VehicleSetup, result, say=print) -> Evalu
     say(f"tune-gains: held-out evaluation ({cfg.scenarios.heldout} scenarios, seed "
         f"{cfg.seed + cfg.scenarios.heldout_seed_offset}, exact metrics, maneuver "
         f"{cfg.vehicle.maneuver}) in {time.perf_counter() - t0:.1f} s")
+    extra = {}
+    if cfg.vehicle.belief == "estimated":
+        extra["estimator"] = {
+            "tuned_with_weights": cfg.vehicle.tune_estimator,
+            "initial": estimator_record(result.initial_params, setup),
+            "tuned": estimator_record(result.best_params, setup),
+            "sensors": {f: dict(zip(("noise", "bias", "period_s"), map(float, spec),
+                                    strict=True))
+                        for f, spec in zip(type(setup.estimation.sensors)._fields,
+                                           setup.estimation.sensors, strict=True)},
+            "noise_keys": "training: one key (seed) shared by every scenario; held-out: one "
+                          "key per scenario"}
     return Evaluation(weights=weights, results=results, rows=rows,
-                      table=format_vehicle_table(rows), extra={},
+                      table=format_vehicle_table(rows), extra=extra,
                       seconds=time.perf_counter() - t0, requirement_values=values)
 
 
 # ------------------------------------------------------------------------------------ figures
 def plot_vehicle_paths(weights: dict[str, Weights], cfg: TunerConfig, setup: VehicleSetup,
-                       nominal: Plant, path: Path) -> dict:
+                       nominal: Plant, path: Path, rates: dict | None = None) -> dict:
     """Path (X, Y) with the reference, and per-wheel |slip| over time, of the maneuver on
-    :data:`NAMED_ROADS` for each weight set. Returns the runs' metrics (for gains.json)."""
+    :data:`NAMED_ROADS` for each weight set (under the estimated belief with its estimator
+    rates ``rates[name]``, none: the defaults, and one fixed noise key). Returns the runs'
+    metrics (for gains.json)."""
     plt = report.pyplot()
     named = friction.named_scenarios(static_normal_load(setup.vehicle.m))
     fig, axes = plt.subplots(2, len(NAMED_ROADS), figsize=(5 * len(NAMED_ROADS), 8))
@@ -341,8 +439,14 @@ def plot_vehicle_paths(weights: dict[str, Weights], cfg: TunerConfig, setup: Veh
             ctrl = _eval_controller(w, cfg, setup, nominal)
             if cfg.vehicle.belief == "true":
                 ctrl = ctrl._replace(belief=road)
-            run = closed_loop.simulate(setup.x0, setup.traj, setup.vehicle, road, ctrl,
-                                       dt=cfg.vehicle.dt, num_steps=setup.num_steps)
+            if cfg.vehicle.belief == "estimated":
+                run, _ = el.simulate_estimated(
+                    setup.x0, setup.traj, setup.vehicle, road, ctrl,
+                    key=_heldout_keys(cfg, 1)[0], dt=cfg.vehicle.dt, num_steps=setup.num_steps,
+                    est=_estimation_at((rates or {}).get(name), setup))
+            else:
+                run = closed_loop.simulate(setup.x0, setup.traj, setup.vehicle, road, ctrl,
+                                           dt=cfg.vehicle.dt, num_steps=setup.num_steps)
             x, ref, t = np.asarray(run.x), np.asarray(run.ref), np.asarray(run.t)
             if k == 0:
                 ax_p.plot(ref[:, 0], ref[:, 1], "k--", lw=1, label="reference")
@@ -386,7 +490,8 @@ def _report(problem: Problem, setup: VehicleSetup, objective: Objective, out: Pa
     cfg = problem.config
     maneuver_metrics = plot_vehicle_paths(
         {k: evaluation.weights[k] for k in ("initial", "tuned")}, cfg, setup, problem.nominal,
-        out / "paths.png")
+        out / "paths.png", rates={"initial": result.initial_params.est,
+                                  "tuned": result.best_params.est})
     head = {"plant": "jglocal.vehicle default vehicle on friction scenarios; lower layer "
                      f"designed on the {report.PLANT_LABEL}",
             "maneuver": cfg.vehicle.maneuver}
@@ -407,12 +512,18 @@ def _progress(row: dict) -> str:
 
 
 def build(problem: Problem) -> Objective:
-    """The vehicle objective on ``problem``."""
+    """The vehicle objective on ``problem`` (under the estimated belief with
+    ``vehicle.tune_estimator``, the start gets the estimator's default rates as
+    ``TunableParams.est``)."""
     setup = vehicle_setup(problem.config, problem.nominal.vehicle)
+    vc = problem.config.vehicle
+    if vc.belief == "estimated" and vc.tune_estimator and problem.initial_params.est is None:
+        problem = problem._replace(
+            initial_params=problem.initial_params._replace(est=initial_estimator(setup)))
 
     def terms(params, scenario):
         weights, gain, dstatus, _ = _design(params, problem)
-        return _terms(weights, gain, dstatus, scenario, problem, setup)
+        return _terms(weights, gain, dstatus, scenario, problem, setup, params)
 
     def loss(params, scenarios, bounds=None):
         return vehicle_loss(params, scenarios, problem, setup, bounds)
@@ -425,7 +536,7 @@ def build(problem: Problem) -> Objective:
                 ("slip_ratio", "soft peak slip / friction-peak slip (-)", 1.0),
                 ("rms_torque", "mean RMS torque (N m)", 1.0)),
         evaluate=lambda result, say=print: _evaluate(problem, setup, result, say),
-        exact=lambda weights: exact_values(problem, setup, weights),
+        exact=lambda params: exact_values(problem, setup, params),
         report=lambda out, result, ev: _report(problem, setup, obj, Path(out), result, ev),
     )
     return obj
