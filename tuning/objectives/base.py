@@ -139,6 +139,42 @@ def with_nominal_first(problem: Problem, scenarios, xp=jnp):
                                   problem.nominal_scenario, scenarios)
 
 
+#: A scenario whose gradient (with respect to what it is given: weights, gains, estimator
+#: rates) has a norm above this, or is not finite, contributes no gradient (D15). Ordinary
+#: scenarios of the vehicle objective stay below 20; a chaotic one (a wheel spinning on ice
+#: for half a second under the estimated belief) reached 1.5e82.
+GRADIENT_LIMIT = 1e6
+
+
+@jax.custom_vjp
+def gradient_guard(x):
+    """Identity on the pytree ``x``; on the way back, a cotangent whose global norm exceeds
+    :data:`GRADIENT_LIMIT` or is not finite is replaced by zeros. Applied per scenario (under
+    ``vmap`` with the inputs batched), it drops the scenarios whose finite-horizon gradient
+    carries no information, without touching the others or any loss value."""
+    return x
+
+
+def _guard_fwd(x):
+    return x, None
+
+
+def _guard_bwd(_, ct):
+    leaves = jax.tree_util.tree_leaves(ct)
+    sq = sum(jnp.sum(jnp.square(leaf)) for leaf in leaves) if leaves else jnp.zeros(())
+    keep = jnp.isfinite(sq) & (sq <= GRADIENT_LIMIT ** 2)
+    return (jax.tree_util.tree_map(lambda leaf: jnp.where(keep, leaf, 0.0), ct),)
+
+
+gradient_guard.defvjp(_guard_fwd, _guard_bwd)
+
+
+def per_scenario(tree, count: int):
+    """``tree`` broadcast to a leading axis of ``count`` (so that ``vmap`` hands each scenario
+    its own copy, and :func:`gradient_guard` sees each scenario's cotangent)."""
+    return jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (count, *jnp.shape(a))), tree)
+
+
 def split_nominal(tree):
     """``(rest, nominal)`` of a batched result whose first entry is the nominal scenario."""
     return (jax.tree_util.tree_map(lambda a: a[1:], tree),

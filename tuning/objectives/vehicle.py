@@ -265,9 +265,15 @@ def vehicle_loss(params: TunableParams, scenarios: Scenario, problem: Problem,
     # 3.45), steep above it.
     step_penalty = cfg.objective.penalty_weight * jax.nn.softplus(
         (ratio_dt - closed_loop.MAX_STEP_RATIO) / 0.05)
-    t, nominal = base.split_nominal(jax.vmap(
-        lambda s: _terms(weights, gain, dstatus, s, problem, setup, params))(
-        base.with_nominal_first(problem, scenarios)))
+    batch = base.with_nominal_first(problem, scenarios)
+    count = int(jnp.shape(batch.lam0)[0])
+
+    def one(s, given):
+        w, g, est = base.gradient_guard(given)
+        return _terms(w, g, dstatus, s, problem, setup, params._replace(est=est))
+
+    t, nominal = base.split_nominal(jax.vmap(one)(
+        batch, base.per_scenario((weights, gain, params.est), count)))
     hard, soft, values = base.requirement_penalty(problem, requirement_values(t),
                                              requirement_values(nominal), bounds)
     aux = VehicleAux(path_mm=1e3 * jnp.mean(t.path), worst_path_mm=1e3 * jnp.max(t.path),
