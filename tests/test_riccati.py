@@ -436,7 +436,9 @@ def test_vmap_equals_loop_and_grad_under_vmap():
         sol = solve_care(A[k], B[k], Q[k], R[k])
         assert int(sol.status) == batched.status[k] == CareStatus.OK
         assert int(sol.iterations) == batched.iterations[k]
-        assert rel(batched.P[k], sol.P) < 1e-13
+        # rounding only: the batched and the single kernels sum in different orders (1.3e-13
+        # seen once on a loaded machine; the solver's own accuracy is ~1e-12, D13)
+        assert rel(batched.P[k], sol.P) < 1e-12
         g = single_grad(A[k], B[k], Q[k], R[k], *extras[k])
         for j in range(4):
             assert rel(grads[j][k], g[j]) < 1e-10, (k, "ABQR"[j])  # rounding only

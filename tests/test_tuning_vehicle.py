@@ -105,6 +105,7 @@ def value_and_grad(problem):
     return jax.jit(jax.value_and_grad(f, has_aux=True)), jax.jit(lambda p: f(p)[0])
 
 
+@pytest.mark.heavy
 def test_objective_is_finite_and_its_summaries_are_consistent(problem, value_and_grad):
     cfg, nominal, spec, params0, scenarios, setup = problem
     (loss, aux), grads = value_and_grad[0](params0)
@@ -126,6 +127,7 @@ def test_objective_is_finite_and_its_summaries_are_consistent(problem, value_and
     assert min(abs(rms0 - worst), abs(rms0 - best)) <= 1e-6 * rms0
 
 
+@pytest.mark.heavy
 def test_objective_gradient_matches_finite_differences(problem, value_and_grad):
     """Directional derivative along a random direction in parameter space vs a 5-point central
     difference (h = 1e-2 on log-weights: the forward solve's ~1e-9 relative noise, D13,
@@ -147,6 +149,7 @@ def test_objective_gradient_matches_finite_differences(problem, value_and_grad):
     assert analytic == pytest.approx(fd, rel=2e-2, abs=1e-8)
 
 
+@pytest.mark.heavy
 def test_training_step_compiles_once_and_lowers_the_loss(problem):
     cfg, nominal, spec, params0, scenarios, setup = problem
     # Small Adam steps (0.02 on log-weights): each step follows the gradient's sign, so a
@@ -174,6 +177,7 @@ def test_training_step_compiles_once_and_lowers_the_loss(problem):
     assert losses[-1] < losses[0]
 
 
+@pytest.mark.heavy
 def test_belief_matters_on_ice(problem):
     """A controller that believes the road is dry concrete asks ice for forces it cannot
     give: its slip peaks relative to the ice's friction peak exceed the informed one's."""
@@ -255,6 +259,7 @@ def test_spectral_radius_estimate_bounds_the_step_ratio(name):
     assert np.all(np.isfinite(np.asarray(g))) and float(jnp.linalg.norm(g)) > 0
 
 
+@pytest.mark.heavy
 def test_objective_reports_the_step_ratio(problem, value_and_grad):
     cfg, nominal, spec, params0, scenarios, setup = problem
     (_, aux), _ = value_and_grad[0](params0)
@@ -306,6 +311,7 @@ def test_estimated_belief_starts_from_the_default_estimator_rates(estimated):
     assert objectives.build(make_cfg()).problem.initial_params.est is None
 
 
+@pytest.mark.heavy
 def test_estimated_objective_at_the_default_rates_is_the_untuned_estimator(estimated):
     """The loss with ``est`` at the default rates equals the loss with no ``est`` at all (the
     estimator's defaults), and moving a rate moves the loss."""
@@ -317,6 +323,7 @@ def test_estimated_objective_at_the_default_rates_is_the_untuned_estimator(estim
     assert abs(float(value(moved)) - with_est) > 1e-6 * with_est
 
 
+@pytest.mark.heavy
 def test_estimated_objective_gradient_in_the_estimator_rates_matches_central_differences(
         estimated):
     """The gradient reaches the estimator's rates through the noisy loop (one key shared by
@@ -348,6 +355,7 @@ def test_estimated_objective_gradient_in_the_estimator_rates_matches_central_dif
     assert analytic == pytest.approx(fd, rel=2e-2, abs=1e-8)
 
 
+@pytest.mark.heavy
 def test_estimated_training_step_moves_the_rates_and_lowers_the_loss(estimated):
     p, vg = estimated["problem"], estimated["value_and_grad"]
     optimizer = train.make_optimizer(make_cfg(optimizer={"learning_rate": 0.02}).optimizer, 4)
@@ -363,6 +371,7 @@ def test_estimated_training_step_moves_the_rates_and_lowers_the_loss(estimated):
     assert np.all(np.abs(np.asarray(state.params.est - p.initial_params.est)) > 1e-3)
 
 
+@pytest.mark.heavy
 def test_estimated_heldout_evaluation_runs_each_scenario_with_its_own_key_and_rates(
         estimated):
     """evaluate_weights under the estimated belief equals simulate_estimated scenario by
@@ -401,3 +410,23 @@ def test_bad_sensor_config_names_the_key(over, named):
     over = {**over, "vehicle": {"belief": "estimated", **over.get("vehicle", {})}}
     with pytest.raises(ConfigError, match=named.replace(".", r"\.")):
         make_cfg(**over)
+
+
+def test_gradient_guard_drops_only_the_scenario_whose_gradient_explodes():
+    """Per scenario under vmap: a cotangent above GRADIENT_LIMIT (or not finite) becomes zero,
+    the others pass unchanged, and values are untouched."""
+    from tuning.objectives import base
+
+    def loss(x, scale):
+        def one(xi, si):
+            return si * jnp.sum(base.gradient_guard(xi) ** 2)
+
+        return jnp.sum(jax.vmap(one)(base.per_scenario(x, scale.shape[0]), scale))
+
+    x = jnp.asarray([1.0, 2.0])
+    scale = jnp.asarray([1.0, 3.0, 1e12, jnp.inf])
+    value, grad = jax.value_and_grad(loss)(x, scale)
+    assert float(value) == np.inf  # the values are the loss's own
+    finite = jnp.asarray([1.0, 3.0])
+    np.testing.assert_allclose(np.asarray(grad), np.asarray(2 * x * jnp.sum(finite)))
+    assert float(jax.grad(lambda x: jnp.sum(base.gradient_guard(x) ** 2))(x)[1]) == 4.0
