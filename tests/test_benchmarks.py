@@ -19,6 +19,7 @@ def assert_distance_to_peak(row: dict, peak: dict) -> None:
     assert 0 < row["fraction_of_peak"] < 1.5, row
 
 
+@pytest.mark.heavy
 def test_bench_core_quick(tmp_path):
     proc = run_script("bench_core.py", "--quick", "--out", str(tmp_path))
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -55,6 +56,7 @@ def test_bench_core_quick(tmp_path):
     assert "GFLOP/s" in proc.stdout and "value-and-grad" in proc.stdout
 
 
+@pytest.mark.heavy
 def test_bench_tuning_quick(tmp_path):
     """One batch size and a two-scenario baseline: the script's whole path, smallest sizes."""
     proc = run_script("bench_tuning.py", "--quick", "--sizes", "16", "--baseline-scenarios", "2",

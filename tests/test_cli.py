@@ -103,6 +103,7 @@ def tiny_run(tmp_path_factory):
 
 
 # ------------------------------------------------------------------------------ a whole run
+@pytest.mark.heavy
 def test_run_writes_every_output(tiny_run):
     out = tiny_run.out
     assert tiny_run.rc == 0

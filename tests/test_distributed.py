@@ -176,6 +176,7 @@ def cluster(out: Path, command=None):
             log.close()
 
 
+@pytest.mark.heavy
 def test_two_processes_match_one(tmp_path):
     """The cluster runs while this process computes the single-process references (on 2
     shared cores 57-90 s in all, measured; 93 s one after the other)."""

@@ -266,6 +266,7 @@ def test_noisy_loop_is_reproducible_per_key_and_stays_finite(veh, concrete, loop
     assert max(gained) > 0.5, gained
 
 
+@pytest.mark.heavy
 def test_estimated_metrics_equal_single_runs(veh, concrete, loop_setup):
     roads = jax.tree_util.tree_map(lambda *a: jnp.stack(a), concrete,
                                    vh.uniform_road("wet_asphalt", veh), concrete)
@@ -321,6 +322,7 @@ def estimation_run(tmp_path_factory):
     return out, proc, json.loads((out / "estimation.json").read_text())
 
 
+@pytest.mark.heavy
 def test_estimation_experiment_writes_its_files(estimation_run):
     out, proc, result = estimation_run
     for name in ("estimation_ice_patch.png", "estimation_split_friction.png"):
@@ -361,6 +363,7 @@ def test_estimation_experiment_numbers_hang_together(estimation_run):
         (1, True), (2, False), (3, False), (4, True)]
 
 
+@pytest.mark.heavy
 def test_loop_gradient_in_the_estimators_rates_matches_central_differences(veh, concrete,
                                                                             loop_setup):
     """The estimated belief is differentiable in the observer's force rate and the bank's

@@ -12,6 +12,9 @@ from jglocal import hlqr, params
 from jglocal import regulation as reg
 from tuning import identify as idf
 
+#: end-to-end runs of minutes: CI runs them after the default run (`pytest -m heavy`)
+pytestmark = pytest.mark.heavy
+
 GRID = reg.COARSE_GRID  # the properties below do not need the fine grid
 DESIGN = idf.reading("design")
 #: Batches of 8 starts on the coarse grid: the shapes of the experiment's quick run (8 cases x

@@ -333,6 +333,7 @@ def loop_losses(terms_fn, params, scenarios, nominal, spec) -> np.ndarray:
                                                        spec)])
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("how", AGGREGATES)
 def test_objective_under_vmap_equals_a_python_loop(problem, one_scenario_terms,
                                                    objective_value_and_grad, how):

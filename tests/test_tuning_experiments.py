@@ -9,6 +9,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
+
+#: end-to-end runs of minutes: CI runs them after the default run (`pytest -m heavy`)
+pytestmark = pytest.mark.heavy
 
 ROOT = Path(__file__).resolve().parents[1]
 WEIGHT_SETS = ("fig4", "fig5", "tuned")

@@ -48,6 +48,7 @@ def maneuvers(tmp_path_factory):
     return out, proc
 
 
+@pytest.mark.heavy
 def test_maneuvers_files_and_table(maneuvers):
     out, proc = maneuvers
     assert_files(out, ["maneuvers_metrics.json", "maneuvers_metrics.csv",
@@ -153,6 +154,7 @@ def split(tmp_path_factory):
     return out, proc, records, verdict
 
 
+@pytest.mark.heavy
 def test_split_friction_files_and_table(split):
     out, proc, records, verdict = split
     assert_files(out, ["split_friction_metrics.json", "split_friction_metrics.csv",

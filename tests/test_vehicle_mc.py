@@ -46,6 +46,7 @@ def mc(tmp_path_factory):
     return out, proc, summary
 
 
+@pytest.mark.heavy
 def test_monte_carlo_writes_files(mc):
     out, proc, _ = mc
     for name in ("mc_distributions.png", "mc_friction.png", "mc_summary.csv", "mc_metrics.npz"):
@@ -213,6 +214,7 @@ def bench(tmp_path_factory):
     return json.loads((out / "bench_vehicle.json").read_text()), proc
 
 
+@pytest.mark.heavy
 def test_bench_vehicle_reports_throughputs(bench):
     result, proc = bench
     assert result["dt_s"] == 2e-3
