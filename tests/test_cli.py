@@ -181,6 +181,7 @@ over = "nominal"
 """
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("case", ["met", "not met"])
 def test_requirements_give_exit_0_or_3_and_the_verdict_rows(tmp_path, capsys, case):
     """Both runs share one compiled step (the same requirement structure; bounds are data):
@@ -213,6 +214,7 @@ def test_requirements_give_exit_0_or_3_and_the_verdict_rows(tmp_path, capsys, ca
         assert (out / name).stat().st_size > 500, name
 
 
+@pytest.mark.heavy
 def test_run_exports_the_tuned_lower_layer(tiny_run):
     """gains.json's "controller" is the tuned weights' schedule at the default 50 kHz over a
     quarter, half, once and twice the design wheel speed; controller.h and controller.npz hold
@@ -236,6 +238,7 @@ def test_run_exports_the_tuned_lower_layer(tiny_run):
     assert "#define JGLOCAL_N_SCHEDULE 4" in header and "jglocal_torque(" in header
 
 
+@pytest.mark.heavy
 def test_a_refused_export_exits_4_and_says_the_lowest_stable_rate(tmp_path, capsys):
     """At 1 kHz the paper's Fig. 5 weights (the tuned ones of a 3-step run are next to them)
     are unstable once sampled: every other output is written, the run says why, exit 4."""
@@ -253,6 +256,7 @@ def test_a_refused_export_exits_4_and_says_the_lowest_stable_rate(tmp_path, caps
     assert not (out / "controller.h").exists() and (out / "requirements.json").exists()
 
 
+@pytest.mark.heavy
 def test_multi_start_keeps_the_best_start(tmp_path):
     cfg = TINY.replace(starts=2)
     objective = objectives.build(cfg)
@@ -282,6 +286,7 @@ def test_out_refuses_a_directory_tune_gains_did_not_write(tmp_path, capsys):
     assert (out / "gains.json").read_text() == "my own gains"
 
 
+@pytest.mark.heavy
 def test_out_keeps_an_earlier_run_unless_forced(tiny_run, tmp_path, capsys):
     out = tmp_path / "again"
     shutil.copytree(tiny_run.out, out)
@@ -292,6 +297,7 @@ def test_out_keeps_an_earlier_run_unless_forced(tiny_run, tmp_path, capsys):
     assert snapshot(out) == before  # nothing touched, the checkpoint least of all
 
 
+@pytest.mark.heavy
 def test_force_replaces_an_earlier_run_and_leaves_no_stale_checkpoint(tiny_run, tmp_path):
     out = tmp_path / "forced"
     shutil.copytree(tiny_run.out, out)
@@ -304,6 +310,7 @@ def test_force_replaces_an_earlier_run_and_leaves_no_stale_checkpoint(tiny_run, 
     ).st_mtime_ns
 
 
+@pytest.mark.heavy
 def test_empty_or_new_out_and_forced_rerun_are_accepted(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -443,6 +450,7 @@ def uninterrupted_run(tmp_path_factory):
 
 @pytest.mark.parametrize("interrupt", [interrupt_by_callback, interrupt_while_waiting],
                          ids=["callback", "while-waiting"])
+@pytest.mark.heavy
 def test_interrupted_and_resumed_run_equals_uninterrupted_run(uninterrupted_run, tmp_path,
                                                               capsys, monkeypatch, interrupt):
     out_a, out_b = uninterrupted_run.out, tmp_path / "b"
@@ -524,6 +532,7 @@ def interrupted_process(request, tmp_path_factory):
         proc.wait()
 
 
+@pytest.mark.heavy
 def test_sigint_writes_a_checkpoint_and_says_how_to_resume(interrupted_process):
     run = interrupted_process
     run.watcher.join(timeout=600)
@@ -595,6 +604,7 @@ def test_a_write_failing_midway_keeps_the_previous_file(tmp_path, monkeypatch):
     assert temporaries(tmp_path) == []
 
 
+@pytest.mark.heavy
 def test_a_crash_while_checkpointing_keeps_the_previous_checkpoint(tiny_run, tmp_path,
                                                                    monkeypatch):
     out = tmp_path / "run"
@@ -637,6 +647,7 @@ def test_resume_without_checkpoint_exits_2(tmp_path, capsys):
     (["--heldout", "16"], "--heldout"),
     (["--config", "x.toml"], "--config"),
 ])
+@pytest.mark.heavy
 def test_resume_cannot_change_the_run(tiny_run, capsys, argv, flag):
     before = snapshot(tiny_run.out)
     assert cli.main(["--resume", str(tiny_run.out), *argv, "--quiet"]) == 2

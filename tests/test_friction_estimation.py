@@ -333,6 +333,7 @@ def test_estimation_experiment_writes_its_files(estimation_run):
     assert "convergence of the bank's peak" in proc.stdout
 
 
+@pytest.mark.heavy
 def test_estimation_experiment_numbers_hang_together(estimation_run):
     _, _, result = estimation_run
     b = result["config"]["patch_x_m"][1]

@@ -93,6 +93,7 @@ def test_readme_config_block_is_the_embedded_default():
     assert config_from_dict(tomllib.loads(blocks[0])) == TunerConfig()
 
 
+@pytest.mark.heavy
 def test_readme_tune_your_own_robot_walkthrough_runs(tmp_path, capsys):
     """The walkthrough's robot.toml and command, on a small budget (3 steps, 4 training and 8
     held-out scenarios): the robot and road reach the design, the scenarios stay on the listed

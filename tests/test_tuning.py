@@ -373,6 +373,7 @@ def stencil_losses(problem, one_scenario_terms):
     return out
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("how", AGGREGATES)
 def test_objective_gradient_matches_finite_differences(problem, objective_value_and_grad,
                                                        stencil_losses, one_scenario_terms, how):
@@ -410,6 +411,7 @@ def test_objective_gradient_matches_finite_differences(problem, objective_value_
 
 
 # ---------------------------------------------------------------------------- the training step
+@pytest.mark.heavy
 def test_step_compiles_once(problem, counted_step):
     _, _, params0, scenarios, optimizer = problem
     step, traces = counted_step
@@ -423,6 +425,7 @@ def test_step_compiles_once(problem, counted_step):
         assert step._cache_size() == 1
 
 
+@pytest.mark.heavy
 def test_loss_falls_on_the_default_problem(problem, counted_step):
     _, _, params0, scenarios, optimizer = problem
     step, traces = counted_step
@@ -438,6 +441,7 @@ def test_loss_falls_on_the_default_problem(problem, counted_step):
     assert len(traces) == 1
 
 
+@pytest.mark.heavy
 def test_non_finite_steps_are_skipped_and_counted(problem, counted_step):
     _, _, params0, scenarios, optimizer = problem
     step, traces = counted_step
@@ -576,6 +580,7 @@ def collect(proc: subprocess.Popen, log_dir, devices: int) -> dict:
     return json.loads(stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.heavy
 def test_sharded_fit_equals_single_device_fit(sharded_runs):
     out = {n: collect(proc, log_dir, n) for n, (proc, log_dir) in sharded_runs.items()}
     for n in (1, 4):

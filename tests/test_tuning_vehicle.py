@@ -383,7 +383,7 @@ def test_estimated_heldout_evaluation_runs_each_scenario_with_its_own_key_and_ra
     rates = p.initial_params.est + jnp.asarray([0.5, -0.5])
     res = vo.evaluate_weights(w, estimated["batch"], cfg, setup, p.nominal, estimator=rates)
     keys = vo._heldout_keys(cfg, 2)
-    est = vo.estimation_of(p.initial_params._replace(est=rates), setup)
+    est = vo.estimation_of(rates, setup)
     assert float(est.observer.force_rate) == pytest.approx(el.LOOP_FORCE_RATE * np.exp(0.5))
     ctrl = closed_loop.make_controller(w, setup.nominal_road, design_plant=p.nominal,
                                        torque_limit=cfg.robot.torque_limit)

@@ -12,6 +12,9 @@ from pathlib import Path
 
 import pytest
 
+#: end-to-end runs of minutes: CI runs them after the default run (`pytest -m heavy`, D21)
+pytestmark = pytest.mark.heavy
+
 ROOT = Path(__file__).resolve().parents[1]
 MANEUVERS = ("straight", "diagonal", "rotate", "square")  # jglocal.trajectory.MANEUVERS
 SURFACES = ("dry_concrete", "ice")
@@ -48,7 +51,6 @@ def maneuvers(tmp_path_factory):
     return out, proc
 
 
-@pytest.mark.heavy
 def test_maneuvers_files_and_table(maneuvers):
     out, proc = maneuvers
     assert_files(out, ["maneuvers_metrics.json", "maneuvers_metrics.csv",
@@ -154,7 +156,6 @@ def split(tmp_path_factory):
     return out, proc, records, verdict
 
 
-@pytest.mark.heavy
 def test_split_friction_files_and_table(split):
     out, proc, records, verdict = split
     assert_files(out, ["split_friction_metrics.json", "split_friction_metrics.csv",

@@ -20,6 +20,9 @@ from jglocal.params import GRAVITY
 from tuning.config import ScenarioConfig
 from tuning.scenarios import sample_scenarios
 
+#: end-to-end runs of minutes: CI runs them after the default run (`pytest -m heavy`, D21)
+pytestmark = pytest.mark.heavy
+
 ROOT = Path(__file__).resolve().parents[1]
 COUNT = 16  # Monte Carlo scenarios in the quick run (the named ones run alongside)
 SEED = 3
@@ -46,7 +49,6 @@ def mc(tmp_path_factory):
     return out, proc, summary
 
 
-@pytest.mark.heavy
 def test_monte_carlo_writes_files(mc):
     out, proc, _ = mc
     for name in ("mc_distributions.png", "mc_friction.png", "mc_summary.csv", "mc_metrics.npz"):
@@ -214,7 +216,6 @@ def bench(tmp_path_factory):
     return json.loads((out / "bench_vehicle.json").read_text()), proc
 
 
-@pytest.mark.heavy
 def test_bench_vehicle_reports_throughputs(bench):
     result, proc = bench
     assert result["dt_s"] == 2e-3

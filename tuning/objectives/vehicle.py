@@ -154,20 +154,21 @@ def initial_estimator(setup: VehicleSetup) -> Array:
     return jnp.log(jnp.asarray([est.observer.force_rate, est.bank.memory], dtype=float))
 
 
-def estimation_of(params: TunableParams | None, setup: VehicleSetup) -> el.Estimation:
+def estimation_of(log_rates: Array | None, setup: VehicleSetup) -> el.Estimation:
     """The :class:`~jglocal.estimated_loop.Estimation` the loop runs with: the setup's, with
-    the tuned rates of ``params.est`` where there are any (pure, differentiable)."""
+    the rates ``exp(log_rates)`` (``TunableParams.est``; none: the defaults). Pure and
+    differentiable."""
     est = setup.estimation
-    if params is None or params.est is None:
+    if log_rates is None:
         return est
-    rate, memory = jnp.exp(params.est[0]), jnp.exp(params.est[1])
+    rate, memory = jnp.exp(log_rates[0]), jnp.exp(log_rates[1])
     return est._replace(observer=est.observer._replace(force_rate=rate),
                         bank=est.bank._replace(memory=memory))
 
 
 def estimator_record(params: TunableParams | None, setup: VehicleSetup) -> dict:
     """``{name: value}`` of :data:`ESTIMATOR_NAMES` for ``params`` (for gains.json)."""
-    est = estimation_of(params, setup)
+    est = estimation_of(None if params is None else params.est, setup)
     return {"force_rate": float(est.observer.force_rate), "bank_memory": float(est.bank.memory)}
 
 
@@ -213,15 +214,15 @@ def _soft_max(x: Array, temperature: float) -> Array:
 
 
 def _terms(weights: Weights, gain: Array, dstatus: Array, scenario: Scenario,
-           problem: Problem, setup: VehicleSetup, params: TunableParams | None = None
-           ) -> VehicleTerms:
+           problem: Problem, setup: VehicleSetup, est: Array | None = None) -> VehicleTerms:
+    """One scenario's terms; ``est``: the estimator's log-rates (``TunableParams.est``)."""
     vc = problem.config.vehicle
     road = road_from_scenario(scenario, setup.tau)
     belief = road if vc.belief == "true" else setup.nominal_road
     ctrl = _controller(weights, gain, problem.nominal, belief, problem.config)
     if vc.belief == "estimated":  # the belief supplies only loads and tire lags
         run, _ = el.simulate_estimated_core(setup.x0, setup.traj, setup.vehicle, road, ctrl,
-                                            estimation_of(params, setup),
+                                            estimation_of(est, setup),
                                             _training_key(problem.config), vc.dt,
                                             setup.num_steps)
     else:
@@ -270,7 +271,7 @@ def vehicle_loss(params: TunableParams, scenarios: Scenario, problem: Problem,
 
     def one(s, given):
         w, g, est = base.gradient_guard(given)
-        return _terms(w, g, dstatus, s, problem, setup, params._replace(est=est))
+        return _terms(w, g, dstatus, s, problem, setup, est)
 
     t, nominal = base.split_nominal(jax.vmap(one)(
         batch, base.per_scenario((weights, gain, params.est), count)))
@@ -317,7 +318,7 @@ def evaluate_weights(weights: Weights, scenarios: Scenario, cfg: TunerConfig,
         metrics, status = el.estimated_metrics(
             setup.x0, setup.traj, setup.vehicle, roads,
             _eval_controller(weights, cfg, setup, nominal), _heldout_keys(cfg, count),
-            est=_estimation_at(estimator, setup), dt=cfg.vehicle.dt,
+            est=estimation_of(estimator, setup), dt=cfg.vehicle.dt,
             num_steps=setup.num_steps, progress=progress)
         return {**metrics._asdict(), "status": status}
     metrics, status = closed_loop.simulate_many(
@@ -361,13 +362,6 @@ def format_vehicle_table(rows: list[dict]) -> str:
         lines.append(f"{r['weights']:<10} {r['metric']:<20} {r['unit']:<9} {f(r['median'])} "
                      f"{f(r['p90'])} {f(r['worst'])}")
     return "\n".join(lines)
-
-
-def _estimation_at(estimator: Array | None, setup: VehicleSetup) -> el.Estimation:
-    if estimator is None:
-        return setup.estimation
-    zero = jnp.zeros(3)
-    return estimation_of(TunableParams(zero, zero, zero, jnp.asarray(estimator)), setup)
 
 
 def evaluate_with_nominal(problem: Problem, setup: VehicleSetup, weights: Weights,
@@ -449,7 +443,7 @@ def plot_vehicle_paths(weights: dict[str, Weights], cfg: TunerConfig, setup: Veh
                 run, _ = el.simulate_estimated(
                     setup.x0, setup.traj, setup.vehicle, road, ctrl,
                     key=_heldout_keys(cfg, 1)[0], dt=cfg.vehicle.dt, num_steps=setup.num_steps,
-                    est=_estimation_at((rates or {}).get(name), setup))
+                    est=estimation_of((rates or {}).get(name), setup))
             else:
                 run = closed_loop.simulate(setup.x0, setup.traj, setup.vehicle, road, ctrl,
                                            dt=cfg.vehicle.dt, num_steps=setup.num_steps)
@@ -529,7 +523,7 @@ def build(problem: Problem) -> Objective:
 
     def terms(params, scenario):
         weights, gain, dstatus, _ = _design(params, problem)
-        return _terms(weights, gain, dstatus, scenario, problem, setup, params)
+        return _terms(weights, gain, dstatus, scenario, problem, setup, params.est)
 
     def loss(params, scenarios, bounds=None):
         return vehicle_loss(params, scenarios, problem, setup, bounds)
