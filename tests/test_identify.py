@@ -12,7 +12,7 @@ from jglocal import hlqr, params
 from jglocal import regulation as reg
 from tuning import identify as idf
 
-#: end-to-end runs of minutes: CI runs them after the default run (`pytest -m heavy`, D21)
+#: end-to-end runs of minutes: CI runs them after the default run (D21)
 pytestmark = pytest.mark.heavy
 
 GRID = reg.COARSE_GRID  # the properties below do not need the fine grid

@@ -15,7 +15,7 @@ from nbclient import NotebookClient
 
 from jglocal import friction
 
-#: end-to-end runs of minutes: CI runs them after the default run (`pytest -m heavy`, D21)
+#: end-to-end runs of minutes: CI runs them after the default run (D21)
 pytestmark = pytest.mark.heavy
 
 NOTEBOOK = Path(__file__).resolve().parents[1] / "experiments" / "quickstart.ipynb"

@@ -63,6 +63,7 @@ def test_readme_estimated_loop_example_runs():
     assert np.all(limit[0] <= 0.05 + 1e-12)                # and claimed nothing at the start
 
 
+@pytest.mark.heavy
 def test_readme_tuner_example_runs():
     blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
     tuner = next(b for b in blocks if "objectives.build" in b)

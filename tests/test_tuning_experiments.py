@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-#: end-to-end runs of minutes: CI runs them after the default run (`pytest -m heavy`, D21)
+#: end-to-end runs of minutes: CI runs them after the default run (D21)
 pytestmark = pytest.mark.heavy
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -232,10 +232,13 @@ def test_cli_tunes_the_estimator_rates_with_the_weights(tmp_path):
     est = gains["estimator"]
     assert est["tuned_with_weights"] is True
     assert est["sensors"]["encoder"]["noise"] == pytest.approx(0.02)
-    best = np.load(out / "checkpoint.npz")["best_3"]
+    ckpt = np.load(out / "checkpoint.npz")
     np.testing.assert_allclose([est["tuned"]["force_rate"], est["tuned"]["bank_memory"]],
-                               np.exp(best), rtol=1e-12)
-    assert est["tuned"]["force_rate"] != pytest.approx(est["initial"]["force_rate"], rel=1e-3)
+                               np.exp(ckpt["best_3"]), rtol=1e-12)
+    # the optimizer moved the rates (TrainState.params.est, the fourth state leaf)
+    moved = np.exp(ckpt["state_3"])
+    assert not np.allclose(moved, [est["initial"]["force_rate"], est["initial"]["bank_memory"]],
+                           rtol=1e-3)
     assert {r["weights"] for r in gains["heldout_summary"]} == {"initial", "fig4", "tuned"}
     assert (out / "paths.png").stat().st_size > 100
 
@@ -383,6 +386,8 @@ def test_estimated_heldout_evaluation_runs_each_scenario_with_its_own_key_and_ra
     rates = p.initial_params.est + jnp.asarray([0.5, -0.5])
     res = vo.evaluate_weights(w, estimated["batch"], cfg, setup, p.nominal, estimator=rates)
     keys = vo._heldout_keys(cfg, 2)
+    data = np.asarray(jax.random.key_data(keys))
+    assert not np.array_equal(data[0], data[1])  # each scenario draws its own noise
     est = vo.estimation_of(rates, setup)
     assert float(est.observer.force_rate) == pytest.approx(el.LOOP_FORCE_RATE * np.exp(0.5))
     ctrl = closed_loop.make_controller(w, setup.nominal_road, design_plant=p.nominal,
@@ -404,29 +409,51 @@ def test_estimated_heldout_evaluation_runs_each_scenario_with_its_own_key_and_ra
     ({"sensors": {"body_velocity_noise": -0.1}}, "sensors.body_velocity_noise"),
     ({"sensors": {"encoder_period": 0.0}}, "sensors.encoder_period"),
     ({"vehicle": {"belief": "estimated", "dt": 3e-3}}, "sensors.encoder_period"),
+    ({"vehicle": {"belief": "estimated", "dt": 4e-3}, "sensors": {"encoder_period": 4e-3}},
+     "sensors.body_velocity_period"),
     ({"sensors": {"imu_period": 1e-3}}, "sensors.imu_period"),
 ])
 def test_bad_sensor_config_names_the_key(over, named):
+    """Each bad setting is named by its config key; the unused torque sensor follows the step
+    (a 4 ms step with sensor periods that are multiples of it loads)."""
     over = {**over, "vehicle": {"belief": "estimated", **over.get("vehicle", {})}}
     with pytest.raises(ConfigError, match=named.replace(".", r"\.")):
         make_cfg(**over)
 
 
+def test_sensor_periods_that_fit_the_step_load():
+    cfg = make_cfg(vehicle={"belief": "estimated", "dt": 4e-3},
+                   sensors={"encoder_period": 4e-3, "body_velocity_period": 2e-2})
+    sensors = cfg.sensors.sensors(cfg.vehicle.dt)
+    assert sensors.torque.period == sensors.imu_accel.period == 4e-3
+
+
 def test_gradient_guard_drops_only_the_scenario_whose_gradient_explodes():
-    """Per scenario under vmap: a cotangent above GRADIENT_LIMIT (or not finite) becomes zero,
-    the others pass unchanged, and values are untouched."""
+    """Per scenario under vmap: a cotangent whose log-sensitivity norm (x * dL/dx, and dL/dl
+    for entries given as logs) is above GRADIENT_LIMIT, or not finite, becomes zero; the
+    others pass unchanged, and values are untouched."""
     from tuning.objectives import base
 
-    def loss(x, scale):
-        def one(xi, si):
-            return si * jnp.sum(base.gradient_guard(xi) ** 2)
+    def loss(x, log_rate, scale):
+        def one(xi, li, si):
+            g, lg = base.gradient_guard(xi, li)
+            return si * (jnp.sum(g ** 2) + lg)
 
-        return jnp.sum(jax.vmap(one)(base.per_scenario(x, scale.shape[0]), scale))
+        S = scale.shape[0]
+        return jnp.sum(jax.vmap(one)(base.per_scenario(x, S), base.per_scenario(log_rate, S),
+                                     scale))
 
-    x = jnp.asarray([1.0, 2.0])
+    x, log_rate = jnp.asarray([1.0, 2.0]), jnp.asarray(0.3)
     scale = jnp.asarray([1.0, 3.0, 1e12, jnp.inf])
-    value, grad = jax.value_and_grad(loss)(x, scale)
+    value, (gx, gl) = jax.value_and_grad(loss, argnums=(0, 1))(x, log_rate, scale)
     assert float(value) == np.inf  # the values are the loss's own
-    finite = jnp.asarray([1.0, 3.0])
-    np.testing.assert_allclose(np.asarray(grad), np.asarray(2 * x * jnp.sum(finite)))
-    assert float(jax.grad(lambda x: jnp.sum(base.gradient_guard(x) ** 2))(x)[1]) == 4.0
+    kept = 1.0 + 3.0
+    np.testing.assert_allclose(np.asarray(gx), np.asarray(2 * x * kept))
+    assert float(gl) == pytest.approx(kept)
+    # the norm is in log-sensitivities: the same loss of entries in units 1e6 times smaller
+    # (raw gradient 1e6 times larger, above the limit) still passes
+    def rescaled(y):
+        return 1e12 * jnp.sum(base.gradient_guard(y)[0] ** 2)
+
+    y = x * 1e-6
+    np.testing.assert_allclose(np.asarray(jax.grad(rescaled)(y)), np.asarray(2e12 * y))

@@ -20,7 +20,7 @@ from jglocal.params import GRAVITY
 from tuning.config import ScenarioConfig
 from tuning.scenarios import sample_scenarios
 
-#: end-to-end runs of minutes: CI runs them after the default run (`pytest -m heavy`, D21)
+#: end-to-end runs of minutes: CI runs them after the default run (D21)
 pytestmark = pytest.mark.heavy
 
 ROOT = Path(__file__).resolve().parents[1]

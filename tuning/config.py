@@ -240,7 +240,8 @@ class SensorsConfig:
     (rad/s) and acceleration (m/s^2; noise only). In the closed loop the IMU reports every
     step's mean, so its period is ``vehicle.dt``; the other periods must be whole multiples of
     it. The estimators know the noise levels and subtract the biases (a calibration); a bias
-    they do not know is an API matter (:mod:`jglocal.sensors`)."""
+    they do not know is an API matter (:mod:`jglocal.sensors`). The torque sensor is not used
+    by the loop (the observer uses the command); it is sampled every step."""
 
     encoder_noise: float = 0.01
     encoder_bias: float = 0.0
@@ -260,7 +261,7 @@ class SensorsConfig:
         torque = sn.default_sensors().torque
         return sn.Sensors(
             encoder=sn.SensorSpec(self.encoder_noise, self.encoder_bias, self.encoder_period),
-            torque=torque,
+            torque=sn.SensorSpec(torque.noise, torque.bias, float(dt)),
             imu_accel=sn.SensorSpec(self.imu_accel_noise, 0.0, float(dt)),
             imu_yaw_rate=sn.SensorSpec(self.imu_yaw_rate_noise, self.imu_yaw_rate_bias,
                                        float(dt)),

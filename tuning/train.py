@@ -3,7 +3,9 @@
 ``step(state, scenarios)`` computes one ``value_and_grad`` of the objective's aggregated loss
 (:attr:`tuning.objectives.Objective.loss`) over the whole scenario batch, clips the gradient,
 applies the optimizer and returns metrics as aux outputs. Non-finite losses or gradients are
-skipped and counted, never applied (``optax.apply_if_finite``). :func:`fit` runs steps with
+skipped and counted, never applied (``optax.apply_if_finite``); the vehicle objective drops a
+single scenario's non-finite or exploding gradient before that (``gradient_guard``, D15), so
+such a scenario does not skip the step. :func:`fit` runs steps with
 checkpoints written atomically (:mod:`tuning.io`), early stopping on a plateau, a progress line
 and clean handling of Ctrl-C (a checkpoint is written, then :class:`Interrupted` is raised).
 Resuming from a checkpoint restores the exact state, so a resumed run reproduces the

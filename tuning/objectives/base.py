@@ -14,7 +14,7 @@ optax ``GradientTransformation`` is a pair of them) built once from a :class:`Pr
 ``curves``      ``(column, label, scale)`` of the history drawn in ``loss.png``
 ``evaluate``    ``(result, say) -> Evaluation``: exact metrics on the held-out scenarios for
                 the weight sets the objective compares (never surrogates)
-``exact``       ``weights -> (held-out values, nominal values)``: the exact requirement
+``exact``       ``params -> (held-out values, nominal values)``: the exact requirement
                 metrics of one more weight set (a candidate the verdict considers)
 ``report``      ``(out, result, evaluation) -> files``: ``gains.json``, tables and figures
 ==============  ==========================================================================
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from functools import partial
 from typing import Any, NamedTuple
 
 import jax
@@ -139,31 +140,39 @@ def with_nominal_first(problem: Problem, scenarios, xp=jnp):
                                   problem.nominal_scenario, scenarios)
 
 
-#: A scenario whose gradient (with respect to what it is given: weights, gains, estimator
-#: rates) has a norm above this, or is not finite, contributes no gradient (D15). Ordinary
-#: scenarios of the vehicle objective stay below 20; a chaotic one (a wheel spinning on ice
-#: for half a second under the estimated belief) reached 1.5e82.
+#: A scenario whose gradient has a norm above this, or is not finite, contributes no gradient
+#: (D15). The norm is over log-sensitivities, ``x * dL/dx`` for every entry ``x`` it is given
+#: (weights, gains; the estimator's rates are logs already), so it does not depend on the
+#: weights' units or on how far tuning has moved them. Ordinary scenarios of the vehicle
+#: objective stay below 1; a chaotic one (a wheel spinning on ice for half a second under the
+#: estimated belief) reached 7e80.
 GRADIENT_LIMIT = 1e6
 
 
 @jax.custom_vjp
-def gradient_guard(x):
-    """Identity on the pytree ``x``; on the way back, a cotangent whose global norm exceeds
+def gradient_guard(x, logs=None):
+    """Identity on the pytree ``x``; on the way back, a cotangent whose log-sensitivity norm
+    (``x * ct`` over ``x``, plus ``ct`` of the pytree ``logs``, already logarithms) exceeds
     :data:`GRADIENT_LIMIT` or is not finite is replaced by zeros. Applied per scenario (under
     ``vmap`` with the inputs batched), it drops the scenarios whose finite-horizon gradient
     carries no information, without touching the others or any loss value."""
-    return x
+    return x, logs
 
 
-def _guard_fwd(x):
-    return x, None
+def _guard_fwd(x, logs):
+    return (x, logs), x
 
 
-def _guard_bwd(_, ct):
-    leaves = jax.tree_util.tree_leaves(ct)
-    sq = sum(jnp.sum(jnp.square(leaf)) for leaf in leaves) if leaves else jnp.zeros(())
+def _guard_bwd(x, ct):
+    ct_x, ct_logs = ct
+    terms = [jnp.sum(jnp.square(a * c)) for a, c in zip(jax.tree_util.tree_leaves(x),
+                                                        jax.tree_util.tree_leaves(ct_x),
+                                                        strict=True)]
+    terms += [jnp.sum(jnp.square(c)) for c in jax.tree_util.tree_leaves(ct_logs)]
+    sq = sum(terms) if terms else jnp.zeros(())
     keep = jnp.isfinite(sq) & (sq <= GRADIENT_LIMIT ** 2)
-    return (jax.tree_util.tree_map(lambda leaf: jnp.where(keep, leaf, 0.0), ct),)
+    zero = partial(jax.tree_util.tree_map, lambda leaf: jnp.where(keep, leaf, 0.0))
+    return zero(ct_x), zero(ct_logs)
 
 
 gradient_guard.defvjp(_guard_fwd, _guard_bwd)
@@ -196,21 +205,24 @@ def requirement_penalty(problem: Problem, batch_values: dict, nominal_values: di
 
 
 def evaluate_sets(weights: dict, one) -> dict:
-    """``{name: one(w)}`` for the named weight sets, computing ``one`` once per distinct set
-    (the default start *is* the paper's Fig. 5 weights, and a fallback may be the start)."""
+    """``{name: one(w)}`` for the named weight sets (any pytrees), computing ``one`` once per
+    distinct set (the default start *is* the paper's Fig. 5 weights, and a fallback may be the
+    start); sets of different structure are distinct."""
     import numpy as np
 
     done, out = [], {}
     for name, w in weights.items():
-        leaves = [np.asarray(x) for x in jax.tree_util.tree_leaves(w)]
-        for other, value in done:
-            if all(a.shape == b.shape and np.array_equal(a, b)
-                   for a, b in zip(leaves, other, strict=True)):
+        leaves, structure = jax.tree_util.tree_flatten(w)
+        leaves = [np.asarray(x) for x in leaves]
+        for other, other_structure, value in done:
+            if structure == other_structure and all(
+                    a.shape == b.shape and np.array_equal(a, b)
+                    for a, b in zip(leaves, other, strict=True)):
                 out[name] = value
                 break
         else:
             out[name] = one(w)
-            done.append((leaves, out[name]))
+            done.append((leaves, structure, out[name]))
     return out
 
 

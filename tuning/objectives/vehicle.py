@@ -269,12 +269,12 @@ def vehicle_loss(params: TunableParams, scenarios: Scenario, problem: Problem,
     batch = base.with_nominal_first(problem, scenarios)
     count = int(jnp.shape(batch.lam0)[0])
 
-    def one(s, given):
-        w, g, est = base.gradient_guard(given)
+    def one(s, given, est):
+        (w, g), est = base.gradient_guard(given, est)
         return _terms(w, g, dstatus, s, problem, setup, est)
 
     t, nominal = base.split_nominal(jax.vmap(one)(
-        batch, base.per_scenario((weights, gain, params.est), count)))
+        batch, base.per_scenario((weights, gain), count), base.per_scenario(params.est, count)))
     hard, soft, values = base.requirement_penalty(problem, requirement_values(t),
                                              requirement_values(nominal), bounds)
     aux = VehicleAux(path_mm=1e3 * jnp.mean(t.path), worst_path_mm=1e3 * jnp.max(t.path),
