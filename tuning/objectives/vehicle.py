@@ -448,14 +448,18 @@ def plot_vehicle_paths(weights: dict[str, Weights], cfg: TunerConfig, setup: Veh
                 run = closed_loop.simulate(setup.x0, setup.traj, setup.vehicle, road, ctrl,
                                            dt=cfg.vehicle.dt, num_steps=setup.num_steps)
             x, ref, t = np.asarray(run.x), np.asarray(run.ref), np.asarray(run.t)
+            status = closed_loop.RunStatus.describe(run.status)
+            # a flagged run says so in the legend (a refused step freezes the state after it)
+            label = name if status == "OK" else f"{name} ({status})"
             if k == 0:
                 ax_p.plot(ref[:, 0], ref[:, 1], "k--", lw=1, label="reference")
-            ax_p.plot(x[:, 0], x[:, 1], color=f"C{k}", label=name)
+            ax_p.plot(x[:, 0], x[:, 1], color=f"C{k}", label=label)
             ax_s.plot(t, np.max(np.abs(np.asarray(run.slip)), axis=1), color=f"C{k}",
-                      label=name)
+                      label=label)
             summary[f"{road_name}/{name}"] = {
-                k2: float(v) for k2, v in closed_loop.run_metrics(run)._asdict().items()}
-        ax_p.set_title(f"{cfg.vehicle.maneuver} on {road_name}")
+                **{k2: float(v) for k2, v in closed_loop.run_metrics(run)._asdict().items()},
+                "status": status}
+        ax_p.set_title(f"{cfg.vehicle.maneuver} on {road_name} ({cfg.vehicle.belief} belief)")
         ax_p.set_xlabel("X (m)")
         ax_p.set_ylabel("Y (m)")
         ax_p.axis("equal")
