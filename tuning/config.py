@@ -254,8 +254,8 @@ class SensorsConfig:
     body_velocity_period: float = 1e-2
 
     def sensors(self, dt: float):
-        """The :class:`jglocal.sensors.Sensors` of this section at loop step ``dt`` (the
-        torque sensor, unused by the loop, keeps its default)."""
+        """The :class:`jglocal.sensors.Sensors` of this section at loop step ``dt`` (the IMU
+        and the torque sensor, unused by the loop, sampled every step)."""
         from jglocal import sensors as sn
 
         torque = sn.default_sensors().torque

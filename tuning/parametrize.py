@@ -114,4 +114,3 @@ def param_names(spec: WeightSpec) -> list[str]:
     names += [f"log R_{g}" for g in labels]
     names += [f"log {n}" for n in GLOBAL_NAMES]
     return names
-

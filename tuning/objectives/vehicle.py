@@ -166,10 +166,16 @@ def estimation_of(log_rates: Array | None, setup: VehicleSetup) -> el.Estimation
                         bank=est.bank._replace(memory=memory))
 
 
-def estimator_record(params: TunableParams | None, setup: VehicleSetup) -> dict:
-    """``{name: value}`` of :data:`ESTIMATOR_NAMES` for ``params`` (for gains.json)."""
-    est = estimation_of(None if params is None else params.est, setup)
-    return {"force_rate": float(est.observer.force_rate), "bank_memory": float(est.bank.memory)}
+def estimator_record(log_rates: Array | None, setup: VehicleSetup) -> dict:
+    """``{name: value}`` of :data:`ESTIMATOR_NAMES` at ``exp(log_rates)`` (none: the
+    defaults), for gains.json."""
+    logs = initial_estimator(setup) if log_rates is None else log_rates
+    return dict(zip(ESTIMATOR_NAMES, map(float, jnp.exp(jnp.asarray(logs))), strict=True))
+
+
+def _rates(result) -> dict:
+    """The estimator's log-rates of the initial and the tuned parameters of a fit result."""
+    return {"initial": result.initial_params.est, "tuned": result.best_params.est}
 
 
 def _training_key(cfg: TunerConfig) -> Array:
@@ -389,8 +395,7 @@ def _evaluate(problem: Problem, setup: VehicleSetup, result, say=print) -> Evalu
                "tuned": to_weights(result.best_params, problem.spec)}
     # under the estimated belief each set runs with its own estimator rates (Fig. 4 and the
     # initial set with the defaults)
-    rates = {"initial": result.initial_params.est, "fig4": None,
-             "tuned": result.best_params.est}
+    rates = {**_rates(result), "fig4": None}
 
     def one(pair):
         say(f"tune-gains: held-out evaluation ({cfg.scenarios.heldout} scenarios)")
@@ -408,8 +413,7 @@ def _evaluate(problem: Problem, setup: VehicleSetup, result, say=print) -> Evalu
     if cfg.vehicle.belief == "estimated":
         extra["estimator"] = {
             "tuned_with_weights": cfg.vehicle.tune_estimator,
-            "initial": estimator_record(result.initial_params, setup),
-            "tuned": estimator_record(result.best_params, setup),
+            **{name: estimator_record(r, setup) for name, r in _rates(result).items()},
             "sensors": {f: dict(zip(("noise", "bias", "period_s"), map(float, spec),
                                     strict=True))
                         for f, spec in zip(type(setup.estimation.sensors)._fields,
@@ -494,8 +498,7 @@ def _report(problem: Problem, setup: VehicleSetup, objective: Objective, out: Pa
     cfg = problem.config
     maneuver_metrics = plot_vehicle_paths(
         {k: evaluation.weights[k] for k in ("initial", "tuned")}, cfg, setup, problem.nominal,
-        out / "paths.png", rates={"initial": result.initial_params.est,
-                                  "tuned": result.best_params.est})
+        out / "paths.png", rates=_rates(result))
     head = {"plant": "jglocal.vehicle default vehicle on friction scenarios; lower layer "
                      f"designed on the {report.PLANT_LABEL}",
             "maneuver": cfg.vehicle.maneuver}
