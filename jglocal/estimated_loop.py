@@ -22,9 +22,14 @@ a fast torque loop); the other sensors are sampled at their periods. The plant r
 commanded torque, so the observer uses the command (the torque sensor, which the offline
 filter uses, is not needed here). Noise comes from one ``jax.random`` key per run.
 
+The lower layer is fixed (``ctrl.gain``) or *scheduled*: redesigned every ``schedule_every``
+steps, as :func:`jglocal.closed_loop.simulate` does, at :func:`jglocal.lower.schedule_point` of
+the *estimated* state (the observer's wheel speeds, the dead-reckoned heading and the gyro's
+last yaw rate), on the controller's design plant (its tire model is the design plant's in both
+loops: docs/design.md#D20 says why it does not follow the bank).
+
 Everything is pure, jittable, vmappable over scenarios and keys and differentiable in the
-estimator's rates and the bank's knobs. Not supported here: the scheduled lower layer (its
-design plant's tire model would have to follow the bank).
+estimator's rates and the bank's knobs.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ from jglocal import sensors as sn
 from jglocal import vehicle as vh
 from jglocal.closed_loop import (
     DEFAULT_DT,
+    DEFAULT_LIMITS,
     Controller,
     RunMetrics,
     RunStatus,
@@ -62,8 +68,15 @@ from jglocal.estimation import (
     velocity_predict,
     velocity_update,
 )
-from jglocal.lower import feedforward, torque_command, wheel_coordinates
-from jglocal.params import Vehicle
+from jglocal.lower import (
+    ScheduleLimits,
+    design_gain,
+    feedforward,
+    schedule_point,
+    torque_command,
+    wheel_coordinates,
+)
+from jglocal.params import OperatingPoint, Vehicle
 from jglocal.rollout import rosenbrock2_step
 from jglocal.trajectory import Trajectory, reference_at
 from jglocal.upper import upper_layer
@@ -140,7 +153,10 @@ class EstimatedTrace(NamedTuple):
     friction (posterior ``peak_mean``, and ``peak_limit`` the controller uses,
     :func:`jglocal.friction_estimation.peak_bounds`), the true peak
     friction under each wheel ``peak_true`` (the patch counted), the posterior ``prob
-    [T+1, N, K]``, and the estimated pose ``pose_hat [T+1, 3]``."""
+    [T+1, N, K]``, the estimated pose ``pose_hat [T+1, 3]``, body velocity ``velocity_hat
+    [T+1, 2]`` and wheel speeds ``omega_hat [T+1, N]``, and ``design_point``: the operating
+    point the lower layer's gains in force at each sample were designed at (the design plant's
+    for the fixed layer; leaves with a leading time axis)."""
 
     F_hat: Array
     F_std: Array
@@ -153,6 +169,7 @@ class EstimatedTrace(NamedTuple):
     pose_hat: Array
     velocity_hat: Array
     omega_hat: Array
+    design_point: OperatingPoint
 
 
 def _noise(key, k, every, shape, std, dtype):
@@ -161,11 +178,14 @@ def _noise(key, k, every, shape, std, dtype):
 
 
 def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Estimation, key,
-                            dt: float, num_steps: int) -> tuple[VehicleRun, EstimatedTrace]:
-    """The traced simulation (no validation): ``num_steps`` steps of ``dt``. ``dt`` and the
-    sensor model ``est.sensors`` are Python numbers (they fix the sample periods); everything
-    else may be traced. Pure; vmappable over roads, keys and controllers; differentiable in
-    every float leaf."""
+                            dt: float, num_steps: int, schedule_every: int | None = None,
+                            limits: ScheduleLimits = DEFAULT_LIMITS,
+                            ) -> tuple[VehicleRun, EstimatedTrace]:
+    """The traced simulation (no validation): ``num_steps`` steps of ``dt``. ``dt``, the
+    sensor model ``est.sensors``, ``schedule_every`` (None: the fixed lower layer ``ctrl.gain``;
+    an int: redesign every that many steps, module docstring) and ``limits`` are Python values
+    (they fix the sample periods and the loop's structure); everything else may be traced.
+    Pure; vmappable over roads, keys and controllers; differentiable in every float leaf."""
     every = dict(zip(sn.Sensors._fields, _sample_steps(est, dt), strict=True))
     N = road.F_N.shape[0]
     dt = jnp.asarray(dt, dtype=float)
@@ -196,8 +216,8 @@ def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Esti
         d_F = gains.L_F * e
         return jnp.concatenate([vh.vehicle_field(x, T, vehicle, road), d_om, d_F])
 
-    def step(carry, k):
-        z, v, Pv, pose, bank = carry
+    def step(carry, k, gain, phi_s):
+        z, v, Pv, pose, bank, _ = carry
         x, om_hat, F_hat = z[:6 + 2 * N], z[6 + 2 * N:6 + 3 * N], z[6 + 3 * N:]
         t = k * dt
         state = vh.unpack(x)
@@ -229,15 +249,15 @@ def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Esti
         cmd = upper_layer(x_hat, ref, ctrl.tracking, vehicle, belief)
         ff = feedforward(cmd.F_ref, vehicle.r, vehicle.alpha)
         trust = SLIP_TRUST ** 2 / (SLIP_TRUST ** 2 + slip_std ** 2)
-        xw_ref = wheel_coordinates(cmd.F_ref, cmd.slip_ref, 0.0, vehicle.alpha)
+        xw_ref = wheel_coordinates(cmd.F_ref, cmd.slip_ref, phi_s, vehicle.alpha)
 
         def torque(om_h, F_h, limit=ctrl.torque_limit):
             # the slip error counts as far as the slip is known: at low speed the estimated
             # ground speed's error is a large slip error, and the loop would feed it back
             slip = vh.slip_ratio(rs * om_h, v_t_hat, vehicle.v_eps)
             slip = cmd.slip_ref + (slip - cmd.slip_ref) * trust
-            xw = wheel_coordinates(F_h, slip, 0.0, vehicle.alpha)
-            return torque_command(ctrl.gain, xw, xw_ref, ff, limit)
+            xw = wheel_coordinates(F_h, slip, phi_s, vehicle.alpha)
+            return torque_command(gain, xw, xw_ref, ff, limit)
 
         f = partial(field, T_fn=torque, omega_noise=om_noise)
         unlimited = partial(field, T_fn=partial(torque, limit=jnp.inf), omega_noise=om_noise)
@@ -266,7 +286,29 @@ def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Esti
         rec = (x, t, ref.pose, torque(om_hat, F_hat), vh.outputs(x, vehicle, road).slip,
                cmd.F_ref, cmd.slip_ref, F_hat, slip_hat, slip_std, peaks.mean, peaks.limit,
                friction.peak_friction(local.coeffs), jnp.exp(bank.log_p), x_hat[:3], v, om_hat)
-        return (z_next, v_next, Pv_next, pose_next, bank), (rec, ok, sane)
+        return (z_next, v_next, Pv_next, pose_next, bank, psi_meas), (rec, ok, sane)
+
+    fixed = OperatingPoint(*(jnp.asarray(a, dtype) for a in ctrl.design_plant.op))
+
+    def design_at(carry):
+        """The gains for the next block: the fixed ones, or a redesign at the estimated
+        state's schedule point (``failed``: it did not succeed)."""
+        if schedule_every is None:
+            return jnp.asarray(ctrl.gain, dtype), fixed, jnp.zeros((), bool)
+        z, _, _, pose, _, yaw = carry
+        op = schedule_point(z[6 + 2 * N:6 + 3 * N], pose[2], yaw, limits)
+        gain, status = design_gain(ctrl.design_plant._replace(op=op), ctrl.weights)
+        return gain, op, (status != 0) | ~jnp.all(jnp.isfinite(gain))
+
+    def block(carry, ks):
+        inner, gain_prev, op_prev = carry
+        gain, op, failed = design_at(inner)
+        gain = jnp.where(failed, gain_prev, gain)
+        op = jax.tree_util.tree_map(lambda a, b: jnp.where(failed, b, a), op, op_prev)
+        inner, (recs, ok, sane) = jax.lax.scan(partial(step, gain=gain, phi_s=op.phi), inner,
+                                               ks)
+        point = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, ks.shape + a.shape), op)
+        return (inner, gain, op), (recs, ok, sane, point, failed)
 
     x0 = jnp.asarray(x0, dtype)
     state0 = vh.unpack(x0)
@@ -274,20 +316,30 @@ def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Esti
     v0 = vh.rotation(state0.pose[2]).T @ state0.twist[:2]
     Pv0 = jnp.asarray(est.observer.velocity_std0, dtype) ** 2 * jnp.eye(2, dtype=dtype)
     bank0 = fe.bank_init(est.bank, est.surfaces, N, dtype)
-    carry0 = (z0, v0, Pv0, state0.pose, bank0)
-    _, (recs, ok, sane) = jax.lax.scan(step, carry0, jnp.arange(num_steps + 1))
+    carry0 = ((z0, v0, Pv0, state0.pose, bank0, state0.twist[2]),
+              jnp.asarray(ctrl.gain, dtype), fixed)
+    # the scan runs one extra step to record the last sample (its state update is discarded);
+    # the scheduled layer pads the steps to whole blocks and drops the padding
+    samples = num_steps + 1
+    block_len = samples if schedule_every is None else int(schedule_every)
+    num_blocks = -(-samples // block_len)
+    ks = jnp.arange(num_blocks * block_len).reshape(num_blocks, block_len)
+    _, (recs, ok, sane, point, failed) = jax.lax.scan(block, carry0, ks)
+    recs, ok, sane, point = jax.tree_util.tree_map(
+        lambda a: a.reshape((-1,) + a.shape[2:])[:samples], (recs, ok, sane, point))
     (x, t, ref, T, slip, F_ref, slip_ref, F_hat, slip_hat, slip_std, peak_mean, peak_limit,
      peak_true, prob, pose_hat, v_hat, om_hat) = recs
-    # the scan ran one extra step to record the last sample; its state update is discarded
     status = (jnp.where(jnp.all(ok[:-1]), 0, int(RunStatus.NONFINITE))
               + jnp.where(jnp.all(sane[:-1] | ~ok[:-1]), 0, int(RunStatus.DIVERGED))
+              + jnp.where(jnp.any(failed), int(RunStatus.DESIGN_FAILED), 0)
               ).astype(jnp.int32)
     run = VehicleRun(t=t, x=x, ref=ref, torque=T, slip=slip, F_ref=F_ref, slip_ref=slip_ref,
                      status=status)
     trace = EstimatedTrace(F_hat=F_hat, F_std=jnp.broadcast_to(F_std, F_hat.shape),
                            slip_hat=slip_hat, slip_std=slip_std, peak_mean=peak_mean,
                            peak_limit=peak_limit, peak_true=peak_true, prob=prob,
-                           pose_hat=pose_hat, velocity_hat=v_hat, omega_hat=om_hat)
+                           pose_hat=pose_hat, velocity_hat=v_hat, omega_hat=om_hat,
+                           design_point=point)
     return run, trace
 
 
@@ -313,10 +365,11 @@ def _sample_steps(est: Estimation, dt: float) -> tuple:
     return tuple(sn.steps_per_sample(spec.period, dt) for spec in est.sensors)
 
 
-@partial(jax.jit, static_argnums=(6, 7, 9))
-def _simulate(x0, traj, vehicle, road, ctrl, est_arrays, num_steps, est_static, key, dt):
+@partial(jax.jit, static_argnums=(6, 7, 9, 10, 11))
+def _simulate(x0, traj, vehicle, road, ctrl, est_arrays, num_steps, est_static, key, dt,
+              schedule_every, limits):
     return simulate_estimated_core(x0, traj, vehicle, road, ctrl, est_static.rebuild(est_arrays),
-                                   key, dt, num_steps)
+                                   key, dt, num_steps, schedule_every, limits)
 
 
 class _Static(NamedTuple):
@@ -339,33 +392,38 @@ def _split(est: Estimation):
 
 def simulate_estimated(x0: Array, traj: Trajectory, vehicle: Vehicle, road: vh.Road,
                        ctrl: Controller, *, key: Array, est: Estimation | None = None,
-                       dt: float = DEFAULT_DT,
-                       num_steps: int | None = None) -> tuple[VehicleRun, EstimatedTrace]:
+                       dt: float = DEFAULT_DT, num_steps: int | None = None,
+                       scheduled: bool = False, schedule_every: int = 20,
+                       limits: ScheduleLimits = DEFAULT_LIMITS,
+                       ) -> tuple[VehicleRun, EstimatedTrace]:
     """Simulate the closed loop on sensors and estimates (module docstring) from
-    ``x0 [6 + 2N]``. ``ctrl`` is a fixed-gain controller (:func:`jglocal.closed_loop.
-    make_controller`); its ``belief`` supplies only the static normal loads and relaxation times
-    (the curves come from the bank). ``key`` seeds every sensor's noise. Inputs are validated
-    in Python, errors naming the quantity."""
+    ``x0 [6 + 2N]``. ``ctrl`` is a controller of :func:`jglocal.closed_loop.make_controller`:
+    its fixed gain, or with ``scheduled`` a redesign every ``schedule_every`` steps at the
+    estimated state (within ``limits``); its ``belief`` supplies only the static normal loads
+    and relaxation times (the curves come from the bank). ``key`` seeds every sensor's noise.
+    Inputs are validated in Python, errors naming the quantity."""
     est = Estimation.default() if est is None else est
     _check_time(traj, dt)
     if num_steps is None:
         num_steps = num_steps_for(traj, dt)
-    _check(x0, traj, vehicle, road, ctrl, dt, num_steps, 1)
+    _check(x0, traj, vehicle, road, ctrl, dt, num_steps, schedule_every)
     check_estimation(est, dt)
     arrays, static = _split(est)
     run, trace = _simulate(x0, traj, vehicle, road, ctrl, arrays, num_steps, static, key,
-                           float(dt))
+                           float(dt), _schedule(scheduled, schedule_every), limits)
     return run._replace(status=_flag_step(run.status, ctrl, dt)), trace
 
 
 def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys: Array, *,
                       est: Estimation | None = None, dt: float = DEFAULT_DT,
-                      num_steps: int | None = None, chunk_size: int = 256,
-                      progress=None) -> tuple[RunMetrics, Array]:
+                      num_steps: int | None = None, scheduled: bool = False,
+                      schedule_every: int = 20, limits: ScheduleLimits = DEFAULT_LIMITS,
+                      chunk_size: int = 256, progress=None) -> tuple[RunMetrics, Array]:
     """``(RunMetrics [B], status [B])`` (numpy) of the estimated belief on a batch of roads
     ``[B, N]`` with one key per scenario (``keys [B]``), vmapped in chunks of ``chunk_size``
     (metrics only, so memory stays flat; the last chunk is padded), validated and flagged
-    (``STEP_TOO_LONG``) as :func:`jglocal.closed_loop.simulate_many` does.
+    (``STEP_TOO_LONG``) as :func:`jglocal.closed_loop.simulate_many` does; ``scheduled``,
+    ``schedule_every`` and ``limits`` as in :func:`simulate_estimated`.
     ``progress(done, total)`` is called after each chunk."""
     est = Estimation.default() if est is None else est
     _check_time(traj, dt)
@@ -373,7 +431,7 @@ def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys:
         num_steps = num_steps_for(traj, dt)
     B = _batch_size(roads, "roads")
     _check(x0, traj, vehicle, jax.tree_util.tree_map(lambda a: a[0], roads), ctrl, dt,
-           num_steps, 1)
+           num_steps, schedule_every)
     check_estimation(est, dt)
     if np.shape(keys)[0] != B:
         raise ValueError(f"keys must have one key per road ({B}), got {np.shape(keys)[0]}")
@@ -388,7 +446,8 @@ def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys:
         k = keys[start:start + n]
         k = jnp.concatenate([k, jnp.repeat(k[:1], chunk - n, axis=0)]) if n < chunk else k
         m, st = _metrics_chunk(x0, traj, vehicle, _chunk(roads, start, chunk), ctrl, arrays,
-                               num_steps, static, k, float(dt))
+                               num_steps, static, k, float(dt),
+                               _schedule(scheduled, schedule_every), limits)
         metrics.append(jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[:n], m))
         status.append(np.asarray(st)[:n])
         if progress is not None:
@@ -397,11 +456,18 @@ def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys:
     return merged, _flag_step(np.concatenate(status), ctrl, dt)
 
 
-@partial(jax.jit, static_argnums=(6, 7, 9))
-def _metrics_chunk(x0, traj, vehicle, roads, ctrl, est_arrays, num_steps, est_static, keys, dt):
+def _schedule(scheduled, schedule_every) -> int | None:
+    """The core's ``schedule_every``: None for the fixed lower layer."""
+    return int(schedule_every) if scheduled else None
+
+
+@partial(jax.jit, static_argnums=(6, 7, 9, 10, 11))
+def _metrics_chunk(x0, traj, vehicle, roads, ctrl, est_arrays, num_steps, est_static, keys, dt,
+                   schedule_every, limits):
     def one(road, key):
         run, _ = simulate_estimated_core(x0, traj, vehicle, road, ctrl,
-                                         est_static.rebuild(est_arrays), key, dt, num_steps)
+                                         est_static.rebuild(est_arrays), key, dt, num_steps,
+                                         schedule_every, limits)
         return run_metrics(run), run.status
 
     return jax.vmap(one)(roads, keys)

@@ -10,7 +10,7 @@ import scipy.linalg
 
 from jglocal import closed_loop as cl
 from jglocal import estimated_loop as el
-from jglocal import friction, params
+from jglocal import friction, lower, params
 from jglocal import friction_estimation as fe
 from jglocal import sensors as sn
 from jglocal import trajectory as tr
@@ -280,6 +280,17 @@ def test_estimated_metrics_equal_single_runs(veh, concrete, loop_setup):
     np.testing.assert_allclose(metrics.max_path_error[1],
                                cl.run_metrics(one).max_path_error, rtol=1e-10)
     assert metrics.max_path_error.shape == (3,) and np.all(status == 0)
+    # and the scheduled lower layer
+    metrics, status = el.estimated_metrics(loop_setup["x0"], loop_setup["traj"], veh, roads,
+                                           loop_setup["ctrl"], keys, num_steps=300,
+                                           chunk_size=2, scheduled=True, schedule_every=40)
+    one, _ = el.simulate_estimated(loop_setup["x0"], loop_setup["traj"], veh,
+                                   vh.uniform_road("wet_asphalt", veh), loop_setup["ctrl"],
+                                   key=keys[1], num_steps=300, scheduled=True,
+                                   schedule_every=40)
+    np.testing.assert_allclose(metrics.max_path_error[1],
+                               cl.run_metrics(one).max_path_error, rtol=1e-10)
+    assert np.all(status == 0)
 
 
 def test_bad_loop_configurations_are_named(veh, concrete, loop_setup):
@@ -298,6 +309,62 @@ def test_bad_loop_configurations_are_named(veh, concrete, loop_setup):
     for est, match in bad:
         with pytest.raises(ValueError, match=match):
             el.simulate_estimated(*args, key=jax.random.key(0), est=est, num_steps=10)
+
+
+@pytest.mark.heavy
+def test_scheduled_lower_layer_redesigns_at_the_estimated_state(veh, concrete, loop_setup):
+    """The scheduled lower layer of the estimated belief redesigns every ``schedule_every``
+    steps at the schedule point of what the controller estimates (the observer's wheel speeds,
+    the dead-reckoned heading), not of the plant's state, and runs exactly the gains of that
+    design."""
+    x0, traj, ctrl = loop_setup["x0"], loop_setup["traj"], loop_setup["ctrl"]
+    road = concrete._replace(patch=ice_patch())
+    limits = cl.DEFAULT_LIMITS
+    every, steps = 50, 400
+    run, trace = el.simulate_estimated(x0, traj, veh, road, ctrl, key=jax.random.key(4),
+                                       num_steps=steps, scheduled=True, schedule_every=every)
+    assert int(run.status) == 0
+    op = trace.design_point
+    starts = np.arange(0, steps + 1, every)
+    om_hat = np.asarray(trace.omega_hat)
+    want = np.maximum(np.abs(om_hat[starts]), limits.omega_min)
+    np.testing.assert_allclose(np.asarray(op.omega)[starts], want, rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(op.phi)[starts],
+                               np.clip(np.asarray(trace.pose_hat)[starts, 2],
+                                       -limits.phi_max, limits.phi_max), atol=1e-15)
+    # held between redesigns
+    for a in starts:
+        block = np.asarray(op.omega)[a:a + every]
+        np.testing.assert_array_equal(block, np.broadcast_to(block[0], block.shape))
+    # the estimate, not the truth: the true wheel speeds differ from the design's by the
+    # observer's error (about 0.01 rad/s once the wheels turn)
+    true = np.maximum(np.abs(np.asarray(run.x)[starts, 6:6 + N]), limits.omega_min)
+    assert np.abs(true - np.asarray(op.omega)[starts]).max() > 1e-4
+    # the fixed layer keeps the design plant's point
+    fixed_run, fixed = el.simulate_estimated(x0, traj, veh, road, ctrl, key=jax.random.key(4),
+                                             num_steps=steps)
+    np.testing.assert_array_equal(np.asarray(fixed.design_point.omega),
+                                  np.broadcast_to(ctrl.design_plant.op.omega, (steps + 1, N)))
+    assert np.abs(np.asarray(fixed_run.torque) - np.asarray(run.torque)).max() > 1e-3
+    # one block: a single design at the first estimated point, which must equal the fixed loop
+    # run with that design's gain
+    one_run, one = el.simulate_estimated(x0, traj, veh, road, ctrl, key=jax.random.key(4),
+                                         num_steps=steps, scheduled=True,
+                                         schedule_every=steps + 1)
+    op0 = jax.tree_util.tree_map(lambda a: a[0], one.design_point)
+    gain0, status0 = lower.design_gain(ctrl.design_plant._replace(op=op0), ctrl.weights)
+    assert int(status0) == 0 and float(op0.phi) == 0.0
+    same, _ = el.simulate_estimated(x0, traj, veh, road, ctrl._replace(gain=gain0),
+                                    key=jax.random.key(4), num_steps=steps)
+    np.testing.assert_allclose(np.asarray(one_run.x), np.asarray(same.x), rtol=0, atol=1e-12)
+
+
+def test_bad_schedule_is_named(veh, concrete, loop_setup):
+    args = (loop_setup["x0"], loop_setup["traj"], veh, concrete, loop_setup["ctrl"])
+    for bad in (0, 2.5):
+        with pytest.raises(ValueError, match="schedule_every must be a positive int"):
+            el.simulate_estimated(*args, key=jax.random.key(0), num_steps=10, scheduled=True,
+                                  schedule_every=bad)
 
 
 # ----------------------------------------------------------------------------------------------
