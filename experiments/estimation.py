@@ -16,19 +16,24 @@ and three beliefs:
   reckoning, friction bank, D20), seeded by ``--seed``;
 * ``nominal``: it assumes dry concrete everywhere.
 
+each with two lower layers: ``fixed`` (one design, D14) and ``scheduled`` (redesigned every
+20 steps at the schedule point of what the controller knows: the plant's state for known and
+nominal, the estimated state for the estimated belief).
+
 Writes to ``--out``:
 
 * ``estimation.json``: per case and belief every :class:`jglocal.closed_loop.RunMetrics` field
   and the run's status (the estimated loop may flag ``DIVERGED``: a step it refused, D20);
-  for the estimated runs, per wheel and per stretch of constant surface, the convergence time of
+  under ``scheduled`` the same for the scheduled lower layer; for the estimated runs (fixed
+  lower layer), per wheel and per stretch of constant surface, the convergence time of
   the bank's peak estimate (first time its posterior mean is within 25 % of the true peak, and
   the fraction of the rest of the stretch it stays there) and of the controller's limit (first
   time it is within [0.8, 1.25] of the true peak); the force and slip estimation errors (RMS,
   and the RMS of the force error over its reported standard deviation);
-* ``estimation.csv``: the tracking table (case x belief);
+* ``estimation.csv``: the tracking table (case x belief x lower layer);
 * ``estimation_<case>.png``: per wheel, true against estimated force (with the +/- 2 std band),
   slip and peak friction (true, posterior mean, the controller's limit) over time, and the
-  tracking error of the three beliefs.
+  tracking error of the three beliefs (the scheduled lower layer dashed).
 
 ``--quick`` runs the same cases on the maneuver compressed in time by 0.5 (positions by 0.25,
 the same accelerations, :func:`jglocal.trajectory.time_scaled`), the patch moved with it.
@@ -61,6 +66,8 @@ from jglocal import vehicle as vh  # noqa: E402
 
 N = 4
 BELIEFS = ("known", "estimated", "nominal")
+LOWER_LAYERS = ("fixed", "scheduled")
+SCHEDULE_EVERY = 20  # steps between redesigns of the scheduled lower layer (40 ms at 2 ms)
 CASES = ("ice_patch", "split_friction")
 PATCH = (0.3, 0.8)  # m, world X of the ice patch (full run)
 WITHIN = 0.25       # "converged": the posterior mean within 25 % of the true peak
@@ -87,16 +94,20 @@ def roads(scale: float, vehicle) -> dict:
 
 
 def run_case(traj, vehicle, road, nominal, seed: int) -> dict:
+    """``{(belief, lower layer): (run, trace or None)}``."""
     weights = params.vehicle_weights()
     x0 = vh.rest_state()
     out = {}
-    out["known"] = (cl.simulate(x0, traj, vehicle, road, cl.make_controller(weights, road)),
-                    None)
-    out["nominal"] = (cl.simulate(x0, traj, vehicle, road,
-                                  cl.make_controller(weights, nominal)), None)
-    out["estimated"] = el.simulate_estimated(x0, traj, vehicle, road,
-                                             cl.make_controller(weights, nominal),
-                                             key=jax.random.key(seed))
+    for layer in LOWER_LAYERS:
+        sched = dict(scheduled=layer == "scheduled", schedule_every=SCHEDULE_EVERY)
+        out["known", layer] = (cl.simulate(x0, traj, vehicle, road,
+                                           cl.make_controller(weights, road), **sched), None)
+        out["nominal", layer] = (cl.simulate(x0, traj, vehicle, road,
+                                             cl.make_controller(weights, nominal), **sched),
+                                 None)
+        out["estimated", layer] = el.simulate_estimated(x0, traj, vehicle, road,
+                                                        cl.make_controller(weights, nominal),
+                                                        key=jax.random.key(seed), **sched)
     return out
 
 
@@ -151,7 +162,7 @@ def metrics_of(run) -> dict:
 
 def plot_case(name: str, runs: dict, path: Path) -> None:
     plt = common.pyplot()
-    run, trace = runs["estimated"]
+    run, trace = runs["estimated", "fixed"]
     t = np.asarray(run.t)
     fig = plt.figure(figsize=(15, 10.5), layout="constrained")
     grid = fig.add_gridspec(4, N)
@@ -183,14 +194,17 @@ def plot_case(name: str, runs: dict, path: Path) -> None:
                 fig.axes[row].legend(fontsize=7, loc="best")
     ax = fig.add_subplot(grid[3, :])
     for k, belief in enumerate(BELIEFS):
-        r = runs[belief][0]
-        e = np.linalg.norm(np.asarray(r.x[:, :2] - r.ref[:, :2]), axis=-1)
-        ax.plot(np.asarray(r.t), 1e3 * e, color=f"C{k}", label=f"{belief} belief "
-                f"(max {1e3 * e.max():.1f} mm)")
+        for layer, style in zip(LOWER_LAYERS, ("-", "--"), strict=True):
+            r = runs[belief, layer][0]
+            e = np.linalg.norm(np.asarray(r.x[:, :2] - r.ref[:, :2]), axis=-1)
+            flag = "" if int(r.status) == 0 else f", {cl.RunStatus.describe(r.status)}"
+            ax.plot(np.asarray(r.t), 1e3 * e, color=f"C{k}", ls=style, lw=1.0,
+                    label=f"{belief} belief, {layer} lower layer (max {1e3 * e.max():.1f} mm"
+                          f"{flag})")
     ax.set_yscale("log")
     ax.set_ylabel("position error [mm]")
     ax.set_xlabel("t [s]")
-    ax.legend()
+    ax.legend(fontsize=8, ncol=2)
     fig.suptitle(f"{name}: what the controller estimates (default sensors) against the truth")
     common.save_figure(fig, path)
 
@@ -209,20 +223,24 @@ def main(argv=None) -> int:
     table = []
     for case, road in roads(scale ** 2, vehicle).items():
         runs = run_case(traj, vehicle, road, nominal, args.seed)
-        record = {b: metrics_of(runs[b][0]) for b in BELIEFS}
-        run, trace = runs["estimated"]
+        record = {b: metrics_of(runs[b, "fixed"][0]) for b in BELIEFS}
+        record["scheduled"] = {b: metrics_of(runs[b, "scheduled"][0]) for b in BELIEFS}
+        run, trace = runs["estimated", "fixed"]
         record["convergence"] = convergence(run, trace)
         record["estimation_errors"] = estimation_errors(run, trace)
         result["cases"][case] = record
-        for b in BELIEFS:
-            table.append({"case": case, "belief": b, **record[b]})
+        for layer in LOWER_LAYERS:
+            for b in BELIEFS:
+                m = record[b] if layer == "fixed" else record["scheduled"][b]
+                table.append({"case": case, "belief": b, "lower_layer": layer, **m})
         plot_case(case, runs, args.out / f"estimation_{case}.png")
     common.write_json(args.out / "estimation.json", result)
     common.write_csv(args.out / "estimation.csv", table)
-    print(f"{'case':16} {'belief':10} {'max path error':>15} {'final':>9} {'max heading':>12} "
-          f"{'peak slip':>10}  status")
+    print(f"{'case':16} {'belief':10} {'lower layer':11} {'max path error':>15} {'final':>9} "
+          f"{'max heading':>12} {'peak slip':>10}  status")
     for row in table:
-        print(f"{row['case']:16} {row['belief']:10} {row['max_path_error'] * 1e3:12.1f} mm "
+        print(f"{row['case']:16} {row['belief']:10} {row['lower_layer']:11} "
+              f"{row['max_path_error'] * 1e3:12.1f} mm "
               f"{row['final_error'] * 1e3:6.1f} mm {row['max_heading_error']:9.3f} rad "
               f"{row['peak_slip']:10.3f}  {cl.RunStatus.describe(row['status'])}")
     for case, record in result["cases"].items():

@@ -395,7 +395,8 @@ def test_estimation_experiment_writes_its_files(estimation_run):
     for name in ("estimation_ice_patch.png", "estimation_split_friction.png"):
         assert (out / name).stat().st_size > 50_000, name  # 13 panels of curves
     rows = (out / "estimation.csv").read_text().strip().splitlines()
-    assert len(rows) == 1 + 2 * 3  # header, 2 cases x 3 beliefs
+    assert len(rows) == 1 + 2 * 3 * 2  # header, 2 cases x 3 beliefs x 2 lower layers
+    assert rows[0].startswith("case,belief,lower_layer,")
     assert result["config"]["quick"] is True and result["config"]["seed"] == 2
     assert "convergence of the bank's peak" in proc.stdout
 
@@ -406,11 +407,13 @@ def test_estimation_experiment_numbers_hang_together(estimation_run):
     b = result["config"]["patch_x_m"][1]
     for case, record in result["cases"].items():
         for belief in ("known", "estimated", "nominal"):
-            m = record[belief]
-            # the estimated loop may refuse a step (DIVERGED, D20); nothing else may fail
-            allowed = (0, int(cl.RunStatus.DIVERGED)) if belief == "estimated" else (0,)
-            assert m["status"] in allowed, (case, belief, m["status"])
-            assert 0 <= m["rms_path_error"] <= m["max_path_error"] < 5.0, (case, belief)
+            for m in (record[belief], record["scheduled"][belief]):
+                # the estimated loop may refuse a step (DIVERGED, D20); nothing else may fail
+                allowed = (0, int(cl.RunStatus.DIVERGED)) if belief == "estimated" else (0,)
+                assert m["status"] in allowed, (case, belief, m["status"])
+                assert 0 <= m["rms_path_error"] <= m["max_path_error"] < 5.0, (case, belief)
+            # the two lower layers are different controllers
+            assert record[belief]["rms_torque"] != record["scheduled"][belief]["rms_torque"]
         for c in record["convergence"]:
             assert c["t_start"] < c["t_end"] and c["true_peak"] > 0
             if c["mean_converged_after_s"] is not None:
