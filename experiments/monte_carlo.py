@@ -67,13 +67,18 @@ joined with ``--coordinator HOST:PORT --num-processes N --process-id K`` or the 
 of :mod:`jglocal.distributed`, docs/design.md#D18) each chunk is sharded over every device of
 every process (:func:`jglocal.distributed.map_sharded`, ``--chunk`` rounded up to a multiple
 of the devices) and the metrics gathered back; only process 0 prints and writes ``--out``.
-Every scenario's metrics are those of the one-device run (the same per-scenario simulation).
+Every scenario's metrics are those of the one-device run (the same per-scenario simulation),
+for every belief.
+
+``--lower-layer scheduled`` runs every belief with the scheduled lower layer (redesigned every
+20 steps, D14) instead of the fixed one: at the plant's state for the true and nominal
+beliefs, at the estimated state for the estimated one (D20).
 
 Usage::
 
     python experiments/monte_carlo.py --out results/monte_carlo [--quick] [--count 10000]
         [--seed 0] [--maneuver diagonal] [--belief true|nominal|estimated|both|all]
-        [--patch-fraction 0] [--tol 0.05]
+        [--patch-fraction 0] [--lower-layer fixed|scheduled] [--tol 0.05]
         [--tol-heading 0.1]
         [--gains results/tune-gains/gains.json] [--chunk 1024]
         [--coordinator HOST:PORT --num-processes N --process-id K]
@@ -125,6 +130,8 @@ FRICTION_BINS = ((0.0, 0.2, "a wheel on ice/snow"), (0.2, 0.6, "a wheel on wet g
 QUICK_COUNT = 64
 QUICK_TIME_SCALE = 0.3
 #: Metrics of the printed table (every one goes to the files).
+LOWER_LAYERS = ("fixed", "scheduled")
+SCHEDULE_EVERY = 20  # steps between redesigns of the scheduled lower layer (40 ms at 2 ms)
 PRINTED = ("max_path_error", "rms_path_error", "final_error", "max_heading_error", "peak_slip",
            "peak_torque")
 CSV_FIELDS = ("median", "p90", "p99", "max", "mean")
@@ -146,6 +153,9 @@ def build_parser():
     parser.add_argument("--patch-fraction", type=float, default=0.0,
                         help="fraction of the Monte Carlo scenarios whose road changes mid-run "
                              "(an ice patch across the path; module docstring)")
+    parser.add_argument("--lower-layer", default="fixed", choices=LOWER_LAYERS,
+                        help="the fixed lower layer, or the scheduled one (redesigned every "
+                             f"{SCHEDULE_EVERY} steps at what the controller knows)")
     parser.add_argument("--tol", type=float, default=0.05,
                         help="tracking tolerance on the max path error [m]")
     parser.add_argument("--tol-heading", type=float, default=0.1,
@@ -227,15 +237,18 @@ class ShardedSimulation:
     same validation and ``STEP_TOO_LONG`` flag, the metrics gathered on every process.
     (closed_loop's private helpers are used because simulate_many does not take a mesh yet.)"""
 
-    def __init__(self, x0, traj, chassis, *, dt, num_steps, chunk_size):
+    def __init__(self, x0, traj, chassis, *, dt, num_steps, chunk_size, scheduled=False,
+                 schedule_every=SCHEDULE_EVERY):
         self.x0, self.traj, self.chassis = jnp.asarray(x0, dtype=float), traj, chassis
         self.dt, self.num_steps, self.chunk = dt, num_steps, chunk_size
+        self.scheduled, self.schedule_every = scheduled, schedule_every
         self.mapped = {}
 
     def _prepared(self, roads, ctrl, beliefs):
         batch = closed_loop._prepare(self.x0, self.traj, self.chassis, roads, ctrl, beliefs,
-                                     self.dt, self.num_steps, False, 20,
-                                     closed_loop.DEFAULT_LIMITS, self.chunk, False)
+                                     self.dt, self.num_steps, self.scheduled,
+                                     self.schedule_every, closed_loop.DEFAULT_LIMITS,
+                                     self.chunk, False)
         if batch.static not in self.mapped:
             x0, traj, chassis, dt = self.x0, self.traj, self.chassis, self.dt
 
@@ -277,12 +290,16 @@ def run_batch(simulate, roads, beliefs, ctrl, label: str) -> dict:
 
 
 def estimated_batch(x0, traj, chassis, keys, roads, ctrl, *, beliefs, dt, num_steps,
-                    chunk_size, progress=None):
+                    chunk_size, scheduled=False, schedule_every=SCHEDULE_EVERY, progress=None):
     """The estimated belief's metrics (:func:`jglocal.estimated_loop.estimated_metrics`): the
     controller's own belief (the nominal road) gives only its static loads; the curves come
-    from its friction bank. Not sharded over devices (it runs on the first)."""
+    from its friction bank. With more than one device, every chunk is sharded over every
+    device of every process (D18)."""
+    mesh = distributed.scenario_mesh() if jax.device_count() > 1 else None
     return estimated_loop.estimated_metrics(x0, traj, chassis, roads, ctrl, keys, dt=dt,
                                             num_steps=num_steps, chunk_size=chunk_size,
+                                            scheduled=scheduled,
+                                            schedule_every=schedule_every, mesh=mesh,
                                             progress=progress)
 
 
@@ -355,7 +372,8 @@ def run_config(args, cfg, named_names, beliefs, ctrls, duration, num_steps, dt) 
             "num_steps": num_steps, "tol_max_path_error_m": args.tol,
             "tol_max_heading_error_rad": args.tol_heading,
             "beliefs": list(beliefs), "controllers": list(ctrls),
-            "patch_fraction": args.patch_fraction,
+            "patch_fraction": args.patch_fraction, "lower_layer": args.lower_layer,
+            "schedule_every": SCHEDULE_EVERY if args.lower_layer == "scheduled" else None,
             "gains": None if args.gains is None else str(args.gains),
             "chunk": args.chunk, "quick": args.quick,
             "scenario_config": dataclasses.asdict(cfg),
@@ -521,13 +539,14 @@ def main(argv=None) -> int:
     beliefs = BELIEF_SETS.get(args.belief, (args.belief,))
     title = (f"{args.maneuver} (time scale {args.time_scale:g}, {duration:g} s, {num_steps} "
              f"steps of {dt * 1e3:g} ms), {count} friction scenarios (seed {args.seed}); "
-             "default chassis, fixed lower layer")
+             f"default chassis, {args.lower_layer} lower layer")
     say(f"Monte Carlo: {title}; {len(named_names)} named scenarios alongside")
 
     B = count + len(named_names)
     belief_roads = {"true": roads, "nominal": jax.tree_util.tree_map(
         lambda a: np.broadcast_to(np.asarray(a), (B, *np.shape(a))), nominal_road)}
-    bound = {"dt": dt, "num_steps": num_steps, "chunk_size": args.chunk}
+    bound = {"dt": dt, "num_steps": num_steps, "chunk_size": args.chunk,
+             "scheduled": args.lower_layer == "scheduled", "schedule_every": SCHEDULE_EVERY}
     devices = jax.device_count()
     if devices > 1:  # every chunk over every device of every process (D18)
         simulate = ShardedSimulation(vehicle.rest_state(), traj, chassis, **bound)
@@ -547,7 +566,7 @@ def main(argv=None) -> int:
     keys = jax.random.split(jax.random.fold_in(jax.random.key(args.seed), 7), B)
     for (cname, ctrl), belief in ((c, b) for c in ctrls.items() for b in beliefs):
         label = f"{cname}, belief {belief}"
-        if belief == "estimated":  # on sensors and estimates, D20 (one device)
+        if belief == "estimated":  # on sensors and estimates, D20
             r = run_batch(partial(estimated_batch, vehicle.rest_state(), traj, chassis, keys,
                                   **bound), roads, None, ctrl, label)
         else:

@@ -418,12 +418,16 @@ def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys:
                       est: Estimation | None = None, dt: float = DEFAULT_DT,
                       num_steps: int | None = None, scheduled: bool = False,
                       schedule_every: int = 20, limits: ScheduleLimits = DEFAULT_LIMITS,
-                      chunk_size: int = 256, progress=None) -> tuple[RunMetrics, Array]:
+                      chunk_size: int = 256, mesh: jax.sharding.Mesh | None = None,
+                      progress=None) -> tuple[RunMetrics, Array]:
     """``(RunMetrics [B], status [B])`` (numpy) of the estimated belief on a batch of roads
     ``[B, N]`` with one key per scenario (``keys [B]``), vmapped in chunks of ``chunk_size``
     (metrics only, so memory stays flat; the last chunk is padded), validated and flagged
     (``STEP_TOO_LONG``) as :func:`jglocal.closed_loop.simulate_many` does; ``scheduled``,
-    ``schedule_every`` and ``limits`` as in :func:`simulate_estimated`.
+    ``schedule_every`` and ``limits`` as in :func:`simulate_estimated`. With a ``mesh``
+    (:func:`jglocal.distributed.scenario_mesh`: every device of every process, D18) each chunk,
+    rounded up to a multiple of its devices, is split over them, and every process gets every
+    scenario's metrics (every process must call it with the same inputs).
     ``progress(done, total)`` is called after each chunk."""
     est = Estimation.default() if est is None else est
     _check_time(traj, dt)
@@ -438,6 +442,16 @@ def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys:
     if int(chunk_size) < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size!r}")
     arrays, static = _split(est)
+    schedule = _schedule(scheduled, schedule_every)
+    if mesh is not None:
+        from jglocal import distributed
+
+        data, impl = _key_data(keys)
+        mapped = _sharded(mesh, num_steps, static, float(dt), schedule, limits, impl)
+        metrics, status = distributed.map_sharded(
+            mapped, (roads, data), (jnp.asarray(x0, dtype=float), traj, vehicle, ctrl, arrays),
+            chunk=int(chunk_size), mesh=mesh, progress=progress)
+        return metrics, _flag_step(status, ctrl, dt)
     chunk = min(int(chunk_size), B)
     metrics, status = [], []
     for start in range(0, B, chunk):
@@ -446,8 +460,7 @@ def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys:
         k = keys[start:start + n]
         k = jnp.concatenate([k, jnp.repeat(k[:1], chunk - n, axis=0)]) if n < chunk else k
         m, st = _metrics_chunk(x0, traj, vehicle, _chunk(roads, start, chunk), ctrl, arrays,
-                               num_steps, static, k, float(dt),
-                               _schedule(scheduled, schedule_every), limits)
+                               num_steps, static, k, float(dt), schedule, limits)
         metrics.append(jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[:n], m))
         status.append(np.asarray(st)[:n])
         if progress is not None:
@@ -461,8 +474,7 @@ def _schedule(scheduled, schedule_every) -> int | None:
     return int(schedule_every) if scheduled else None
 
 
-@partial(jax.jit, static_argnums=(6, 7, 9, 10, 11))
-def _metrics_chunk(x0, traj, vehicle, roads, ctrl, est_arrays, num_steps, est_static, keys, dt,
+def _metrics_batch(x0, traj, vehicle, roads, ctrl, est_arrays, num_steps, est_static, keys, dt,
                    schedule_every, limits):
     def one(road, key):
         run, _ = simulate_estimated_core(x0, traj, vehicle, road, ctrl,
@@ -471,3 +483,34 @@ def _metrics_chunk(x0, traj, vehicle, roads, ctrl, est_arrays, num_steps, est_st
         return run_metrics(run), run.status
 
     return jax.vmap(one)(roads, keys)
+
+
+_metrics_chunk = jax.jit(_metrics_batch, static_argnums=(6, 7, 9, 10, 11))
+
+
+def _key_data(keys):
+    """Host ``(data, impl)`` of a batch of keys: typed keys as their raw data and their
+    implementation (a global array is built from numpy), raw ``uint32`` keys as they are."""
+    if jnp.issubdtype(jnp.asarray(keys).dtype, jax.dtypes.prng_key):
+        return np.asarray(jax.random.key_data(keys)), jax.random.key_impl(keys)
+    return np.asarray(keys), None
+
+
+#: One sharded program per mesh and static configuration (built on first use).
+_SHARDED: dict = {}
+
+
+def _sharded(mesh, num_steps, est_static, dt, schedule_every, limits, impl):
+    """``jit(shard_map(...))`` of the metrics batch on ``mesh``: roads and key data split over
+    its devices, the rest replicated (:func:`jglocal.distributed.shard_batched`)."""
+    from jglocal import distributed
+
+    cache_key = (mesh, num_steps, est_static, dt, schedule_every, limits, impl)
+    if cache_key not in _SHARDED:
+        def batch(roads, key_data, x0, traj, vehicle, ctrl, est_arrays):
+            keys = key_data if impl is None else jax.random.wrap_key_data(key_data, impl=impl)
+            return _metrics_batch(x0, traj, vehicle, roads, ctrl, est_arrays, num_steps,
+                                  est_static, keys, dt, schedule_every, limits)
+
+        _SHARDED[cache_key] = distributed.shard_batched(batch, 2, 5, mesh)
+    return _SHARDED[cache_key]

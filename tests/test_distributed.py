@@ -35,7 +35,8 @@ sys.path.insert(0, str(ROOT / "experiments"))  # monte_carlo.py and its common.p
 PROCESSES = 2
 DEVICES_PER_PROCESS = 2
 MC_ARGS = ("--quick", "--count", "6", "--chunk", "4", "--seed", "5")  # 6 + 9 named roads
-TIMEOUT_S = 240  # the whole cluster run, generous on 2 busy cores (it took 57-90 s)
+TIMEOUT_S = 300  # the whole cluster run, generous on 2 busy cores (it took 120 s with the
+#                  estimated belief, 57-90 s without)
 RTOL, ATOL = 1e-10, 1e-12  # summation order; headings of symmetric roads are ~1e-16 rad
 
 
@@ -48,6 +49,32 @@ def tuning_config(steps: int):
                              "scenarios": {"count": PROCESSES * DEVICES_PER_PROCESS,
                                            "heldout": 4},
                              "optimizer": {"schedule": "constant"}})
+
+
+#: Surfaces of the estimated-belief check: grippy ones, where a run is not chaotic. On ice a
+#: spinning wheel makes the estimated loop sensitive to rounding: the batch shape alone (a chunk
+#: of 2 against 4 on one device) moves an ice road's final error by a few per cent (D18).
+ESTIMATED_SURFACES = ("dry_concrete", "dry_asphalt", "wet_asphalt", "wet_cobblestone")
+
+
+def estimated_metrics(mesh=None):
+    """The estimated belief (fixed lower layer) on the four roads above, 300 steps of the
+    straight run, one key each; sharded over ``mesh`` if given."""
+    import jax
+    import jax.numpy as jnp
+
+    from jglocal import closed_loop, estimated_loop, params, trajectory, vehicle
+
+    veh = params.default_vehicle()
+    roads = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *(
+        vehicle.uniform_road(name, veh) for name in ESTIMATED_SURFACES))
+    ctrl = closed_loop.make_controller(params.vehicle_weights(),
+                                       vehicle.uniform_road("dry_concrete", veh))
+    keys = jax.random.split(jax.random.key(9), len(ESTIMATED_SURFACES))
+    metrics, status = estimated_loop.estimated_metrics(
+        vehicle.rest_state(), trajectory.straight(), veh, roads, ctrl, keys, num_steps=300,
+        chunk_size=len(ESTIMATED_SURFACES), mesh=mesh)
+    return {**metrics._asdict(), "status": status}
 
 
 def _leaves(tree) -> list[np.ndarray]:
@@ -76,6 +103,10 @@ def worker(coordinator: str, process_id: int, out: Path) -> int:
 
     from jglocal import distributed
     from tuning import objectives, train
+
+    # the estimated belief's Monte Carlo batch, sharded over the 4 devices of both processes
+    est = estimated_metrics(distributed.scenario_mesh())
+    np.savez(out / f"estimated{process_id}.npz", **est)
 
     cfg = tuning_config(1)
     objective = objectives.build(cfg)
@@ -194,6 +225,7 @@ def test_two_processes_match_one(tmp_path):
         assert monte_carlo.main([*MC_ARGS, "--out", str(tmp_path / "mc1")]) == 0
         objective = objectives.build(cfg2)
         reference = train.fit(cfg2, objective, tmp_path / "ref", progress=False)
+        est_reference = estimated_metrics()
         runs = wait()
     cluster_s = time.perf_counter() - t0
     out = tmp_path / "cluster"
@@ -227,6 +259,16 @@ def test_two_processes_match_one(tmp_path):
     assert one["vehicle_weights__true__max_path_error"].shape == (6,)
     summary = json.loads((out / "mc" / "mc_summary.json").read_text())
     assert summary["devices"] == 4 and summary["processes"] == 2
+
+    # ---- the estimated belief sharded over both processes: every process got every road's
+    # metrics, those of the one-device run
+    for k in range(PROCESSES):
+        with np.load(out / f"estimated{k}.npz") as est:
+            assert sorted(est.files) == sorted(est_reference)
+            for name, want in est_reference.items():
+                assert est[name].shape == (len(ESTIMATED_SURFACES),), name
+                np.testing.assert_allclose(est[name], want, rtol=1e-9, atol=ATOL, err_msg=name)
+    assert np.all(est_reference["status"] == 0)
 
     # ---- the tuning step: the same loss, gradient norm and no-regret bounds on every process
     for k in range(PROCESSES):
