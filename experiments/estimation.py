@@ -1,7 +1,7 @@
 """Estimation in the loop: an ice patch and split friction, known, estimated, nominal belief.
 
 The vehicle (:func:`jglocal.params.default_vehicle`) drives the ``straight`` maneuver (2 m in
-4 s and a 1 s hold) from rest with the fixed lower layer of ``params.vehicle_weights()``, in two
+4 s and a 1 s hold) from rest with the lower layer of ``params.vehicle_weights()``, in two
 cases:
 
 * ``ice_patch``: dry concrete with an ice patch across the road from X = 0.3 m to 0.8 m
@@ -18,7 +18,9 @@ and three beliefs:
 
 each with two lower layers: ``fixed`` (one design, D14) and ``scheduled`` (redesigned every
 20 steps at the schedule point of what the controller knows: the plant's state for known and
-nominal, the estimated state for the estimated belief).
+nominal, the estimated state for the estimated belief). Every run of a case lasts the same
+whole number of those blocks (the maneuver's steps rounded up), so their metrics cover the
+same time.
 
 Writes to ``--out``:
 
@@ -97,9 +99,11 @@ def run_case(traj, vehicle, road, nominal, seed: int) -> dict:
     """``{(belief, lower layer): (run, trace or None)}``."""
     weights = params.vehicle_weights()
     x0 = vh.rest_state()
+    steps = SCHEDULE_EVERY * -(-cl.num_steps_for(traj, cl.DEFAULT_DT) // SCHEDULE_EVERY)
     out = {}
     for layer in LOWER_LAYERS:
-        sched = dict(scheduled=layer == "scheduled", schedule_every=SCHEDULE_EVERY)
+        sched = dict(scheduled=layer == "scheduled", schedule_every=SCHEDULE_EVERY,
+                     num_steps=steps)
         out["known", layer] = (cl.simulate(x0, traj, vehicle, road,
                                            cl.make_controller(weights, road), **sched), None)
         out["nominal", layer] = (cl.simulate(x0, traj, vehicle, road,

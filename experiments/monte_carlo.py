@@ -9,8 +9,8 @@ vehicle a static longitudinal/lateral load transfer of up to 20 %), turned into 
 ice) run in the same batch as fixed reference points; they are reported apart and never enter
 the distribution's statistics.
 
-The closed loop is :mod:`jglocal.closed_loop` with the fixed lower layer of
-``make_controller(params.vehicle_weights(), belief)`` (``--gains`` adds the tuned weights of a
+The closed loop is :mod:`jglocal.closed_loop` with the fixed (or, ``--lower-layer
+scheduled``, the scheduled) lower layer of ``make_controller(params.vehicle_weights(), belief)`` (``--gains`` adds the tuned weights of a
 ``tune-gains`` output) on the default chassis (no dynamic load transfer), Rosenbrock steps of
 ``dt = 2 ms``, from rest. What the controller believes about the road (``--belief``):
 
@@ -67,8 +67,9 @@ joined with ``--coordinator HOST:PORT --num-processes N --process-id K`` or the 
 of :mod:`jglocal.distributed`, docs/design.md#D18) each chunk is sharded over every device of
 every process (:func:`jglocal.distributed.map_sharded`, ``--chunk`` rounded up to a multiple
 of the devices) and the metrics gathered back; only process 0 prints and writes ``--out``.
-Every scenario's metrics are those of the one-device run (the same per-scenario simulation),
-for every belief.
+Every scenario's metrics are those of the one-device run (the same per-scenario simulation)
+to rounding; except for the estimated belief's chaotic runs (a wheel spinning on ice), which
+the batch shape alone moves (docs/design.md#D18).
 
 ``--lower-layer scheduled`` runs every belief with the scheduled lower layer (redesigned every
 20 steps, D14) instead of the fixed one: at the plant's state for the true and nominal
@@ -129,9 +130,9 @@ FRICTION_BINS = ((0.0, 0.2, "a wheel on ice/snow"), (0.2, 0.6, "a wheel on wet g
                  (0.6, np.inf, "every wheel grippy"))
 QUICK_COUNT = 64
 QUICK_TIME_SCALE = 0.3
-#: Metrics of the printed table (every one goes to the files).
 LOWER_LAYERS = ("fixed", "scheduled")
 SCHEDULE_EVERY = 20  # steps between redesigns of the scheduled lower layer (40 ms at 2 ms)
+#: Metrics of the printed table (every one goes to the files).
 PRINTED = ("max_path_error", "rms_path_error", "final_error", "max_heading_error", "peak_slip",
            "peak_torque")
 CSV_FIELDS = ("median", "p90", "p99", "max", "mean")
@@ -534,6 +535,8 @@ def main(argv=None) -> int:
                                  float(chassis.l_x))
     dt, duration = closed_loop.DEFAULT_DT, trajectory.duration(traj)
     num_steps = closed_loop.num_steps_for(traj, dt)
+    if args.lower_layer == "scheduled":  # whole blocks, as the scheduled simulations run them
+        num_steps = SCHEDULE_EVERY * -(-num_steps // SCHEDULE_EVERY)
     nominal_road = vehicle.uniform_road("dry_concrete", chassis)
     ctrls = controllers(args.gains, nominal_road)
     beliefs = BELIEF_SETS.get(args.belief, (args.belief,))

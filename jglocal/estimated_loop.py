@@ -23,10 +23,12 @@ commanded torque, so the observer uses the command (the torque sensor, which the
 filter uses, is not needed here). Noise comes from one ``jax.random`` key per run.
 
 The lower layer is fixed (``ctrl.gain``) or *scheduled*: redesigned every ``schedule_every``
-steps, as :func:`jglocal.closed_loop.simulate` does, at :func:`jglocal.lower.schedule_point` of
-the *estimated* state (the observer's wheel speeds, the dead-reckoned heading and the gyro's
-last yaw rate), on the controller's design plant (its tire model is the design plant's in both
-loops: docs/design.md#D20 says why it does not follow the bank).
+steps (the run rounded up to whole blocks), as :func:`jglocal.closed_loop.simulate` does, but
+at :func:`jglocal.lower.schedule_point` of the *estimated* state: the observer's wheel speeds,
+the dead-reckoned heading and the gyro's yaw rate over the last step (at the start, the
+initial state's, from which every estimate starts). The design plant is the controller's (its
+tire model is the design plant's in both loops: docs/design.md#D20 says why it does not follow
+the bank).
 
 Everything is pure, jittable, vmappable over scenarios and keys and differentiable in the
 estimator's rates and the bank's knobs.
@@ -181,10 +183,12 @@ def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Esti
                             dt: float, num_steps: int, schedule_every: int | None = None,
                             limits: ScheduleLimits = DEFAULT_LIMITS,
                             ) -> tuple[VehicleRun, EstimatedTrace]:
-    """The traced simulation (no validation): ``num_steps`` steps of ``dt``. ``dt``, the
-    sensor model ``est.sensors``, ``schedule_every`` (None: the fixed lower layer ``ctrl.gain``;
-    an int: redesign every that many steps, module docstring) and ``limits`` are Python values
-    (they fix the sample periods and the loop's structure); everything else may be traced.
+    """The traced simulation (no validation): ``num_steps`` steps of ``dt`` (scheduled:
+    rounded up to whole blocks of ``schedule_every``, as in :mod:`jglocal.closed_loop`).
+    ``dt``, the sensor model ``est.sensors``, ``schedule_every`` (None: the fixed lower layer
+    ``ctrl.gain``; an int: redesign every that many steps, module docstring) and ``limits`` are
+    Python values (they fix the sample periods and the loop's structure); everything else may
+    be traced.
     Pure; vmappable over roads, keys and controllers; differentiable in every float leaf."""
     every = dict(zip(sn.Sensors._fields, _sample_steps(est, dt), strict=True))
     N = road.F_N.shape[0]
@@ -288,27 +292,39 @@ def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Esti
                friction.peak_friction(local.coeffs), jnp.exp(bank.log_p), x_hat[:3], v, om_hat)
         return (z_next, v_next, Pv_next, pose_next, bank, psi_meas), (rec, ok, sane)
 
+    # the steps: num_steps, or with the scheduled layer whole blocks (closed_loop's rounding)
+    if schedule_every is None:
+        block_len, total = num_steps + 1, num_steps
+    else:
+        block_len = int(schedule_every)
+        total = block_len * -(-num_steps // block_len)
     fixed = OperatingPoint(*(jnp.asarray(a, dtype) for a in ctrl.design_plant.op))
 
     def design_at(carry):
-        """The gains for the next block: the fixed ones, or a redesign at the estimated
-        state's schedule point (``failed``: it did not succeed)."""
+        """The gains for the next block and the heading they were designed at: the fixed ones
+        (at ``phi_s = 0``, as :mod:`jglocal.closed_loop` runs them), or a redesign at the
+        estimated state's schedule point (``failed``: it did not succeed)."""
         if schedule_every is None:
-            return jnp.asarray(ctrl.gain, dtype), fixed, jnp.zeros((), bool)
+            return (jnp.asarray(ctrl.gain, dtype), fixed, jnp.zeros((), dtype),
+                    jnp.zeros((), bool))
         z, _, _, pose, _, yaw = carry
         op = schedule_point(z[6 + 2 * N:6 + 3 * N], pose[2], yaw, limits)
         gain, status = design_gain(ctrl.design_plant._replace(op=op), ctrl.weights)
-        return gain, op, (status != 0) | ~jnp.all(jnp.isfinite(gain))
+        return gain, op, op.phi, (status != 0) | ~jnp.all(jnp.isfinite(gain))
 
     def block(carry, ks):
-        inner, gain_prev, op_prev = carry
-        gain, op, failed = design_at(inner)
-        gain = jnp.where(failed, gain_prev, gain)
-        op = jax.tree_util.tree_map(lambda a, b: jnp.where(failed, b, a), op, op_prev)
-        inner, (recs, ok, sane) = jax.lax.scan(partial(step, gain=gain, phi_s=op.phi), inner,
+        inner, gain_prev, op_prev, phi_prev = carry
+        gain, op, phi_s, failed = design_at(inner)
+        # the scheduled layer's last block holds only the record of the final sample: it keeps
+        # the gains in force (its design is not used, and its failure does not count)
+        keep = failed | (ks[0] >= total)
+        gain = jnp.where(keep, gain_prev, gain)
+        op = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, b, a), op, op_prev)
+        phi_s = jnp.where(keep, phi_prev, phi_s)
+        inner, (recs, ok, sane) = jax.lax.scan(partial(step, gain=gain, phi_s=phi_s), inner,
                                                ks)
         point = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, ks.shape + a.shape), op)
-        return (inner, gain, op), (recs, ok, sane, point, failed)
+        return (inner, gain, op, phi_s), (recs, ok, sane, point, failed & (ks[0] < total))
 
     x0 = jnp.asarray(x0, dtype)
     state0 = vh.unpack(x0)
@@ -317,11 +333,10 @@ def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Esti
     Pv0 = jnp.asarray(est.observer.velocity_std0, dtype) ** 2 * jnp.eye(2, dtype=dtype)
     bank0 = fe.bank_init(est.bank, est.surfaces, N, dtype)
     carry0 = ((z0, v0, Pv0, state0.pose, bank0, state0.twist[2]),
-              jnp.asarray(ctrl.gain, dtype), fixed)
+              jnp.asarray(ctrl.gain, dtype), fixed, jnp.zeros((), dtype))
     # the scan runs one extra step to record the last sample (its state update is discarded);
-    # the scheduled layer pads the steps to whole blocks and drops the padding
-    samples = num_steps + 1
-    block_len = samples if schedule_every is None else int(schedule_every)
+    # the scheduled layer runs it in a block of its own, padded, and drops the padding
+    samples = total + 1
     num_blocks = -(-samples // block_len)
     ks = jnp.arange(num_blocks * block_len).reshape(num_blocks, block_len)
     _, (recs, ok, sane, point, failed) = jax.lax.scan(block, carry0, ks)

@@ -3,8 +3,8 @@
 The main test starts a real cluster: 2 local processes (this file run as a script), each with 2
 forced CPU devices, gloo collectives, the coordinator on 127.0.0.1 at a free port. Each joins
 through ``experiments/monte_carlo.py``'s own flags, runs a small Monte Carlo (sharded over the
-4 devices of both processes) and then one tuning step on a 4-scenario batch (the global mesh:
-each device holds one scenario). The test compares both with the single-process results it
+4 devices of both processes), the estimated belief's batch on four roads (one per device) and
+then one tuning step on a 4-scenario batch (the global mesh: each device holds one scenario). The test compares both with the single-process results it
 computes itself, per scenario and per history column, to rounding (``rtol 1e-10``), checks that
 only process 0 wrote, and resumes the cluster's checkpoint here, on one process and one device,
 to the result of an uninterrupted single-process run. The processes run in their own process
@@ -58,8 +58,9 @@ ESTIMATED_SURFACES = ("dry_concrete", "dry_asphalt", "wet_asphalt", "wet_cobbles
 
 
 def estimated_metrics(mesh=None):
-    """The estimated belief (fixed lower layer) on the four roads above, 300 steps of the
-    straight run, one key each; sharded over ``mesh`` if given."""
+    """The estimated belief with the scheduled lower layer (a design inside the sharded
+    program) on the four roads above, 300 steps of the straight run, one key each; sharded over
+    ``mesh`` if given."""
     import jax
     import jax.numpy as jnp
 
@@ -73,7 +74,7 @@ def estimated_metrics(mesh=None):
     keys = jax.random.split(jax.random.key(9), len(ESTIMATED_SURFACES))
     metrics, status = estimated_loop.estimated_metrics(
         vehicle.rest_state(), trajectory.straight(), veh, roads, ctrl, keys, num_steps=300,
-        chunk_size=len(ESTIMATED_SURFACES), mesh=mesh)
+        scheduled=True, schedule_every=20, chunk_size=len(ESTIMATED_SURFACES), mesh=mesh)
     return {**metrics._asdict(), "status": status}
 
 

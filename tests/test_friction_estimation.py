@@ -315,48 +315,138 @@ def test_bad_loop_configurations_are_named(veh, concrete, loop_setup):
 def test_scheduled_lower_layer_redesigns_at_the_estimated_state(veh, concrete, loop_setup):
     """The scheduled lower layer of the estimated belief redesigns every ``schedule_every``
     steps at the schedule point of what the controller estimates (the observer's wheel speeds,
-    the dead-reckoned heading), not of the plant's state, and runs exactly the gains of that
-    design."""
-    x0, traj, ctrl = loop_setup["x0"], loop_setup["traj"], loop_setup["ctrl"]
+    the dead-reckoned heading, the gyro's yaw rate over the last step), not of the plant's
+    state, and runs exactly the gains of that design at that design heading."""
+    traj, ctrl = loop_setup["traj"], loop_setup["ctrl"]
+    x0 = vh.rest_state(pose=(0.0, 0.0, 0.2))  # a heading error: the design heading matters
     road = concrete._replace(patch=ice_patch())
     limits = cl.DEFAULT_LIMITS
-    every, steps = 50, 400
+    every, steps = 50, 390  # rounded up to 400 steps: 8 blocks, and the final sample's
     run, trace = el.simulate_estimated(x0, traj, veh, road, ctrl, key=jax.random.key(4),
                                        num_steps=steps, scheduled=True, schedule_every=every)
-    assert int(run.status) == 0
-    op = trace.design_point
-    starts = np.arange(0, steps + 1, every)
-    om_hat = np.asarray(trace.omega_hat)
-    want = np.maximum(np.abs(om_hat[starts]), limits.omega_min)
-    np.testing.assert_allclose(np.asarray(op.omega)[starts], want, rtol=1e-13)
-    np.testing.assert_allclose(np.asarray(op.phi)[starts],
-                               np.clip(np.asarray(trace.pose_hat)[starts, 2],
-                                       -limits.phi_max, limits.phi_max), atol=1e-15)
-    # held between redesigns
+    assert int(run.status) == 0 and run.t.shape == (401,)
+    op = jax.tree_util.tree_map(np.asarray, trace.design_point)
+    starts = np.arange(0, 400, every)
+    om_hat, pose_hat = np.asarray(trace.omega_hat), np.asarray(trace.pose_hat)
+    np.testing.assert_allclose(op.omega[starts],
+                               np.maximum(np.abs(om_hat[starts]), limits.omega_min), rtol=1e-13)
+    np.testing.assert_allclose(op.phi[starts],
+                               np.clip(pose_hat[starts, 2], -limits.phi_max, limits.phi_max),
+                               atol=1e-15)
+    # the yaw rate: what the gyro reported over the step before (dead reckoning integrated it)
+    yaw = np.diff(pose_hat[:, 2]) / DT
+    np.testing.assert_allclose(op.phi_dot[starts[1:]],
+                               np.clip(yaw[starts[1:] - 1], -limits.phi_dot_max,
+                                       limits.phi_dot_max), rtol=1e-9, atol=1e-12)
+    assert op.phi_dot[0] == 0.0  # at rest: the initial state's
+    # held between redesigns, and the final sample keeps the last block's
     for a in starts:
-        block = np.asarray(op.omega)[a:a + every]
-        np.testing.assert_array_equal(block, np.broadcast_to(block[0], block.shape))
+        assert np.all(op.omega[a:a + every] == op.omega[a]) and np.all(op.phi[a:a + every] ==
+                                                                        op.phi[a])
+    assert np.all(op.omega[-1] == op.omega[-2])
     # the estimate, not the truth: the true wheel speeds differ from the design's by the
     # observer's error (about 0.01 rad/s once the wheels turn)
     true = np.maximum(np.abs(np.asarray(run.x)[starts, 6:6 + N]), limits.omega_min)
-    assert np.abs(true - np.asarray(op.omega)[starts]).max() > 1e-4
+    assert np.abs(true - op.omega[starts]).max() > 1e-4
+    # the torque at each redesign is that design's gain at that design heading, on what the
+    # controller estimated (slip trusted as far as it is known)
+    rs = veh.r * np.sin(veh.alpha)
+    checked = 0
+    for k in starts:
+        point = jax.tree_util.tree_map(lambda a, k=k: a[k], trace.design_point)
+        gain, status = lower.design_gain(ctrl.design_plant._replace(op=point), ctrl.weights)
+        assert int(status) == 0
+        trust = el.SLIP_TRUST ** 2 / (el.SLIP_TRUST ** 2 + trace.slip_std[k] ** 2)
+        slip = run.slip_ref[k] + (trace.slip_hat[k] - run.slip_ref[k]) * trust
+
+        def torque(phi_s, gain=gain, slip=slip, k=k):
+            xw = lower.wheel_coordinates(trace.F_hat[k], slip, phi_s, veh.alpha)
+            ref = lower.wheel_coordinates(run.F_ref[k], run.slip_ref[k], phi_s, veh.alpha)
+            return np.asarray(lower.torque_command(gain, xw, ref,
+                                                   run.F_ref[k] * rs, ctrl.torque_limit))
+
+        got = np.asarray(run.torque[k])
+        np.testing.assert_allclose(got, torque(point.phi), rtol=1e-9, atol=1e-12)
+        if abs(float(point.phi)) > 1e-3 and np.all(np.abs(got) < float(ctrl.torque_limit)):
+            assert np.abs(got - torque(0.0)).max() > 1e-6  # the design heading is not 0
+            checked += 1
+    assert checked >= 2
     # the fixed layer keeps the design plant's point
     fixed_run, fixed = el.simulate_estimated(x0, traj, veh, road, ctrl, key=jax.random.key(4),
                                              num_steps=steps)
     np.testing.assert_array_equal(np.asarray(fixed.design_point.omega),
                                   np.broadcast_to(ctrl.design_plant.op.omega, (steps + 1, N)))
-    assert np.abs(np.asarray(fixed_run.torque) - np.asarray(run.torque)).max() > 1e-3
-    # one block: a single design at the first estimated point, which must equal the fixed loop
-    # run with that design's gain
+    assert np.abs(np.asarray(fixed_run.torque) - np.asarray(run.torque[:steps + 1])).max() > 1e-3
+
+
+@pytest.mark.heavy
+def test_one_block_schedule_is_the_fixed_loop_with_that_design(veh, concrete, loop_setup):
+    """A schedule of one block is one design at the first estimated point (at rest, heading
+    0), and must run exactly the fixed loop with that design's gain."""
+    x0, traj, ctrl = loop_setup["x0"], loop_setup["traj"], loop_setup["ctrl"]
+    road = concrete._replace(patch=ice_patch())
+    steps = 300
     one_run, one = el.simulate_estimated(x0, traj, veh, road, ctrl, key=jax.random.key(4),
-                                         num_steps=steps, scheduled=True,
-                                         schedule_every=steps + 1)
+                                         num_steps=steps, scheduled=True, schedule_every=steps)
     op0 = jax.tree_util.tree_map(lambda a: a[0], one.design_point)
     gain0, status0 = lower.design_gain(ctrl.design_plant._replace(op=op0), ctrl.weights)
     assert int(status0) == 0 and float(op0.phi) == 0.0
+    assert np.abs(np.asarray(gain0) - np.asarray(ctrl.gain)).max() > 1e-3  # a new design
     same, _ = el.simulate_estimated(x0, traj, veh, road, ctrl._replace(gain=gain0),
                                     key=jax.random.key(4), num_steps=steps)
     np.testing.assert_allclose(np.asarray(one_run.x), np.asarray(same.x), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(one_run.torque), np.asarray(same.torque), rtol=0,
+                               atol=1e-12)
+
+
+@pytest.mark.heavy
+def test_a_failed_redesign_keeps_the_gains_and_is_flagged(veh, concrete, loop_setup,
+                                                          monkeypatch):
+    """A redesign that fails (here: every design once the estimated wheel speeds pass 8 rad/s,
+    by a stand-in for the design) keeps the gains, design point and heading in force and sets
+    DESIGN_FAILED; a failure of the final sample's record-only block does not count."""
+    x0, traj, ctrl = loop_setup["x0"], loop_setup["traj"], loop_setup["ctrl"]
+    real = lower.design_gain
+
+    def failing(plant, weights):
+        gain, status = real(plant, weights)
+        return gain, jnp.where(jnp.max(plant.op.omega) > 8.0, 1, status)
+
+    monkeypatch.setattr(el, "design_gain", failing)
+    every, steps = 40, 600  # shapes no other test compiles, so the stand-in is traced
+    run, trace = el.simulate_estimated(x0, traj, veh, concrete, ctrl, key=jax.random.key(5),
+                                       num_steps=steps, scheduled=True, schedule_every=every)
+    assert int(run.status) == int(cl.RunStatus.DESIGN_FAILED)
+    op = np.asarray(trace.design_point.omega)
+    om_hat = np.abs(np.asarray(trace.omega_hat))
+    starts = np.arange(0, steps, every)
+    failed = np.array([np.maximum(om_hat[k], 5.0).max() > 8.0 for k in starts])
+    assert failed.any() and not failed[0]
+    first = starts[failed][0]
+    last_ok = starts[~failed & (starts < first)].max()
+    assert np.all(op[last_ok:] == op[last_ok])  # held from the last good design on
+    # a run that ends where that first failure happens: only its record-only block fails
+    short, short_trace = el.simulate_estimated(x0, traj, veh, concrete, ctrl,
+                                               key=jax.random.key(5), num_steps=int(first),
+                                               scheduled=True, schedule_every=every)
+    np.testing.assert_array_equal(np.asarray(short.x), np.asarray(run.x)[:first + 1])
+    assert int(short.status) == 0
+    assert np.all(np.asarray(short_trace.design_point.omega)[-1] == op[first - 1])
+
+
+def test_keys_travel_to_a_mesh_as_their_raw_data():
+    """Typed keys go to the devices as their raw data and come back as the same keys; raw
+    uint32 keys (``jax.random.PRNGKey``) travel as they are."""
+    typed = jax.random.split(jax.random.key(3), 4)
+    data, impl = el._key_data(typed)
+    assert data.dtype == np.uint32 and data.shape == (4, 2) and impl is not None
+    back = jax.random.wrap_key_data(data, impl=impl)
+    np.testing.assert_array_equal(jax.random.normal(back[2], (3,)),
+                                  jax.random.normal(typed[2], (3,)))
+    raw = jax.random.split(jax.random.PRNGKey(3), 4)
+    data, impl = el._key_data(raw)
+    assert impl is None
+    np.testing.assert_array_equal(data, np.asarray(raw))
 
 
 def test_bad_schedule_is_named(veh, concrete, loop_setup):

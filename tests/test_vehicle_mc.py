@@ -202,6 +202,31 @@ def test_monte_carlo_csv_matches_json(mc):
             assert int(row["count"]) == COUNT
 
 
+def test_monte_carlo_scheduled_lower_layer(mc, tmp_path):
+    """``--lower-layer scheduled`` runs the same scenarios with the scheduled lower layer, over
+    whole blocks of redesigns (the quick maneuver's 750 steps become 760), and says so."""
+    proc = run_script("monte_carlo.py", "--out", str(tmp_path), "--quick", "--count",
+                      str(COUNT), "--seed", str(SEED), "--belief", "true", "--patch-fraction",
+                      "0.5", "--lower-layer", "scheduled")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "scheduled lower layer" in proc.stdout
+    summary = json.loads((tmp_path / "mc_summary.json").read_text())
+    fixed = mc[2]
+    assert summary["config"]["lower_layer"] == "scheduled"
+    assert summary["config"]["schedule_every"] == 20
+    assert fixed["config"]["lower_layer"] == "fixed" and fixed["config"]["schedule_every"] is None
+    assert summary["config"]["num_steps"] == 20 * -(-fixed["config"]["num_steps"] // 20)
+    (run,) = summary["runs"]
+    assert run["belief"] == "true" and run["fraction_status_nonzero"] == 0.0
+    fixed_true = fixed["runs"][0]
+    assert fixed_true["belief"] == "true"
+    # a different controller on the same roads: the torques differ, the tracking stays close
+    a = run["named"]["uniform_dry_concrete"]
+    b = fixed_true["named"]["uniform_dry_concrete"]
+    assert a["rms_torque"] != pytest.approx(b["rms_torque"], rel=1e-6)
+    assert a["max_path_error"] < 2 * b["max_path_error"] + 1e-3
+
+
 def test_monte_carlo_rejects_bad_count(tmp_path):
     proc = run_script("monte_carlo.py", "--out", str(tmp_path), "--quick", "--count", "0",
                       timeout=120)
