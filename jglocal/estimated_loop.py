@@ -50,7 +50,6 @@ from jglocal import sensors as sn
 from jglocal import vehicle as vh
 from jglocal.closed_loop import (
     DEFAULT_DT,
-    DEFAULT_LIMITS,
     Controller,
     RunMetrics,
     RunStatus,
@@ -85,7 +84,7 @@ from jglocal.upper import upper_layer
 
 __all__ = ["ObserverGains", "observer_gains", "Estimation", "EstimatedTrace", "check_estimation",
            "simulate_estimated", "simulate_estimated_core", "estimated_metrics",
-           "ENCODER_STD_FLOOR", "LOOP_FORCE_RATE", "SLIP_TRUST"]
+           "ENCODER_STD_FLOOR", "LOOP_FORCE_RATE", "SLIP_TRUST", "ESTIMATED_LIMITS"]
 
 #: The loop's default force random-walk intensity [N^2/s], 20 times below the offline filter's
 #: (``EstimatorConfig``): the lower layer feeds the force estimate back with up to 0.33 N m per
@@ -96,6 +95,14 @@ LOOP_FORCE_RATE = 1e4
 #: Slip uncertainty [-] at which the lower layer feeds back half of the estimated slip error
 #: (``trust = s^2 / (s^2 + slip_std^2)``); chosen with ``LOOP_FORCE_RATE`` (D20).
 SLIP_TRUST = 5e-3
+
+#: Where the scheduled lower layer of the estimated belief stops following the state (the
+#: default ``limits``): wheel speeds below 20 rad/s, the fixed design's speed, are held at it.
+#: A design at a lower speed feeds the slip error back harder, and the estimated slip is
+#: noisiest at low speed: with the known belief's floor of 5 rad/s the wheels spun (median
+#: peak slip 0.27 against 0.03 fixed) and 9 points fewer runs stayed within 5 cm on 256 Monte
+#: Carlo roads; at 20 rad/s it matches the fixed layer there (docs/design.md#D20).
+ESTIMATED_LIMITS = ScheduleLimits(omega_min=20.0)
 
 #: The observer is designed for an encoder noise of at least this (rad/s): a noiseless
 #: encoder would ask for infinitely fast gains.
@@ -181,16 +188,17 @@ def _noise(key, k, every, shape, std, dtype):
 
 def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Estimation, key,
                             dt: float, num_steps: int, schedule_every: int | None = None,
-                            limits: ScheduleLimits = DEFAULT_LIMITS,
+                            limits: ScheduleLimits | None = None,
                             ) -> tuple[VehicleRun, EstimatedTrace]:
     """The traced simulation (no validation): ``num_steps`` steps of ``dt`` (scheduled:
     rounded up to whole blocks of ``schedule_every``, as in :mod:`jglocal.closed_loop`).
     ``dt``, the sensor model ``est.sensors``, ``schedule_every`` (None: the fixed lower layer
-    ``ctrl.gain``; an int: redesign every that many steps, module docstring) and ``limits`` are
-    Python values (they fix the sample periods and the loop's structure); everything else may
-    be traced.
+    ``ctrl.gain``; an int: redesign every that many steps, module docstring) and ``limits``
+    (None: :data:`ESTIMATED_LIMITS`) are Python values (they fix the sample periods and the
+    loop's structure); everything else may be traced.
     Pure; vmappable over roads, keys and controllers; differentiable in every float leaf."""
     every = dict(zip(sn.Sensors._fields, _sample_steps(est, dt), strict=True))
+    limits = ESTIMATED_LIMITS if limits is None else limits
     N = road.F_N.shape[0]
     dt = jnp.asarray(dt, dtype=float)
     dtype = dt.dtype
@@ -409,12 +417,13 @@ def simulate_estimated(x0: Array, traj: Trajectory, vehicle: Vehicle, road: vh.R
                        ctrl: Controller, *, key: Array, est: Estimation | None = None,
                        dt: float = DEFAULT_DT, num_steps: int | None = None,
                        scheduled: bool = False, schedule_every: int = 20,
-                       limits: ScheduleLimits = DEFAULT_LIMITS,
+                       limits: ScheduleLimits | None = None,
                        ) -> tuple[VehicleRun, EstimatedTrace]:
     """Simulate the closed loop on sensors and estimates (module docstring) from
     ``x0 [6 + 2N]``. ``ctrl`` is a controller of :func:`jglocal.closed_loop.make_controller`:
     its fixed gain, or with ``scheduled`` a redesign every ``schedule_every`` steps at the
-    estimated state (within ``limits``); its ``belief`` supplies only the static normal loads
+    estimated state (within ``limits``, default :data:`ESTIMATED_LIMITS`: wheel speeds held
+    at >= 20 rad/s); its ``belief`` supplies only the static normal loads
     and relaxation times (the curves come from the bank). ``key`` seeds every sensor's noise.
     Inputs are validated in Python, errors naming the quantity."""
     est = Estimation.default() if est is None else est
@@ -424,6 +433,7 @@ def simulate_estimated(x0: Array, traj: Trajectory, vehicle: Vehicle, road: vh.R
     _check(x0, traj, vehicle, road, ctrl, dt, num_steps, schedule_every)
     check_estimation(est, dt)
     arrays, static = _split(est)
+    limits = ESTIMATED_LIMITS if limits is None else limits
     run, trace = _simulate(x0, traj, vehicle, road, ctrl, arrays, num_steps, static, key,
                            float(dt), _schedule(scheduled, schedule_every), limits)
     return run._replace(status=_flag_step(run.status, ctrl, dt)), trace
@@ -432,7 +442,7 @@ def simulate_estimated(x0: Array, traj: Trajectory, vehicle: Vehicle, road: vh.R
 def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys: Array, *,
                       est: Estimation | None = None, dt: float = DEFAULT_DT,
                       num_steps: int | None = None, scheduled: bool = False,
-                      schedule_every: int = 20, limits: ScheduleLimits = DEFAULT_LIMITS,
+                      schedule_every: int = 20, limits: ScheduleLimits | None = None,
                       chunk_size: int = 256, mesh: jax.sharding.Mesh | None = None,
                       progress=None) -> tuple[RunMetrics, Array]:
     """``(RunMetrics [B], status [B])`` (numpy) of the estimated belief on a batch of roads
@@ -457,6 +467,7 @@ def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys:
     if int(chunk_size) < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size!r}")
     arrays, static = _split(est)
+    limits = ESTIMATED_LIMITS if limits is None else limits
     schedule = _schedule(scheduled, schedule_every)
     if mesh is not None:
         from jglocal import distributed

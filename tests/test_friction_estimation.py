@@ -320,10 +320,11 @@ def test_scheduled_lower_layer_redesigns_at_the_estimated_state(veh, concrete, l
     traj, ctrl = loop_setup["traj"], loop_setup["ctrl"]
     x0 = vh.rest_state(pose=(0.0, 0.0, 0.2))  # a heading error: the design heading matters
     road = concrete._replace(patch=ice_patch())
-    limits = cl.DEFAULT_LIMITS
+    limits = cl.DEFAULT_LIMITS  # the known belief's floor of 5 rad/s: the speeds are followed
     every, steps = 50, 390  # rounded up to 400 steps: 8 blocks, and the final sample's
     run, trace = el.simulate_estimated(x0, traj, veh, road, ctrl, key=jax.random.key(4),
-                                       num_steps=steps, scheduled=True, schedule_every=every)
+                                       num_steps=steps, scheduled=True, schedule_every=every,
+                                       limits=limits)
     assert int(run.status) == 0 and run.t.shape == (401,)
     op = jax.tree_util.tree_map(np.asarray, trace.design_point)
     starts = np.arange(0, 400, every)
@@ -382,12 +383,23 @@ def test_scheduled_lower_layer_redesigns_at_the_estimated_state(veh, concrete, l
 @pytest.mark.heavy
 def test_one_block_schedule_is_the_fixed_loop_with_that_design(veh, concrete, loop_setup):
     """A schedule of one block is one design at the first estimated point (at rest, heading
-    0), and must run exactly the fixed loop with that design's gain."""
+    0), and must run exactly the fixed loop with that design's gain. Under the estimated
+    belief's default floor (20 rad/s) that point is the fixed design's own."""
     x0, traj, ctrl = loop_setup["x0"], loop_setup["traj"], loop_setup["ctrl"]
     road = concrete._replace(patch=ice_patch())
     steps = 300
+    default_run, default = el.simulate_estimated(x0, traj, veh, road, ctrl,
+                                                 key=jax.random.key(4), num_steps=steps,
+                                                 scheduled=True, schedule_every=steps)
+    assert el.ESTIMATED_LIMITS.omega_min == 20.0
+    np.testing.assert_array_equal(np.asarray(default.design_point.omega), 20.0)
+    fixed_run, _ = el.simulate_estimated(x0, traj, veh, road, ctrl, key=jax.random.key(4),
+                                         num_steps=steps)
+    np.testing.assert_allclose(np.asarray(default_run.x), np.asarray(fixed_run.x), rtol=0,
+                               atol=1e-9)
     one_run, one = el.simulate_estimated(x0, traj, veh, road, ctrl, key=jax.random.key(4),
-                                         num_steps=steps, scheduled=True, schedule_every=steps)
+                                         num_steps=steps, scheduled=True, schedule_every=steps,
+                                         limits=cl.DEFAULT_LIMITS)
     op0 = jax.tree_util.tree_map(lambda a: a[0], one.design_point)
     gain0, status0 = lower.design_gain(ctrl.design_plant._replace(op=op0), ctrl.weights)
     assert int(status0) == 0 and float(op0.phi) == 0.0
@@ -415,7 +427,8 @@ def test_a_failed_redesign_keeps_the_gains_and_is_flagged(veh, concrete, loop_se
     monkeypatch.setattr(el, "design_gain", failing)
     every, steps = 40, 600  # shapes no other test compiles, so the stand-in is traced
     run, trace = el.simulate_estimated(x0, traj, veh, concrete, ctrl, key=jax.random.key(5),
-                                       num_steps=steps, scheduled=True, schedule_every=every)
+                                       num_steps=steps, scheduled=True, schedule_every=every,
+                                       limits=cl.DEFAULT_LIMITS)
     assert int(run.status) == int(cl.RunStatus.DESIGN_FAILED)
     op = np.asarray(trace.design_point.omega)
     om_hat = np.abs(np.asarray(trace.omega_hat))
@@ -428,7 +441,8 @@ def test_a_failed_redesign_keeps_the_gains_and_is_flagged(veh, concrete, loop_se
     # a run that ends where that first failure happens: only its record-only block fails
     short, short_trace = el.simulate_estimated(x0, traj, veh, concrete, ctrl,
                                                key=jax.random.key(5), num_steps=int(first),
-                                               scheduled=True, schedule_every=every)
+                                               scheduled=True, schedule_every=every,
+                                               limits=cl.DEFAULT_LIMITS)
     np.testing.assert_array_equal(np.asarray(short.x), np.asarray(run.x)[:first + 1])
     assert int(short.status) == 0
     assert np.all(np.asarray(short_trace.design_point.omega)[-1] == op[first - 1])
