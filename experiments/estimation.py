@@ -18,7 +18,8 @@ and three beliefs:
 
 each with two lower layers: ``fixed`` (one design, D14) and ``scheduled`` (redesigned every
 20 steps at the schedule point of what the controller knows: the plant's state for known and
-nominal, the estimated state for the estimated belief). Every run of a case lasts the same
+nominal (wheel speeds held at >= 5 rad/s), the estimated state for the estimated belief (at
+>= 20 rad/s, ``estimated_loop.ESTIMATED_LIMITS``)). Every run of a case lasts the same
 whole number of those blocks (the maneuver's steps rounded up), so their metrics cover the
 same time.
 
@@ -223,7 +224,11 @@ def main(argv=None) -> int:
     nominal = vh.uniform_road("dry_concrete", vehicle)
     result = {"config": {"quick": args.quick, "seed": args.seed, "time_scale": scale,
                          "patch_x_m": [scale ** 2 * x for x in PATCH],
-                         "maneuver": "straight", "within": WITHIN}, "cases": {}}
+                         "maneuver": "straight", "within": WITHIN,
+                         "schedule_every": SCHEDULE_EVERY,
+                         "schedule_limits": {
+                             "known_nominal": cl.DEFAULT_LIMITS._asdict(),
+                             "estimated": el.ESTIMATED_LIMITS._asdict()}}, "cases": {}}
     table = []
     for case, road in roads(scale ** 2, vehicle).items():
         runs = run_case(traj, vehicle, road, nominal, args.seed)

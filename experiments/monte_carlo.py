@@ -10,9 +10,10 @@ ice) run in the same batch as fixed reference points; they are reported apart an
 the distribution's statistics.
 
 The closed loop is :mod:`jglocal.closed_loop` with the fixed (or, ``--lower-layer
-scheduled``, the scheduled) lower layer of ``make_controller(params.vehicle_weights(), belief)`` (``--gains`` adds the tuned weights of a
-``tune-gains`` output) on the default chassis (no dynamic load transfer), Rosenbrock steps of
-``dt = 2 ms``, from rest. What the controller believes about the road (``--belief``):
+scheduled``, the scheduled) lower layer of ``make_controller(params.vehicle_weights(),
+belief)`` (``--gains`` adds the tuned weights of a ``tune-gains`` output) on the default
+chassis (no dynamic load transfer), Rosenbrock steps of ``dt = 2 ms``, from rest. What the
+controller believes about the road (``--belief``):
 
 * ``true``: each scenario's own per-wheel curves and loads (a perfect friction estimator;
   the default, as in the library's experiments, :mod:`jglocal.upper`);
@@ -73,7 +74,8 @@ the batch shape alone moves (docs/design.md#D18).
 
 ``--lower-layer scheduled`` runs every belief with the scheduled lower layer (redesigned every
 20 steps, D14) instead of the fixed one: at the plant's state for the true and nominal
-beliefs, at the estimated state for the estimated one (D20).
+beliefs (wheel speeds held at >= 5 rad/s), at the estimated state for the estimated one (held
+at >= 20 rad/s, ``estimated_loop.ESTIMATED_LIMITS``, D20).
 
 Usage::
 
@@ -375,6 +377,9 @@ def run_config(args, cfg, named_names, beliefs, ctrls, duration, num_steps, dt) 
             "beliefs": list(beliefs), "controllers": list(ctrls),
             "patch_fraction": args.patch_fraction, "lower_layer": args.lower_layer,
             "schedule_every": SCHEDULE_EVERY if args.lower_layer == "scheduled" else None,
+            "schedule_limits": {"true_nominal": closed_loop.DEFAULT_LIMITS._asdict(),
+                                "estimated": estimated_loop.ESTIMATED_LIMITS._asdict()}
+            if args.lower_layer == "scheduled" else None,
             "gains": None if args.gains is None else str(args.gains),
             "chunk": args.chunk, "quick": args.quick,
             "scenario_config": dataclasses.asdict(cfg),

@@ -101,7 +101,8 @@ SLIP_TRUST = 5e-3
 #: A design at a lower speed feeds the slip error back harder, and the estimated slip is
 #: noisiest at low speed: with the known belief's floor of 5 rad/s the wheels spun (median
 #: peak slip 0.27 against 0.03 fixed) and 9 points fewer runs stayed within 5 cm on 256 Monte
-#: Carlo roads; at 20 rad/s it matches the fixed layer there (docs/design.md#D20).
+#: Carlo roads; at 20 rad/s it is within about a point of the fixed layer there, and 0.4
+#: points above it on the 10,000 (docs/design.md#D20).
 ESTIMATED_LIMITS = ScheduleLimits(omega_min=20.0)
 
 #: The observer is designed for an encoder noise of at least this (rad/s): a noiseless
@@ -433,7 +434,8 @@ def simulate_estimated(x0: Array, traj: Trajectory, vehicle: Vehicle, road: vh.R
     _check(x0, traj, vehicle, road, ctrl, dt, num_steps, schedule_every)
     check_estimation(est, dt)
     arrays, static = _split(est)
-    limits = ESTIMATED_LIMITS if limits is None else limits
+    # the fixed layer does not use the limits: one compiled loop whatever is passed
+    limits = ESTIMATED_LIMITS if limits is None or not scheduled else limits
     run, trace = _simulate(x0, traj, vehicle, road, ctrl, arrays, num_steps, static, key,
                            float(dt), _schedule(scheduled, schedule_every), limits)
     return run._replace(status=_flag_step(run.status, ctrl, dt)), trace
@@ -467,7 +469,7 @@ def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys:
     if int(chunk_size) < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size!r}")
     arrays, static = _split(est)
-    limits = ESTIMATED_LIMITS if limits is None else limits
+    limits = ESTIMATED_LIMITS if limits is None or not scheduled else limits
     schedule = _schedule(scheduled, schedule_every)
     if mesh is not None:
         from jglocal import distributed

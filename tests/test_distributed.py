@@ -4,8 +4,9 @@ The main test starts a real cluster: 2 local processes (this file run as a scrip
 forced CPU devices, gloo collectives, the coordinator on 127.0.0.1 at a free port. Each joins
 through ``experiments/monte_carlo.py``'s own flags, runs a small Monte Carlo (sharded over the
 4 devices of both processes), the estimated belief's batch on four roads (one per device) and
-then one tuning step on a 4-scenario batch (the global mesh: each device holds one scenario). The test compares both with the single-process results it
-computes itself, per scenario and per history column, to rounding (``rtol 1e-10``), checks that
+then one tuning step on a 4-scenario batch (the global mesh: each device holds one scenario).
+The test compares all three with the single-process results it computes itself, per scenario
+and per history column, to rounding (``rtol 1e-10``; 1e-9 for the estimated runs), checks that
 only process 0 wrote, and resumes the cluster's checkpoint here, on one process and one device,
 to the result of an uninterrupted single-process run. The processes run in their own process
 groups and are killed on failure and on timeout.
@@ -87,7 +88,8 @@ def _leaves(tree) -> list[np.ndarray]:
 # --------------------------------------------------------------------------- the worker
 def worker(coordinator: str, process_id: int, out: Path) -> int:
     """One process of the cluster: the Monte Carlo entry point joins it from its flags, then
-    one tuning step through the Python API on the cluster already joined."""
+    the estimated belief's batch and one tuning step through the Python API on the cluster
+    already joined."""
     from jglocal import runtime
 
     runtime.configure()

@@ -424,8 +424,17 @@ def test_a_failed_redesign_keeps_the_gains_and_is_flagged(veh, concrete, loop_se
         gain, status = real(plant, weights)
         return gain, jnp.where(jnp.max(plant.op.omega) > 8.0, 1, status)
 
+    # the compiled loops must be traced with the stand-in, and must not keep it afterwards
+    el._simulate.clear_cache()
     monkeypatch.setattr(el, "design_gain", failing)
-    every, steps = 40, 600  # shapes no other test compiles, so the stand-in is traced
+    try:
+        _check_failed_redesign(veh, concrete, x0, traj, ctrl)
+    finally:
+        el._simulate.clear_cache()
+
+
+def _check_failed_redesign(veh, concrete, x0, traj, ctrl):
+    every, steps = 40, 600
     run, trace = el.simulate_estimated(x0, traj, veh, concrete, ctrl, key=jax.random.key(5),
                                        num_steps=steps, scheduled=True, schedule_every=every,
                                        limits=cl.DEFAULT_LIMITS)
@@ -436,6 +445,7 @@ def test_a_failed_redesign_keeps_the_gains_and_is_flagged(veh, concrete, loop_se
     failed = np.array([np.maximum(om_hat[k], 5.0).max() > 8.0 for k in starts])
     assert failed.any() and not failed[0]
     first = starts[failed][0]
+    assert failed[starts >= first].all()  # the speeds stay above the stand-in's threshold
     last_ok = starts[~failed & (starts < first)].max()
     assert np.all(op[last_ok:] == op[last_ok])  # held from the last good design on
     # a run that ends where that first failure happens: only its record-only block fails
@@ -443,7 +453,8 @@ def test_a_failed_redesign_keeps_the_gains_and_is_flagged(veh, concrete, loop_se
                                                key=jax.random.key(5), num_steps=int(first),
                                                scheduled=True, schedule_every=every,
                                                limits=cl.DEFAULT_LIMITS)
-    np.testing.assert_array_equal(np.asarray(short.x), np.asarray(run.x)[:first + 1])
+    np.testing.assert_allclose(np.asarray(short.x), np.asarray(run.x)[:first + 1], rtol=0,
+                               atol=1e-12)
     assert int(short.status) == 0
     assert np.all(np.asarray(short_trace.design_point.omega)[-1] == op[first - 1])
 

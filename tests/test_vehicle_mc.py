@@ -220,11 +220,36 @@ def test_monte_carlo_scheduled_lower_layer(mc, tmp_path):
     assert run["belief"] == "true" and run["fraction_status_nonzero"] == 0.0
     fixed_true = fixed["runs"][0]
     assert fixed_true["belief"] == "true"
-    # a different controller on the same roads: the torques differ, the tracking stays close
+    # a different controller on the same roads: the peak torques differ (the extra 10 steps of
+    # hold at the end do not reach them), the tracking stays close
     a = run["named"]["uniform_dry_concrete"]
     b = fixed_true["named"]["uniform_dry_concrete"]
-    assert a["rms_torque"] != pytest.approx(b["rms_torque"], rel=1e-6)
+    assert a["peak_torque"] != pytest.approx(b["peak_torque"], rel=1e-6)
     assert a["max_path_error"] < 2 * b["max_path_error"] + 1e-3
+    assert summary["config"]["schedule_limits"]["estimated"]["omega_min"] == 20.0
+
+
+def test_monte_carlo_runs_the_estimated_belief_scheduled_at_its_own_floor(monkeypatch):
+    """``estimated_batch`` (what ``--belief estimated`` runs) passes the schedule through and
+    leaves the speed floor to the estimated loop's default, ``ESTIMATED_LIMITS``."""
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import monte_carlo
+
+    from jglocal import estimated_loop
+
+    seen = {}
+
+    def fake(*args, **kwargs):
+        seen.update(kwargs)
+        return "metrics", "status"
+
+    monkeypatch.setattr(estimated_loop, "estimated_metrics", fake)
+    out = monte_carlo.estimated_batch("x0", "traj", "chassis", "keys", "roads", "ctrl",
+                                      beliefs=None, dt=0.002, num_steps=760, chunk_size=8,
+                                      scheduled=True, schedule_every=20)
+    assert out == ("metrics", "status")
+    assert seen["scheduled"] is True and seen["schedule_every"] == 20
+    assert "limits" not in seen and seen["mesh"] is None and seen["num_steps"] == 760
 
 
 def test_monte_carlo_rejects_bad_count(tmp_path):
