@@ -100,7 +100,7 @@ def run_case(traj, vehicle, road, nominal, seed: int) -> dict:
     """``{(belief, lower layer): (run, trace or None)}``."""
     weights = params.vehicle_weights()
     x0 = vh.rest_state()
-    steps = SCHEDULE_EVERY * -(-cl.num_steps_for(traj, cl.DEFAULT_DT) // SCHEDULE_EVERY)
+    steps = cl.scheduled_steps(cl.num_steps_for(traj, cl.DEFAULT_DT), SCHEDULE_EVERY)
     out = {}
     for layer in LOWER_LAYERS:
         sched = dict(scheduled=layer == "scheduled", schedule_every=SCHEDULE_EVERY,

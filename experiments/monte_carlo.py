@@ -541,7 +541,7 @@ def main(argv=None) -> int:
     dt, duration = closed_loop.DEFAULT_DT, trajectory.duration(traj)
     num_steps = closed_loop.num_steps_for(traj, dt)
     if args.lower_layer == "scheduled":  # whole blocks, as the scheduled simulations run them
-        num_steps = SCHEDULE_EVERY * -(-num_steps // SCHEDULE_EVERY)
+        num_steps = closed_loop.scheduled_steps(num_steps, SCHEDULE_EVERY)
     nominal_road = vehicle.uniform_road("dry_concrete", chassis)
     ctrls = controllers(args.gains, nominal_road)
     beliefs = BELIEF_SETS.get(args.belief, (args.belief,))

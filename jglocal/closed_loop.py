@@ -54,6 +54,7 @@ __all__ = [
     "simulate",
     "run_metrics",
     "num_steps_for",
+    "scheduled_steps",
     "step_ratio",
     "MAX_STEP_RATIO",
     "simulate_many",
@@ -219,6 +220,12 @@ def _check(x0, traj, vehicle, road, ctrl, dt, num_steps, schedule_every) -> None
 
 
 DEFAULT_LIMITS = ScheduleLimits()
+
+
+def scheduled_steps(num_steps: int, schedule_every: int) -> int:
+    """The steps a scheduled run takes: ``num_steps`` rounded up to whole blocks of
+    ``schedule_every`` (each block starts with a redesign)."""
+    return int(schedule_every) * -(-int(num_steps) // int(schedule_every))
 
 
 def simulate(x0: Array, traj: Trajectory, vehicle: Vehicle, road: Road, ctrl: Controller, *,

@@ -61,6 +61,7 @@ from jglocal.closed_loop import (
     _flag_step,
     num_steps_for,
     run_metrics,
+    scheduled_steps,
 )
 from jglocal.estimation import (
     EstimatorConfig,
@@ -306,7 +307,7 @@ def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Esti
         block_len, total = num_steps + 1, num_steps
     else:
         block_len = int(schedule_every)
-        total = block_len * -(-num_steps // block_len)
+        total = scheduled_steps(num_steps, block_len)
     fixed = OperatingPoint(*(jnp.asarray(a, dtype) for a in ctrl.design_plant.op))
 
     def design_at(carry):
@@ -434,8 +435,7 @@ def simulate_estimated(x0: Array, traj: Trajectory, vehicle: Vehicle, road: vh.R
     _check(x0, traj, vehicle, road, ctrl, dt, num_steps, schedule_every)
     check_estimation(est, dt)
     arrays, static = _split(est)
-    # the fixed layer does not use the limits: one compiled loop whatever is passed
-    limits = ESTIMATED_LIMITS if limits is None or not scheduled else limits
+    limits = _limits(scheduled, limits)
     run, trace = _simulate(x0, traj, vehicle, road, ctrl, arrays, num_steps, static, key,
                            float(dt), _schedule(scheduled, schedule_every), limits)
     return run._replace(status=_flag_step(run.status, ctrl, dt)), trace
@@ -469,7 +469,7 @@ def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys:
     if int(chunk_size) < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size!r}")
     arrays, static = _split(est)
-    limits = ESTIMATED_LIMITS if limits is None or not scheduled else limits
+    limits = _limits(scheduled, limits)
     schedule = _schedule(scheduled, schedule_every)
     if mesh is not None:
         from jglocal import distributed
@@ -500,6 +500,12 @@ def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys:
 def _schedule(scheduled, schedule_every) -> int | None:
     """The core's ``schedule_every``: None for the fixed lower layer."""
     return int(schedule_every) if scheduled else None
+
+
+def _limits(scheduled, limits) -> ScheduleLimits:
+    """The core's ``limits``: the default for None, and for the fixed layer (which does not use
+    them) always the default, so that it compiles one loop whatever is passed."""
+    return ESTIMATED_LIMITS if limits is None or not scheduled else limits
 
 
 def _metrics_batch(x0, traj, vehicle, roads, ctrl, est_arrays, num_steps, est_static, keys, dt,
