@@ -22,6 +22,9 @@ SETTLE = int(0.2 / DT)  # steps the filters get to converge from their initial s
 
 measure = jax.jit(sn.measure, static_argnums=(4, 5))
 run_filters = jax.jit(est.estimate, static_argnums=(2, 3))
+# jitted: run eagerly, every operation would compile on its own
+rotations = jax.jit(jax.vmap(vehicle.rotation))
+body_accelerations = jax.jit(jax.vmap(sn.body_acceleration, in_axes=(0, None)))
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +40,7 @@ def run():
 
 
 def true_body_velocity(x):
-    R = np.asarray(jax.vmap(vehicle.rotation)(x[:, 2]))
+    R = np.asarray(rotations(x[:, 2]))
     return np.einsum("tji,tj->ti", R, np.asarray(x[:, 3:5]))
 
 
@@ -74,7 +77,7 @@ def test_imu_reads_the_body_frame_acceleration(run):
     body, r = run
     x = np.asarray(r.x)
     v = true_body_velocity(x)
-    a = np.asarray(jax.vmap(sn.body_acceleration, in_axes=(0, None))(r.x, body))
+    a = np.asarray(body_accelerations(r.x, body))
     psi = x[:, 5]
     Jv = np.stack([-v[:, 1], v[:, 0]], axis=1)
     dv = (v[2:] - v[:-2]) / (2 * DT)
@@ -159,8 +162,8 @@ def test_noiseless_record_consistent_with_eq1_gives_the_force_to_within_a_step()
                         accel=jnp.zeros((t.size, 2)), yaw_rate=jnp.zeros(t.size),
                         velocity=jnp.zeros((t.size, 2)),
                         **{f"fresh_{f}": jnp.asarray(ones) for f in sn.Sensors._fields})
-    e = est.estimate(m, body, quiet(sn.default_sensors(), 1e-3), DT,
-                     est.EstimatorConfig(force_rate=1e7))
+    e = run_filters(m, body, quiet(sn.default_sensors(), 1e-3), DT,
+                    est.EstimatorConfig(force_rate=1e7))
     err = np.abs(np.asarray(e.F) - F)[SETTLE:]
     step_change = np.max(np.abs(np.diff(F, axis=0)))
     assert np.max(err) < 2 * step_change, (np.max(err), step_change)

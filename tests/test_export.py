@@ -35,7 +35,9 @@ def schedule(plant):
 
 
 def at_speed(plant, w):
-    return plant._replace(op=plant.op._replace(omega=jnp.full((4,), w)))
+    # float64 like the export's own design points (a Python float fill is weakly typed: the
+    # design and the linearization would compile once more for it)
+    return plant._replace(op=plant.op._replace(omega=jnp.full((4,), w, dtype=float)))
 
 
 def design_model(plant, w):
@@ -166,16 +168,21 @@ def closed_loop_run():
     road = vehicle.uniform_road(["dry_concrete"] * 4, body)
     weights = jglocal.vehicle_weights()
     ctrl = closed_loop.make_controller(weights, belief=road)
+    # The whole maneuver (the default number of steps: the closed loop that other test files
+    # compile, not one more compilation of it), of which the samples of its first 400 steps
+    # are checked (a step does not depend on the steps after it).
     run = closed_loop.simulate(vehicle.rest_state(), trajectory.maneuver("diagonal"), body,
-                               road, ctrl, num_steps=400)
+                               road, ctrl)
     sched = export.export_schedule(jglocal.default_plant(), weights, control_rate_hz=2000.0,
                                    wheel_speeds=[20.0], torque_limit=float(ctrl.torque_limit))
     assert int(run.status) == 0
     N = 4
-    x = np.asarray(run.x)
-    samples = np.concatenate([x[:, 6 + N:], np.asarray(run.slip), np.asarray(run.F_ref),
-                              np.asarray(run.slip_ref), x[:, 6:6 + N]], axis=1)  # [T, 5N]
-    return sched, samples, np.asarray(run.torque)
+    first = slice(0, 401)
+    x = np.asarray(run.x)[first]
+    samples = np.concatenate([x[:, 6 + N:], np.asarray(run.slip)[first],
+                              np.asarray(run.F_ref)[first], np.asarray(run.slip_ref)[first],
+                              x[:, 6:6 + N]], axis=1)  # [T, 5N]
+    return sched, samples, np.asarray(run.torque)[first]
 
 
 def test_numpy_evaluator_gives_the_jax_controllers_torques(closed_loop_run):
@@ -228,18 +235,20 @@ def test_the_exported_controller_closes_the_nonlinear_loop_like_the_jax_one():
 
     paths, torques = [], []
     for use_numpy in (True, False):
-        x = jnp.asarray(vehicle.rest_state())
+        # the state is kept as a numpy array between the jitted calls: sliced as a JAX array,
+        # every slice would be an eager operation of its own (5,000 of them)
+        x = np.asarray(vehicle.rest_state())
         Ts, xs = [], []
         for k in range(int(0.25 / h)):
             F_ref, slip_ref, slip = command(x, k * h)
             if use_numpy:
-                T, _ = sched.torque(np.asarray(x[6 + N:]), np.asarray(slip), np.asarray(F_ref),
-                                    np.asarray(slip_ref), np.asarray(x[6:6 + N]))
+                T, _ = sched.torque(x[6 + N:], np.asarray(slip), np.asarray(F_ref),
+                                    np.asarray(slip_ref), x[6:6 + N])
             else:
                 T = np.asarray(jax_torque(x, F_ref, slip_ref, slip))
-            x = plant_step(x, jnp.asarray(T))
+            x = np.asarray(plant_step(x, T))
             Ts.append(T)
-            xs.append(np.asarray(x))
+            xs.append(x)
         torques.append(np.array(Ts))
         paths.append(np.array(xs))
     assert np.all(np.isfinite(paths[0])) and np.max(np.abs(torques[0])) > 0.05

@@ -41,6 +41,11 @@ def ice_patch(x_start=0.3, x_end=0.8):
 # ----------------------------------------------------------------------------------------------
 # The plant's surface change
 
+# jitted: run eagerly, every operation of these would compile on its own (about 3 s)
+_road_mu = jax.jit(vh.road_mu)
+_outputs = jax.jit(vh.outputs)
+_metrics = jax.jit(cl.run_metrics)
+
 
 def test_patch_changes_the_curve_under_the_wheels_that_stand_on_it(veh, concrete):
     road = concrete._replace(patch=ice_patch(0.2, 1.0))
@@ -51,9 +56,9 @@ def test_patch_changes_the_curve_under_the_wheels_that_stand_on_it(veh, concrete
     x_off = vh.rest_state(pose=(2.0, 0.0, 0.0))
     mu_ice = float(friction.mu(friction.surface("ice"), 0.05))
     mu_dry = float(friction.mu(friction.surface("dry_concrete"), 0.05))
-    np.testing.assert_allclose(vh.road_mu(road, x_on, veh, lam), mu_ice, rtol=1e-9)
-    np.testing.assert_allclose(vh.road_mu(road, x_off, veh, lam), mu_dry, rtol=1e-9)
-    half = np.asarray(vh.road_mu(road, x_half, veh, lam))
+    np.testing.assert_allclose(_road_mu(road, x_on, veh, lam), mu_ice, rtol=1e-9)
+    np.testing.assert_allclose(_road_mu(road, x_off, veh, lam), mu_dry, rtol=1e-9)
+    half = np.asarray(_road_mu(road, x_half, veh, lam))
     front, rear = [0, 1], [2, 3]
     np.testing.assert_allclose(half[front], mu_dry, rtol=1e-9)
     np.testing.assert_allclose(half[rear], mu_ice, rtol=1e-9)
@@ -64,21 +69,29 @@ def test_patch_changes_the_curve_under_the_wheels_that_stand_on_it(veh, concrete
                                float(friction.peak_friction(friction.surface("ice"))))
     # and the plant's steady-state force follows it
     x = x_half.at[6 + N:].set(0.0)
-    out = vh.outputs(x.at[6:6 + N].set(10.0), veh, road)
+    out = _outputs(x.at[6:6 + N].set(10.0), veh, road)
     assert np.all(np.abs(np.asarray(out.F_ss)[rear]) <= 0.0501 * np.asarray(road.F_N)[rear])
     assert np.all(np.abs(np.asarray(out.F_ss)[front]) > 0.5 * np.asarray(road.F_N)[front])
 
 
 def test_known_belief_on_an_ice_patch_beats_the_unaware_one(veh, concrete):
     road = concrete._replace(patch=ice_patch())
+    # Concrete everywhere, written as concrete with its patch out of reach (at 1e9 m a patch
+    # weighs exactly 0: how vh.Patch says a batch leaves a road without one), so that the three
+    # runs share one compiled simulation (a road without a patch is another pytree: another
+    # compilation each).
+    everywhere = concrete._replace(patch=ice_patch(1e9, 1e9 + 1.0))
+    assert np.all(np.asarray(vh.patch_weights(everywhere, vh.rest_state(), veh)) == 0.0)
+    ctrl = cl.make_controller(params.vehicle_weights(), road)
     traj = tr.straight()
     x0 = vh.rest_state()
-    known = cl.run_metrics(cl.simulate(x0, traj, veh, road,
-                                       cl.make_controller(params.vehicle_weights(), road)))
-    nominal = cl.run_metrics(cl.simulate(x0, traj, veh, road,
-                                         cl.make_controller(params.vehicle_weights(), concrete)))
-    plain = cl.run_metrics(cl.simulate(x0, traj, veh, concrete,
-                                       cl.make_controller(params.vehicle_weights(), concrete)))
+
+    def metrics(plant_road, belief):
+        return _metrics(cl.simulate(x0, traj, veh, plant_road, ctrl._replace(belief=belief)))
+
+    known = metrics(road, road)
+    nominal = metrics(road, everywhere)
+    plain = metrics(everywhere, everywhere)
     # the patch costs the unaware controller accuracy; knowing it gives it back
     assert float(nominal.max_path_error) > 1.3 * float(plain.max_path_error)
     assert float(known.max_path_error) < 1.05 * float(plain.max_path_error)
@@ -105,8 +118,13 @@ def test_bad_patches_are_named(concrete, patch, match):
 SURFACES = fe.bank_surfaces()
 NAMES = friction.surface_names()
 PEAKS = np.asarray(friction.peak_friction(SURFACES))
+# jitted: run eagerly, every operation would compile on its own (about 1.5 s)
+_peak_bounds = jax.jit(fe.peak_bounds)
+_belief_peak = jax.jit(lambda s, cfg, surfaces: friction.peak_friction(
+    fe.belief_coeffs(s, cfg, surfaces)))
 
 
+@jax.jit  # one compilation per number of steps, shared by the tests (eager: one per call)
 def feed(state, cfg, slips, mus, F_N=100.0, slip_std=1e-4, F_std=0.1):
     """Feed the bank one [N] sample per step; returns the final state and the MAP per step."""
     def step(s, sample):
@@ -135,14 +153,13 @@ def test_noise_off_rich_excitation_finds_the_surface_and_its_peak(surface_name):
     k = NAMES.index(surface_name)
     prob = np.exp(np.asarray(state.log_p))
     assert np.all(prob[:, k] > 0.98), prob[:, k]  # the switch prior keeps ~h K out
-    bounds = fe.peak_bounds(state, cfg, SURFACES)
+    bounds = _peak_bounds(state, cfg, SURFACES)
     for b in (bounds.low, bounds.high, bounds.limit):
         np.testing.assert_allclose(b, PEAKS[k], rtol=1e-12)
     # the mean keeps the switch prior's few percent on the other surfaces
     np.testing.assert_allclose(bounds.mean, PEAKS[k], atol=0.02)
     # the controller's curve peaks at the limit
-    np.testing.assert_allclose(friction.peak_friction(fe.belief_coeffs(state, cfg, SURFACES)),
-                               bounds.limit, rtol=1e-9)
+    np.testing.assert_allclose(_belief_peak(state, cfg, SURFACES), bounds.limit, rtol=1e-9)
 
 
 def test_unexcited_wheels_stay_at_the_prior_and_the_bound_stays_low():
@@ -150,7 +167,7 @@ def test_unexcited_wheels_stay_at_the_prior_and_the_bound_stays_low():
     zeros = jnp.zeros((2500, N))  # 5 s of straight cruise: no force, no slip
     state, _ = feed(fe.bank_init(cfg, SURFACES, N), cfg, zeros, zeros)
     np.testing.assert_allclose(np.exp(np.asarray(state.log_p)), 1.0 / len(NAMES), atol=1e-12)
-    bounds = fe.peak_bounds(state, cfg, SURFACES)
+    bounds = _peak_bounds(state, cfg, SURFACES)
     np.testing.assert_allclose(bounds.low, PEAKS.min(), rtol=1e-12)   # the lowest surface
     assert np.all(np.asarray(bounds.std) > 0.3)    # and it says that it does not know
     # nothing demonstrated: the controller may ask for the probe step, no more
@@ -171,7 +188,7 @@ def test_a_change_of_surface_is_detected_and_forgotten_evidence_fades():
     assert detection_time < 0.25, detection_time  # measured: D20 reports it
     # the limit follows down, although the wheel demonstrated dry concrete's grip a moment
     # ago: the controller asks for no more than ice gives
-    np.testing.assert_allclose(fe.peak_bounds(state, cfg, SURFACES).limit, PEAKS[-1],
+    np.testing.assert_allclose(_peak_bounds(state, cfg, SURFACES).limit, PEAKS[-1],
                                rtol=1e-12)
 
 
@@ -180,7 +197,7 @@ def test_bank_accepts_a_prior_and_names_bad_knobs():
     prior[NAMES.index("dry_concrete")] = 1.0
     cfg = fe.BankConfig(prior=prior)
     state = fe.bank_init(cfg, SURFACES, N)
-    np.testing.assert_allclose(fe.peak_bounds(state, cfg, SURFACES).low,
+    np.testing.assert_allclose(_peak_bounds(state, cfg, SURFACES).low,
                                PEAKS[NAMES.index("dry_concrete")])
     for bad, match in ((fe.BankConfig(memory=0.0), "BankConfig.memory must be finite and > 0"),
                        (fe.BankConfig(model_std=np.nan), "BankConfig.model_std"),
@@ -240,9 +257,12 @@ def test_noiseless_loop_estimates_match_the_plant(veh, concrete, loop_setup):
 def test_noisy_loop_is_reproducible_per_key_and_stays_finite(veh, concrete, loop_setup):
     args = (loop_setup["x0"], loop_setup["traj"], veh, concrete._replace(patch=ice_patch()),
             loop_setup["ctrl"])
-    a, ta = el.simulate_estimated(*args, key=jax.random.key(1))
-    b, tb = el.simulate_estimated(*args, key=jax.random.key(1))
-    c, _ = el.simulate_estimated(*args, key=jax.random.key(2))
+    # raw keys (jax.random.PRNGKey: the noise of the typed key of the same data), as README's
+    # example of this loop uses: the compiled loop is shared with it and with the diverging
+    # step's test below (a typed key is another argument type: another compilation)
+    a, ta = el.simulate_estimated(*args, key=jax.random.PRNGKey(1))
+    b, tb = el.simulate_estimated(*args, key=jax.random.PRNGKey(1))
+    c, _ = el.simulate_estimated(*args, key=jax.random.PRNGKey(2))
     np.testing.assert_array_equal(a.x, b.x)
     assert not np.array_equal(np.asarray(a.x), np.asarray(c.x))
     assert int(a.status) == 0 and np.all(np.isfinite(np.asarray(a.x)))
@@ -253,7 +273,8 @@ def test_noisy_loop_is_reproducible_per_key_and_stays_finite(veh, concrete, loop
     # no wheel's limit only rises there (a wheel that barely pushes learns little, and needs
     # little: its limit was low already)
     road = args[3]
-    on = np.asarray(jax.vmap(vh.patch_weights, in_axes=(None, 0, None))(road, a.x, veh)) > 0.5
+    on = np.asarray(jax.jit(jax.vmap(vh.patch_weights, in_axes=(None, 0, None)))(
+        road, a.x, veh)) > 0.5  # jitted: eagerly each operation would compile on its own
     prob_ice = np.asarray(ta.prob)[..., NAMES.index("ice")]
     limit = np.asarray(ta.peak_limit)
     gained = []
@@ -591,10 +612,11 @@ def test_a_diverging_step_is_flagged_not_taken(veh, loop_setup):
                          0.00947943841886702]),
         patch=vh.Patch(friction.Burckhardt(*(jnp.full(N, c) for c in ice)),
                        jnp.asarray(1.0962876562407482), jnp.asarray(1.391079429277153)))
-    key = jax.random.wrap_key_data(jnp.asarray([3823753750, 163224733], dtype=jnp.uint32))
+    # the scenario's key, raw (its typed key's noise; one compilation with the noisy test's)
+    key = jnp.asarray([3823753750, 163224733], dtype=jnp.uint32)
     run, _ = el.simulate_estimated(loop_setup["x0"], tr.diagonal(), veh, road,
                                    loop_setup["ctrl"], key=key)
     assert int(run.status) & cl.RunStatus.DIVERGED
     assert cl.RunStatus.describe(run.status) == "DIVERGED"
     spin = np.abs(np.asarray(run.x[:, 6:6 + N]))
-    assert spin.max() < 100.0 and float(cl.run_metrics(run).max_path_error) < 1.0
+    assert spin.max() < 100.0 and float(_metrics(run).max_path_error) < 1.0

@@ -22,7 +22,7 @@ from jglocal.params import static_normal_load
 from tuning import cli, objectives, train
 from tuning.config import ConfigError, config_from_dict
 from tuning.objectives import initial_weights
-from tuning.objectives.vehicle import vehicle_loss, vehicle_setup
+from tuning.objectives.vehicle import spectral_radius_estimate, vehicle_loss, vehicle_setup
 
 
 def make_cfg(**over):
@@ -243,22 +243,26 @@ def test_cli_tunes_the_estimator_rates_with_the_weights(tmp_path):
     assert (out / "paths.png").stat().st_size > 100
 
 
+#: jitted, one compilation for both weights (run eagerly, every operation of the repeated
+#: squaring and of its gradient would compile on its own)
+_radius_estimate = jax.jit(spectral_radius_estimate)
+_radius_estimate_grad = jax.jit(jax.grad(spectral_radius_estimate))
+
+
 @pytest.mark.parametrize("name", ["vehicle", "fig4"])
 def test_spectral_radius_estimate_bounds_the_step_ratio(name):
     """The objective's smooth bound on the design closed loop's spectral radius is an upper
     bound within 15 % of the eigenvalue radius (power 64), with a finite gradient, so the
     STEP_TOO_LONG hard goal sees what closed_loop.step_ratio sees."""
-    from tuning.objectives.vehicle import spectral_radius_estimate
-
     w = jglocal.vehicle_weights() if name == "vehicle" else jglocal.paper_weights("fig4")
     road = jglocal.vehicle.uniform_road("dry_concrete")
     ctrl = closed_loop.make_controller(w, road)
     A = closed_loop.design_closed_loop(ctrl)
     rho = float(np.max(np.abs(np.linalg.eigvals(np.asarray(A)))))
-    est = float(spectral_radius_estimate(A))
+    est = float(_radius_estimate(A))
     assert rho <= est <= 1.15 * rho
     assert closed_loop.step_ratio(ctrl, 2e-3) == pytest.approx(2e-3 * rho)
-    g = jax.grad(spectral_radius_estimate)(A)
+    g = _radius_estimate_grad(A)
     assert np.all(np.isfinite(np.asarray(g))) and float(jnp.linalg.norm(g)) > 0
 
 
@@ -445,7 +449,8 @@ def test_gradient_guard_drops_only_the_scenario_whose_gradient_explodes():
 
     x, log_rate = jnp.asarray([1.0, 2.0]), jnp.asarray(0.3)
     scale = jnp.asarray([1.0, 3.0, 1e12, jnp.inf])
-    value, (gx, gl) = jax.value_and_grad(loss, argnums=(0, 1))(x, log_rate, scale)
+    # jitted: run eagerly, every operation of the loss and its gradient would compile on its own
+    value, (gx, gl) = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(x, log_rate, scale)
     assert float(value) == np.inf  # the values are the loss's own
     kept = 1.0 + 3.0
     np.testing.assert_allclose(np.asarray(gx), np.asarray(2 * x * kept))
@@ -456,4 +461,4 @@ def test_gradient_guard_drops_only_the_scenario_whose_gradient_explodes():
         return 1e12 * jnp.sum(base.gradient_guard(y)[0] ** 2)
 
     y = x * 1e-6
-    np.testing.assert_allclose(np.asarray(jax.grad(rescaled)(y)), np.asarray(2e12 * y))
+    np.testing.assert_allclose(np.asarray(jax.jit(jax.grad(rescaled))(y)), np.asarray(2e12 * y))

@@ -12,8 +12,8 @@
   a finite state.
 
 Compilations are the cost here: every plant run below is one jitted scan of STEPS steps (one
-compilation), and the closed-loop runs reuse the four (maneuver, num_steps) shapes of the
-step-halving test.
+compilation), the step-halving test's closed-loop runs share one shape (halving_runs), and the
+other closed-loop runs the default straight's.
 """
 
 from __future__ import annotations
@@ -144,7 +144,9 @@ def stiff_road():
     """Very stiff tires: slip stiffness F_N c1 c2 = 1.2e6 N per unit slip (330x dry concrete)
     with a friction curve that never saturates in these runs (c3 = 0, linear up to ~1/c2),
     and a relaxation time of 0.1 ms."""
-    full = partial(jnp.full, (N,))
+    # float64 arrays like every other road's leaves (a Python float fill is weakly typed, and
+    # _integrate would compile once more for it)
+    full = partial(jnp.full, (N,), dtype=float)
     return vehicle.Road(coeffs=friction.Burckhardt(full(100.0), full(100.0), full(0.0)),
                         F_N=full(F_N_STATIC), tau=full(1e-4))
 
@@ -463,16 +465,33 @@ def test_the_hlqr_gain_breaks_mirror_symmetry(controllers, road_name):
 # The integrator step: halving DEFAULT_DT
 
 _HALVING_CACHE: dict = {}
+_HALVING_WAYPOINTS = int(np.shape(trajectory.maneuver("square").t)[0])
+_HALVING_STEPS = 2 * cl.num_steps_for(trajectory.maneuver("square"))  # the longest run's
+
+
+def _first_steps(run, num_steps):
+    """The first ``num_steps`` steps of ``run`` (its samples up to that one); ``status`` stays
+    the whole run's (0 for the whole run is 0 for its first steps too)."""
+    return run._replace(**{k: getattr(run, k)[:num_steps + 1] for k in cl.VehicleRun._fields
+                           if k != "status"})
 
 
 def halving_runs(controllers, road_name, maneuver):
-    """Closed-loop runs at DEFAULT_DT and DEFAULT_DT / 2 (twice the steps, same duration)."""
+    """Closed-loop runs at DEFAULT_DT and DEFAULT_DT / 2 (twice the steps, same duration).
+
+    Every one of them runs in the same compiled simulation (one per shape (waypoints,
+    num_steps) otherwise: four compilations of the closed loop): the straight line is padded
+    with hold waypoints to the square's number (trajectory.padded: the same reference), each
+    run takes as many steps as the longest one (the square at half the step) and is cut at
+    its own number of steps (a step does not depend on the steps after it)."""
     key = (road_name, maneuver)
     if key not in _HALVING_CACHE:
         traj = trajectory.maneuver(maneuver)
-        road, ctrl = scenario_road(ROADS[road_name]), controllers[road_name]
         num_steps = cl.num_steps_for(traj)
-        runs = [cl.simulate(vehicle.rest_state(), traj, CHASSIS, road, ctrl, dt=dt, num_steps=n)
+        traj = trajectory.padded(traj, _HALVING_WAYPOINTS)
+        road, ctrl = scenario_road(ROADS[road_name]), controllers[road_name]
+        runs = [_first_steps(cl.simulate(vehicle.rest_state(), traj, CHASSIS, road, ctrl, dt=dt,
+                                         num_steps=_HALVING_STEPS), n)
                 for dt, n in ((cl.DEFAULT_DT, num_steps), (cl.DEFAULT_DT / 2, 2 * num_steps))]
         _HALVING_CACHE[key] = runs
     return _HALVING_CACHE[key]

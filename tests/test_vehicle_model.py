@@ -54,6 +54,13 @@ def plant_jacobian(x, T, chassis, road):
     return jax.jacfwd(z_dot, 0)(x, T) @ jnp.linalg.inv(J), jax.jacfwd(z_dot, 1)(x, T)
 
 
+# jitted: run eagerly, every operation of these would compile on its own
+_field = jax.jit(vehicle.vehicle_field)
+_outputs = jax.jit(vehicle.outputs)
+_energy_rate = jax.jit(lambda x, f, chassis: jax.jvp(
+    lambda y: vehicle.kinetic_energy(y, chassis), (x,), (f,))[1])  # dE/dt along f
+
+
 # ------------------------------------------------------------------ the document's closed forms
 class Model:
     """Chassis constants and the closed forms of docs/vehicle_model.md, numpy only."""
@@ -165,7 +172,7 @@ def test_eq1_reading_gives_textbook_traction(setup):
     T = jnp.array([1.0, 2.0, 1.5, 0.5])
     F = T / (ch.r * model.sa)
     x = jnp.concatenate([jnp.zeros(3), jnp.array([0.5, 0.0, 0.0]), jnp.full(N, 10.0), F])
-    dx = np.asarray(vehicle.vehicle_field(x, T, ch, road))
+    dx = np.asarray(_field(x, T, ch, road))
     np.testing.assert_allclose(dx[6:10], 0.0, atol=1e-12)  # omega_dot = 0
     assert ch.m * dx[3] == pytest.approx(float(jnp.sum(T)) / ch.r, rel=1e-12)
 
@@ -178,9 +185,9 @@ def test_energy_balance(setup):
         x = jnp.asarray(np.concatenate([rng.normal(size=3), rng.normal(size=3),
                                         10 * rng.normal(size=N), 50 * rng.normal(size=N)]))
         T = jnp.asarray(rng.normal(size=N))
-        f = vehicle.vehicle_field(x, T, ch, road)
-        dE = jax.jvp(lambda y: vehicle.kinetic_energy(y, ch), (x,), (f,))[1]
-        out = vehicle.outputs(x, ch, road)
+        f = _field(x, T, ch, road)
+        dE = _energy_rate(x, f, ch)
+        out = _outputs(x, ch, road)
         power = jnp.sum(T * x[6:10]) - jnp.sum(x[10:] * (out.v_w - out.v_t))
         assert float(dE) == pytest.approx(float(power), rel=1e-10, abs=1e-9)  # roundings
         # steady-state tire forces: F_ss (v_w - v_t) >= 0 (friction opposes sliding)
@@ -249,9 +256,9 @@ def test_operating_point(setup):
     """All wheels at 20 rad/s with slip 0.05, tire lag and wheel spin at rest; the body speed is
     r omega (1 - lambda_0 sqrt(1 + (v_eps / v_w)^2))."""
     ch, road, model = setup["chassis"], setup["road"], setup["model"]
-    out = vehicle.outputs(setup["x_op"], ch, road)
+    out = _outputs(setup["x_op"], ch, road)
     np.testing.assert_allclose(np.asarray(out.slip), LAM0, rtol=1e-13)
-    dx = np.asarray(vehicle.vehicle_field(setup["x_op"], jnp.full(N, setup["T0"]), ch, road))
+    dx = np.asarray(_field(setup["x_op"], jnp.full(N, setup["T0"]), ch, road))
     np.testing.assert_allclose(dx[6:], 0.0, atol=1e-9)  # omega_dot = 0, F_dot = 0
     v_w = ch.r * OMEGA0 * model.sa
     expected = ch.r * OMEGA0 * (1 - LAM0 * np.sqrt(1 + (ch.v_eps / v_w) ** 2))
@@ -315,7 +322,8 @@ def test_plant_in_controller_coordinates(setup):
     def lift(z):
         return lower.wheel_coordinates(z[FORCE], z[LAM], jnp.asarray(0.0), model.a).reshape(-1)
 
-    W = np.asarray(jax.jacfwd(lift)(jnp.zeros(6 + 2 * N)))  # [16, 14], linear in (F, lambda)
+    # [16, 14], linear in (F, lambda); jitted: see _field
+    W = np.asarray(jax.jit(jax.jacfwd(lift))(jnp.zeros(6 + 2 * N)))
     wheels = np.r_[LAM, FORCE]
     A_hat, B_hat = lifted_plant(setup)
     close = partial(np.testing.assert_allclose, rtol=1e-12, atol=1e-12)
@@ -532,7 +540,7 @@ def test_slip_drift_and_phi_dot_terms(setup):
         op = plant.op._replace(phi_dot=phi_dot)
         return network_field(jnp.zeros((N, 4)), jnp.zeros((N, 1)), plant._replace(op=op))
 
-    df = np.asarray(jax.jacfwd(f_of)(jnp.asarray(0.0)))  # [N, 4]
+    df = np.asarray(jax.jit(jax.jacfwd(f_of))(jnp.asarray(0.0)))  # [N, 4], jitted: see _field
     np.testing.assert_allclose(df[:, 2], S / np.tan(model.a), rtol=1e-12)  # cot(theta) / s_i
     plant_phi = setup["A_coast"][LAM, 5]
     cf = closed_forms(model, OMEGA0, LAM0, 0.0)
@@ -560,7 +568,7 @@ def test_yawing_slip_drift_matches_a33_phi_dot_part(setup):
     omega = v_w / (ch.r * model.sa)
     x = jnp.concatenate([jnp.zeros(3), jnp.array([v_x, 0.0, phi_dot]), jnp.asarray(omega),
                          jnp.zeros(N)])
-    np.testing.assert_allclose(np.asarray(vehicle.outputs(x, ch, road).slip), lam, rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(_outputs(x, ch, road).slip), lam, rtol=1e-12)
     A, _ = plant_jacobian(x, jnp.zeros(N), ch, road)
     p_lam = np.diag(np.asarray(A)[LAM, LAM])
     eq4_a33 = -S / np.tan(model.a) * phi_dot  # -cot(alpha + s_i 0) phi_dot / s_i

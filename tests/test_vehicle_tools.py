@@ -21,6 +21,11 @@ SURFACES = ("dry_concrete", "ice", ("dry_concrete", "ice", "ice", "dry_concrete"
 
 
 # ---------------------------------------------------------------------------------- trajectory
+#: jitted: one compilation per trajectory shape (run eagerly, every operation would compile on
+#: its own and be dispatched at each call)
+_reference_at = jax.jit(tr.reference_at)
+
+
 def test_time_scaled_keeps_the_accelerations():
     traj = tr.maneuver("square")
     s = 0.3
@@ -29,7 +34,7 @@ def test_time_scaled_keeps_the_accelerations():
     np.testing.assert_allclose(scaled.pose, np.asarray(traj.pose) * s * s, rtol=1e-15)
     assert tr.duration(scaled) == pytest.approx(s * tr.duration(traj))
     for t in np.linspace(0.0, tr.duration(traj), 37):
-        a, b = tr.reference_at(traj, t), tr.reference_at(scaled, s * t)
+        a, b = _reference_at(traj, t), _reference_at(scaled, s * t)
         np.testing.assert_allclose(b.pose, s * s * np.asarray(a.pose), atol=1e-12)
         np.testing.assert_allclose(b.vel, s * np.asarray(a.vel), atol=1e-12)
         np.testing.assert_allclose(b.acc, a.acc, atol=1e-9)  # the friction demand is kept
@@ -62,9 +67,9 @@ def test_padded_and_with_hold_keep_the_reference():
     np.testing.assert_allclose(held.t[K:], tr.duration(traj) + np.array([0.5, 1.0, 1.5]))
     assert tr.duration(held) == pytest.approx(tr.duration(traj) + 1.5)
     for t in np.linspace(-0.5, tr.duration(padded) + 1.0, 53):  # before, during and after
-        ref = tr.reference_at(traj, t)
+        ref = _reference_at(traj, t)
         for other in (padded, held):
-            got = tr.reference_at(other, t)
+            got = _reference_at(other, t)
             for a, b in zip(got, ref, strict=True):
                 np.testing.assert_allclose(a, b, atol=1e-15)
     for bad in ({"seconds": 0.0}, {"seconds": 1.0, "waypoints": 0}):
