@@ -21,7 +21,6 @@ from jglocal.riccati import CareError, CareStatus, solve_care  # noqa: E402
 N = 4
 _design = jax.jit(hlqr.design, static_argnames="check")
 _design_from_linear = jax.jit(hlqr.design_from_linear)
-_op_ok = jax.jit(lambda p: linearize(p).op_ok)
 _linearize = jax.jit(linearize)
 
 
@@ -207,9 +206,9 @@ def test_near_singular_heading_is_accepted(plant):
 ], ids=["omega2_zero", "phi_pi4", "phi_3pi4"])
 def test_singular_operating_point_flag_in_jit(plant, weights, op_fields):
     bad = f64(with_op(plant, **op_fields))
-    assert not bool(_op_ok(bad))
-    assert bool(_op_ok(f64(plant)))  # the same compiled function, a regular point
     lin = _linearize(bad)
+    assert not bool(lin.op_ok)
+    assert bool(_linearize(f64(plant)).op_ok)  # the same compiled function, a regular point
     d = _design_from_linear(lin, f64(weights), bad.K, bad.Gamma)
     status = int(d.diagnostics.status)
     assert status & DesignStatus.SINGULAR_OPERATING_POINT

@@ -28,33 +28,45 @@ def weights_from_theta(theta):
 def theta_of(name):
     w = jglocal.paper_weights(name)
     q_odd, q_even = np.diag(w.Q[0]), np.diag(w.Q[1])
-    return jnp.asarray(np.concatenate([
+    # numpy: the stencil arithmetic below stays on the host (each eager jnp operation would
+    # compile a small kernel of its own); the jitted functions take numpy arguments.
+    return np.concatenate([
         np.log(q_odd), np.log(q_even), np.log([w.R[0, 0, 0], w.R[1, 0, 0]]),
         np.log([w.r_g1, w.r_g2, w.r_pg1, w.r_pg2]),
-    ]))
+    ])
 
 
 def five_point(f, theta, h):
     grads = []
     for k in range(theta.shape[0]):
-        e = jnp.zeros_like(theta).at[k].set(h)
-        grads.append((-f(theta + 2 * e) + 8 * f(theta + e) - 8 * f(theta - e) + f(theta - 2 * e))
-                     / (12 * h))
+        e = np.zeros_like(theta)
+        e[k] = h
+        grads.append((-float(f(theta + 2 * e)) + 8 * float(f(theta + e))
+                      - 8 * float(f(theta - e)) + float(f(theta - 2 * e))) / (12 * h))
     return np.array(grads)
 
 
-@pytest.mark.parametrize("start", ["fig5"])
-def test_surrogate_loss_gradient_matches_finite_differences(start):
+@pytest.fixture(scope="module")
+def compiled():
+    """``(jit(loss), jit(value_and_grad(loss)))`` of the surrogate Sec. V loss on the quick
+    grid, compiled once for both tests: each compilation costs seconds, each call
+    milliseconds (the 56 finite-difference calls take ~0.1 s in all; vmapping them would add
+    a compilation of ~10 s)."""
     plant = jglocal.default_plant()
-    # Perturb the paper's weights so that no symmetry makes a gradient entry vanish.
-    theta = theta_of(start) + jnp.asarray(np.random.default_rng(0).normal(0.0, 0.3, size=14))
 
     def loss(th):
         return reg.loss(plant, weights_from_theta(th), reg.QUICK_GRID, temperature=0.05)
 
-    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    return jax.jit(loss), jax.jit(jax.value_and_grad(loss))
+
+
+@pytest.mark.parametrize("start", ["fig5"])
+def test_surrogate_loss_gradient_matches_finite_differences(compiled, start):
+    loss, value_and_grad = compiled
+    # Perturb the paper's weights so that no symmetry makes a gradient entry vanish.
+    theta = theta_of(start) + np.random.default_rng(0).normal(0.0, 0.3, size=14)
     value, grad = value_and_grad(theta)
-    fd = five_point(jax.jit(loss), theta, h=1e-2)  # wide steps on log weights (D13)
+    fd = five_point(loss, theta, h=1e-2)  # wide steps on log weights (D13)
     assert np.isfinite(value) and np.all(np.isfinite(grad))
     scale = np.max(np.abs(fd))
     err = np.abs(np.asarray(grad) - fd)
@@ -64,19 +76,14 @@ def test_surrogate_loss_gradient_matches_finite_differences(start):
     assert np.all(np.abs(fd[10:]) > 1e-8 * scale)
 
 
-def test_gradient_is_exactly_reverse_of_forward_sensitivity():
+def test_gradient_is_exactly_reverse_of_forward_sensitivity(compiled):
     # A directional derivative from the VJP equals a central difference along that direction.
-    plant = jglocal.default_plant()
+    f, value_and_grad = compiled
     theta = theta_of("fig4")
-    direction = jnp.asarray(np.random.default_rng(1).normal(size=14))
-    direction = direction / jnp.linalg.norm(direction)
-
-    def loss(th):
-        return reg.loss(plant, weights_from_theta(th), reg.QUICK_GRID, temperature=0.05)
-
-    g = jax.jit(jax.grad(loss))(theta)
-    f = jax.jit(loss)
+    direction = np.random.default_rng(1).normal(size=14)
+    direction = direction / np.linalg.norm(direction)
+    _, g = value_and_grad(theta)  # the gradient of jax.grad, with the value alongside
     h = 1e-2
     fd = (-f(theta + 2 * h * direction) + 8 * f(theta + h * direction)
           - 8 * f(theta - h * direction) + f(theta - 2 * h * direction)) / (12 * h)
-    np.testing.assert_allclose(float(g @ direction), float(fd), rtol=1e-4)
+    np.testing.assert_allclose(float(np.asarray(g) @ direction), float(fd), rtol=1e-4)

@@ -145,14 +145,17 @@ def test_penalty_is_zero_inside_and_linear_outside():
 
     reqs = (rq.Requirement("rise_time_ms", 2.0, "max"),
             rq.Requirement("peak_torque_Nm", 1.0, "min", kind="soft"))
+    # penalty is traced inside the training loss: jitted here too, one compilation for the
+    # three values instead of op-by-op dispatch of each.
+    penalty = jax.jit(lambda values, bounds: rq.penalty(reqs, values, bounds, 10.0))
     bounds = jnp.asarray([2.0, 1.0])
-    hard, soft = rq.penalty(reqs, jnp.asarray([1.9, 3.0]), bounds, 10.0)
+    hard, soft = penalty(jnp.asarray([1.9, 3.0]), bounds)
     assert float(hard) == 0.0 and float(soft) == pytest.approx(1 - 2.0)
-    hard, _ = rq.penalty(reqs, jnp.asarray([3.0, 3.0]), bounds, 10.0)  # g - 1 = 0.5
+    hard, _ = penalty(jnp.asarray([3.0, 3.0]), bounds)  # g - 1 = 0.5
     assert float(hard) == pytest.approx(10.0 * (0.5 - 0.01))
-    off, _ = rq.penalty(reqs, jnp.asarray([30.0, 3.0]), jnp.asarray([jnp.inf, 1.0]), 10.0)
+    off, _ = penalty(jnp.asarray([30.0, 3.0]), jnp.asarray([jnp.inf, 1.0]))
     assert float(off) == 0.0  # an unbounded goal costs nothing
-    g = jax.grad(lambda v: rq.penalty(reqs, v, bounds, 10.0)[0])(jnp.asarray([1.99, 3.0]))
+    g = jax.jit(jax.grad(lambda v: penalty(v, bounds)[0]))(jnp.asarray([1.99, 3.0]))
     assert float(g[0]) == 0.0  # and pulls nowhere while met
 
 

@@ -123,14 +123,18 @@ _jit_solve = jax.jit(_solve_unchecked)
 
 
 def _pad(arrays, size):
+    """Pad with copies of the first entry, in numpy (eager jnp padding would compile its own
+    small kernels for every shape)."""
+    arrays = [np.asarray(X) for X in arrays]
     k = arrays[0].shape[0]
     pad = (-k) % size
-    return [jnp.concatenate([X, jnp.repeat(X[:1], pad, axis=0)]) for X in arrays], k
+    return [np.concatenate([X, np.repeat(X[:1], pad, axis=0)]) for X in arrays], k
 
 
-def solve_batch(A, B, Q, R):
-    """Padded ``jit(vmap(solve_care(check=False)))``; returns numpy arrays."""
-    arrays, k = _pad([jnp.asarray(X) for X in (A, B, Q, R)], BATCH)
+def solve_batch(A, B, Q, R, size=BATCH):
+    """``jit(vmap(solve_care(check=False)))`` padded to a multiple of ``size``; returns numpy
+    arrays."""
+    arrays, k = _pad((A, B, Q, R), size)
     sol = _batched_solve(*arrays)
     return jax.tree.map(lambda x: np.asarray(x)[:k], sol)
 
@@ -142,17 +146,20 @@ def objective(A, B, Q, R, M, W, scale):
     return jnp.log(jnp.trace(M @ P)) + jnp.sum(W * P) / scale
 
 
-_batched_objective = jax.jit(jax.vmap(objective))
 _batched_grad = jax.jit(jax.vmap(jax.grad(objective, argnums=(0, 1, 2, 3))))
 
 
-def objective_batch(*args):
-    arrays, k = _pad([jnp.asarray(X) for X in args], BATCH)
-    return np.asarray(_batched_objective(*arrays))[:k]
+def objective_batch(A, B, Q, R, M, W, scale):
+    """:func:`objective` of each system of the batch: P from :func:`solve_batch` (the compiled
+    batched solve the other tests use, instead of compiling a batched objective as well), the
+    rest in numpy."""
+    P = solve_batch(A, B, Q, R).P
+    return (np.log(np.trace(M @ P, axis1=1, axis2=2))
+            + np.sum(W * P, axis=(1, 2)) / np.asarray(scale))
 
 
 def grad_batch(*args):
-    arrays, k = _pad([jnp.asarray(X) for X in args], 16)
+    arrays, k = _pad(args, 16)
     return [np.asarray(g)[:k] for g in _batched_grad(*arrays)]
 
 
@@ -226,7 +233,9 @@ def test_random_systems_match_scipy(n, m, seed, count):
     assert all(pbh_full_rank(A[k], C[k], columns=False) for k in range(n_psd))
     assert n_psd >= 50 and np.all(np.linalg.matrix_rank(Q[:n_psd], hermitian=True) < n)
 
-    sol = solve_batch(A, B, Q, R)
+    # Unpadded: no other test solves (16, 4) systems, so padding 200 to BATCH would only add
+    # work, not share a compilation (count = BATCH for (4, 1)).
+    sol = solve_batch(A, B, Q, R, size=count)
     assert np.all(sol.status == CareStatus.OK)
     for k in range(count):
         P_ref = scipy_care(A[k], B[k], Q[k], R[k], balanced=False)

@@ -98,8 +98,11 @@ def test_batch_over_scenarios_equals_python_loop(batch_axis_surfaces):
     batched = jax.jit(
         jax.vmap(lambda p: reg.response(p, weights, reg.QUICK_GRID)[1].x)
     )(stacked)
-    single = jax.jit(lambda p: reg.response(p, weights, reg.QUICK_GRID)[1].x)
+    # The loop reference: reg.response jitted as it is (weights as an argument), the same
+    # compiled function test_section5_objective's reference uses.
+    single = jax.jit(reg.response, static_argnums=2)
     for k, plant in enumerate(plants):
-        np.testing.assert_allclose(batched[k], single(plant), rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(batched[k], single(plant, weights, reg.QUICK_GRID)[1].x,
+                                   rtol=1e-9, atol=1e-9)
     # Different surfaces really give different responses (the batch is not degenerate).
     assert np.max(np.abs(batched[0] - batched[2])) > 1.0

@@ -158,8 +158,11 @@ def test_nominal_run_matches_the_regulation_module():
     plant = jglocal.default_plant()
     w = jglocal.paper_weights("fig4")
     run = ev.nominal_run(w, plant, reg.QUICK_GRID)
-    d, r = reg.response(plant, w, reg.QUICK_GRID)
-    m = reg.step_metrics(r)
+    # The reference: the regulation module's own response and metrics, jitted (the same
+    # computation as eager op-by-op dispatch, at a third of its cost; test_rollout's loop
+    # reference compiles this very jax.jit(reg.response)).
+    d, r = jax.jit(reg.response, static_argnums=2)(plant, w, reg.QUICK_GRID)
+    m = jax.jit(reg.step_metrics)(r)
     assert [(rec["wheel"], rec["signal"]) for rec in run.records] == [
         (wheel, signal) for wheel in reg.REPORTED_WHEELS for signal in reg.SIGNALS]
     for rec in run.records:

@@ -179,7 +179,10 @@ def test_sample_scenarios_deterministic_in_the_key(nominal):
 def test_sampled_scenarios_respect_the_configured_ranges(nominal, seed):
     cfg = ScenarioConfig(load_transfer=0.3, slip_fraction=(0.3, 0.6), tau_scale=(0.7, 1.4))
     F_N_static = static_load(nominal)
-    s = sample_scenarios(jax.random.PRNGKey(seed), 64, cfg, F_N_static)
+    # Jitted (count, cfg and load static; one compilation for both seeds): the same draws as
+    # the eager call, without compiling each of its ~30 operations for this batch size.
+    sample = jax.jit(sample_scenarios, static_argnums=(1, 2, 3))
+    s = sample(jax.random.PRNGKey(seed), 64, cfg, F_N_static)
     # Load transfer moves load between wheels and conserves the total, m g.
     total = np.asarray(s.F_N).sum(axis=1)
     np.testing.assert_allclose(total, float(nominal.vehicle.m) * GRAVITY, rtol=1e-13)
