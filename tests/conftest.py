@@ -15,6 +15,12 @@ import os
 import shutil
 import tempfile
 
+# One OpenBLAS thread (before numpy or JAX load it: jaxlib's CPU LAPACK kernels use scipy's
+# OpenBLAS). On 2 cores, with a second test process beside this one, its threads spin against
+# each other: a batched 16x4 CARE solve that takes 0.15 s alone took 20-44 s. Tests never time
+# anything, so this changes no result, only the wait.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # before JAX is imported: it reads them once
     _CACHE = tempfile.mkdtemp(prefix="jglocal-xla-cache-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
