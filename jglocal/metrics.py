@@ -161,11 +161,17 @@ def step_info(
     sign = jnp.sign(delta)
     valid = jnp.isfinite(delta) & (delta != 0)
     nan = jnp.full(dy.shape[1:], jnp.nan, dy.dtype)
-    z = dy / jnp.where(valid, delta, 1.0)
+    den = jnp.broadcast_to(jnp.where(valid, delta, 1.0), dy.shape)
+    # The sample rules compare against levels and band edges that samples can sit on exactly,
+    # so parity needs numpy's rounding (D9). Compiled, XLA rewrites ``x / broadcast(d)`` as
+    # ``x * (1 / d)`` and fuses ``dy - l d`` into one FMA, each a last-bit change that moves a
+    # sample across the edge; the barriers keep both roundings as numpy's.
+    barrier = (lambda x: x) if interpolate else jax.lax.optimization_barrier
+    z = dy / barrier(den)
     t0 = t[0]
 
     def reach_time(level):
-        n, found = _first_index(sign * (dy - level * delta) >= 0)
+        n, found = _first_index(sign * (dy - barrier(level * delta)) >= 0)
         if not interpolate:
             return jnp.where(found, t[n], jnp.nan)
         prev = jnp.maximum(n - 1, 0)

@@ -14,7 +14,7 @@ import control  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from hypothesis import given, settings  # noqa: E402
+from hypothesis import example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from jglocal.metrics import StepInfo, soft_step_info, step_info  # noqa: E402
@@ -122,6 +122,10 @@ def test_parity_on_control_step_response(num):
 
 @settings(max_examples=60, deadline=None, database=None)
 @given(seed=st.integers(0, 2**31 - 1), yfinal=st.sampled_from([None, 0.0, 1.0, -0.5]))
+# Records where a sample sits on the band edge up to the last bit: compiled without the
+# barriers of step_info, XLA's reciprocal and FMA rewrites put it inside the band (D9).
+@example(seed=1363, yfinal=None)
+@example(seed=1661, yfinal=0.0)
 def test_parity_random_records(seed, yfinal):
     # Random walks with a drift of either sign on random grids, rounded to 0.1 so that samples
     # hit levels and band edges exactly and peaks repeat: the tie and edge rules matter here.
