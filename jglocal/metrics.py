@@ -29,12 +29,14 @@ Reference: python-control ``control/timeresp.py::step_info``; MATLAB ``stepinfo`
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
+from jax.custom_derivatives import SymbolicZero
 
 __all__ = ["StepInfo", "step_info", "soft_step_info"]
 
@@ -208,15 +210,6 @@ def step_info(
     )
 
 
-def _smooth_clip01(x, k):
-    """A C-infinity ``clip(x, 0, 1)`` of width ``k``: ``k softplus(x/k) - k softplus((x-1)/k)``.
-
-    Callers bound ``|x| <= 1e3`` (beyond that the value is 0 or 1 to rounding), which keeps the
-    cancellation between the two terms below ``1e3 eps`` (2e-13 in float64, 6e-5 in float32).
-    """
-    return k * (jax.nn.softplus(x / k) - jax.nn.softplus((x - 1.0) / k))
-
-
 def _soft_first_reach(t, w, level, k):
     """Soft time (seconds, absolute) at which ``w: [T, ...]`` first reaches ``level``.
 
@@ -238,13 +231,86 @@ def _soft_first_reach(t, w, level, k):
     """
     dt = jnp.diff(t)
     c = jnp.concatenate([dt[:1], dt]) / jnp.min(dt)
-    S = jnp.exp(jnp.cumsum(_bcast(c, w) * jax.nn.log_sigmoid((level - w) / k), axis=0))
+    level, k = (jnp.asarray(v, w.dtype) for v in (level, k))
+    return t[0] + _reach(w, c, dt, level, k)
+
+
+def _reach_pieces(w, c, dt, level, k):
+    """The sum of :func:`_soft_first_reach` (without ``t_0``) and the intermediates its
+    derivatives reuse. Each softplus is ``max(x, 0) + log1p(exp(-|x|))`` (``jax.nn``'s
+    formula), so that the sigmoids of the derivatives come from the same ``exp(-|x|)``.
+
+    ``f = k softplus(r/k) - k softplus((r-1)/k)`` is a C-infinity ``clip(r, 0, 1)`` of width
+    ``k``; ``r`` is bounded to ``|r| <= 1e3`` first (beyond that ``f`` is 0 or 1 to rounding),
+    which keeps the cancellation between the two terms below ``1e3 eps`` (2e-13 in float64,
+    6e-5 in float32)."""
+    x = (level - w) / k
+    ex = jnp.exp(-jnp.abs(x))
+    log_sig = jnp.minimum(x, 0.0) - jnp.log1p(ex)  # log_sigmoid(x)
+    S = jnp.exp(jnp.cumsum(_bcast(c, w) * log_sig, axis=0))
     den = w[1:] - w[:-1]
     ok = den != 0
-    ratio = jnp.where(ok, (level - w[:-1]) / jnp.where(ok, den, 1.0), 0.0)
-    frac = _smooth_clip01(jnp.clip(ratio, -1e3, 1e3), k)
-    dt = _bcast(dt, w)
-    return t[0] + jnp.sum(dt * (S[1:] + (S[:-1] - S[1:]) * frac), axis=0)
+    den_safe = jnp.where(ok, den, 1.0)
+    ratio = jnp.where(ok, (level - w[:-1]) / den_safe, 0.0)
+    r = jnp.clip(ratio, -1e3, 1e3)
+    a, b = r / k, (r - 1.0) / k
+    ea, eb = jnp.exp(-jnp.abs(a)), jnp.exp(-jnp.abs(b))
+    sp_a = jnp.maximum(a, 0.0) + jnp.log1p(ea)
+    sp_b = jnp.maximum(b, 0.0) + jnp.log1p(eb)
+    frac = k * (sp_a - sp_b)
+    dtb = _bcast(dt, frac)
+    value = jnp.sum(dtb * (S[1:] + (S[:-1] - S[1:]) * frac), axis=0)
+    return value, (x, ex, log_sig, S, ok, den_safe, ratio, a, b, ea, eb, sp_a, sp_b, frac, dtb)
+
+
+@jax.custom_jvp
+def _reach(w, c, dt, level, k):
+    return _reach_pieces(w, c, dt, level, k)[0]
+
+
+@partial(_reach.defjvp, symbolic_zeros=True)
+def _reach_jvp(primals, tangents):
+    """Hand-written derivatives of the soft first-reach sum (D9): reverse mode through the
+    plain code stored and re-differentiated every exp, log1p and the cumulative sum; here
+    the gradient is formed once, in one pass over the forward's own intermediates, and the
+    tangent is a sum of products with it (its transpose, the backward pass, is a product).
+    ``value = sum_n dt_n ((1 - f_n) S_{n+1} + f_n S_n)`` with ``S = exp(cumsum(c log_sig))``."""
+    w, c, dt, level, k = primals
+    value, (x, ex, log_sig, S, ok, den_safe, ratio, a, b, ea, eb, sp_a, sp_b, frac,
+            dtb) = _reach_pieces(w, c, dt, level, k)
+    zeros = jnp.zeros_like(value[None])
+    # d value / d S_j, then through S = exp(L) and the cumulative sum L = cumsum(c log_sig)
+    g_S = (jnp.concatenate([zeros, dtb * (1.0 - frac)], axis=0)
+           + jnp.concatenate([dtb * frac, zeros], axis=0))
+    R = jax.lax.cumsum(g_S * S, axis=0, reverse=True)  # d value / d L summed forward
+    cb = _bcast(c, w)
+    g_x = cb * R * jnp.where(x >= 0, ex, 1.0) / (1.0 + ex)  # times sigmoid(-x)
+    # d value / d f_n, then through f = k (softplus(a) - softplus(b)), a = r/k, b = (r-1)/k
+    g_f = dtb * (S[:-1] - S[1:])
+    inside = ok & (jnp.abs(ratio) <= 1e3)  # jnp.clip and the den == 0 guard pass nothing
+    sig_a = jnp.where(a >= 0, 1.0, ea) / (1.0 + ea)
+    sig_b = jnp.where(b >= 0, 1.0, eb) / (1.0 + eb)
+    g_r = jnp.where(inside, g_f * (sig_a - sig_b), 0.0)
+    w_dot, c_dot, dt_dot, level_dot, k_dot = tangents
+    out = jnp.zeros_like(value)
+    if not isinstance(w_dot, SymbolicZero):
+        # r_n = (level - w_n) / (w_{n+1} - w_n): dr/dw_n = (r - 1)/den, dr/dw_{n+1} = -r/den
+        g_w = (-g_x / k
+               + jnp.concatenate([g_r * (ratio - 1.0) / den_safe, zeros], axis=0)
+               - jnp.concatenate([zeros, g_r * ratio / den_safe], axis=0))
+        out = out + jnp.sum(g_w * w_dot, axis=0)
+    if not isinstance(c_dot, SymbolicZero):
+        out = out + jnp.sum(_bcast(c_dot, w) * log_sig * R, axis=0)
+    if not isinstance(dt_dot, SymbolicZero):
+        out = out + jnp.sum(_bcast(dt_dot, frac) * (S[1:] + (S[:-1] - S[1:]) * frac), axis=0)
+    if not isinstance(level_dot, SymbolicZero):
+        g_level = jnp.sum(g_x, axis=0) / k + jnp.sum(g_r / den_safe, axis=0)
+        out = out + g_level * level_dot
+    if not isinstance(k_dot, SymbolicZero):
+        g_k = (-jnp.sum(g_x * x, axis=0) / k
+               + jnp.sum(g_f * ((sp_a - sp_b) - (a * sig_a - b * sig_b)), axis=0))
+        out = out + g_k * k_dot
+    return value, out
 
 
 def soft_step_info(

@@ -390,6 +390,36 @@ def grad_records_metrics(p, k):
 grad_records_jacobian = jax.jit(jax.jacrev(grad_records_metrics))
 
 
+def test_first_reach_rule_matches_autodiff_of_its_own_formula():
+    # The soft first-reach sum carries hand-written derivatives (D9); JAX's autodiff of the
+    # same formula (_reach_pieces, no custom rule) is the oracle, in all five inputs, in
+    # reverse and forward mode, on records with flat stretches (den == 0), ratios beyond the
+    # clip, levels crossed and never reached.
+    from jglocal.metrics import _reach, _reach_pieces
+
+    rng = np.random.default_rng(7)
+    T = 40
+    dt = rng.uniform(0.01, 0.2, T - 1)
+    c = np.concatenate([dt[:1], dt]) / dt.min()
+    w = np.cumsum(rng.normal(0.04, 0.05, (T, 3)), axis=0)
+    w[10:15, 1] = w[10, 1]  # flat: den == 0
+    w[:, 2] = np.linspace(0.0, 0.2, T)  # never reaches the level
+    args = tuple(jnp.asarray(a) for a in (w, c, dt, 0.5, 0.03))
+    plain = jax.jit(lambda *a: _reach_pieces(*a)[0])
+    np.testing.assert_array_equal(_reach(*args), plain(*args))
+    ones = jnp.ones(3)
+    for i in range(5):
+        ours = jax.jit(jax.grad(lambda *a: ones @ _reach(*a), argnums=i))(*args)
+        ref = jax.jit(jax.grad(lambda *a: ones @ plain(*a), argnums=i))(*args)
+        np.testing.assert_allclose(ours, ref, rtol=1e-10, atol=1e-12 * np.abs(ref).max())
+        assert np.abs(ref).max() > 0  # every input moves the value here
+        tangent = [jnp.zeros_like(a) for a in args]
+        tangent[i] = jnp.ones_like(args[i])
+        fwd = jax.jvp(_reach, args, tuple(tangent))[1]
+        fwd_ref = jax.jvp(plain, args, tuple(tangent))[1]
+        np.testing.assert_allclose(fwd, fwd_ref, rtol=1e-10, atol=1e-12 * np.abs(fwd_ref).max())
+
+
 @pytest.mark.parametrize("k", [1e-2, 1e-3])
 def test_surrogate_gradients_match_finite_differences(k):
     p = np.array([1.3, 0.3, 1.2, 0.47, 2.0])
