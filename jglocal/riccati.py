@@ -347,18 +347,25 @@ def _check_inputs(A, B, Q, R) -> None:
         raise ValueError(f"solve_care: R must have shape {(m, m)}, got {R.shape}")
     if not is_concrete(A, B, Q, R):
         return
+    # Value checks on the host, in as few numpy calls as they need: on 4 x 4 matrices each call
+    # costs microseconds, several times its arithmetic, and they add up in a batch-1 call (D13).
     for name, M in (("A", A), ("B", B), ("Q", Q), ("R", R)):
-        if not np.all(np.isfinite(np.asarray(M))):
+        if not np.isfinite(M).all():
             raise ValueError(f"solve_care: {name} contains non-finite values")
     Qn, Rn = np.asarray(Q), np.asarray(R)
     tol = _input_tol(Q.dtype)
-    if np.max(np.abs(Qn - Qn.T)) > tol * max(np.max(np.abs(Qn)), 1e-300):
+    q_scale = max(float(np.abs(Qn).max()), 1e-300)
+    if float(np.abs(Qn - Qn.T).max()) > tol * q_scale:
         raise ValueError("solve_care: Q must be symmetric")
-    if np.min(np.linalg.eigvalsh(0.5 * (Qn + Qn.T))) < -tol * max(np.max(np.abs(Qn)), 1e-300):
+    if float(np.linalg.eigvalsh(Qn + Qn.T)[0]) < -2 * tol * q_scale:  # eigenvalues of 2 sym(Q)
         raise ValueError("solve_care: Q must be positive semidefinite")
-    if np.max(np.abs(Rn - Rn.T)) > tol * max(np.max(np.abs(Rn)), 1e-300):
+    if Rn.shape == (1, 1):  # one input: R is a number
+        if not float(Rn[0, 0]) > 0:
+            raise ValueError("solve_care: R must be positive definite")
+        return
+    if float(np.abs(Rn - Rn.T).max()) > tol * max(float(np.abs(Rn).max()), 1e-300):
         raise ValueError("solve_care: R must be symmetric")
-    if not np.min(np.linalg.eigvalsh(0.5 * (Rn + Rn.T))) > 0:
+    if not float(np.linalg.eigvalsh(Rn + Rn.T)[0]) > 0:
         raise ValueError("solve_care: R must be positive definite")
 
 

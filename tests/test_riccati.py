@@ -519,6 +519,37 @@ def test_Q_invalid(Q_bad, message):
     assert np.all(np.isnan(sol.P))
 
 
+@pytest.mark.parametrize("c, accepted", [(0.5, True), (2.0, False)])
+def test_host_and_in_jit_checks_draw_the_psd_line_in_the_same_place(c, accepted):
+    """Q = diag(1, -c tol): the eager host check (eigenvalues of Q + Q^T against 2 tol max|Q|)
+    and the in-jit Cholesky test (D13) accept it below the tolerance and reject it above."""
+    from jglocal.riccati import _input_tol
+
+    Q = np.diag([1.0, -c * _input_tol(np.float64)])
+    B = B_UNSTAB + 1.0
+    sol = _jit_solve(A_UNSTAB, B, Q, R1)
+    assert (int(sol.status) != CareStatus.INVALID_INPUT) == accepted
+    if accepted:
+        assert np.all(np.isfinite(solve_care(A_UNSTAB, B, Q, R1).P))
+    else:
+        with pytest.raises(ValueError, match="Q must be positive semidefinite"):
+            solve_care(A_UNSTAB, B, Q, R1)
+
+
+@pytest.mark.parametrize("r, pattern", [
+    (1e-8, None),
+    (0.0, "^solve_care: R must be positive definite$"),  # the host check's, not a CareError
+    (np.nan, "^solve_care: R contains non-finite"),
+])
+def test_single_input_R_is_checked_as_a_number(r, pattern):
+    R = np.array([[r]])
+    if pattern is None:
+        assert np.all(np.isfinite(solve_care(A_UNSTAB, B_UNSTAB + 1.0, I2, R).P))
+    else:
+        with pytest.raises(ValueError, match=pattern):
+            solve_care(A_UNSTAB, B_UNSTAB + 1.0, I2, R)
+
+
 def test_R_not_symmetric():
     R_bad = np.array([[2.0, 1.0], [0.0, 2.0]])
     with pytest.raises(ValueError, match="R must be symmetric"):
