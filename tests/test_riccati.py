@@ -532,7 +532,7 @@ def test_host_and_in_jit_checks_draw_the_psd_line_in_the_same_place(c, accepted)
     if accepted:
         assert np.all(np.isfinite(solve_care(A_UNSTAB, B, Q, R1).P))
     else:
-        with pytest.raises(ValueError, match="Q must be positive semidefinite"):
+        with pytest.raises(ValueError, match="^solve_care: Q must be positive semidefinite$"):
             solve_care(A_UNSTAB, B, Q, R1)
 
 
