@@ -22,7 +22,12 @@ from jglocal.params import static_normal_load
 from tuning import cli, objectives, train
 from tuning.config import ConfigError, config_from_dict
 from tuning.objectives import initial_weights
-from tuning.objectives.vehicle import spectral_radius_estimate, vehicle_loss, vehicle_setup
+from tuning.objectives.vehicle import (
+    soft_peak,
+    spectral_radius_estimate,
+    vehicle_loss,
+    vehicle_setup,
+)
 
 
 def make_cfg(**over):
@@ -147,6 +152,62 @@ def test_objective_gradient_matches_finite_differences(problem, value_and_grad):
     fd = (-at(2 * h) + 8 * at(h) - 8 * at(-h) + at(-2 * h)) / (12 * h)
     assert abs(analytic) > 1e-6  # the weights move the loss at all
     assert analytic == pytest.approx(fd, rel=2e-2, abs=1e-8)
+
+
+def test_soft_peak_stays_below_the_max_and_does_not_grow_with_the_samples():
+    """The soft peak of the vehicle terms (D15) is the softmax-weighted mean: never above the
+    maximum, about T / 2 below a smooth peak, and the same however finely the signal is sampled
+    (a log-sum-exp would lie up to T log N above the maximum and grow with N)."""
+    T = 0.05
+    values = []
+    for n in (501, 2001, 8001):
+        t = np.linspace(0.0, 5.0, n)
+        # four wheels, the highest peak 0.9 on wheel 2; a smooth bump of width 0.2 s
+        x = jnp.asarray(np.stack([h * np.exp(-((t - c) / 0.2) ** 2)
+                                  for h, c in ((0.5, 1.0), (0.7, 2.0), (0.9, 3.0), (0.2, 4.0))],
+                                 axis=1))
+        v = float(soft_peak(x, T))
+        assert float(jnp.mean(x)) < v <= float(jnp.max(x))
+        assert float(jnp.max(x)) - v < T
+        values.append(v)
+    assert max(values) - min(values) < 1e-3 * T
+    # a flat signal's soft peak is its value
+    assert float(soft_peak(jnp.full((100, 4), 0.3), T)) == pytest.approx(0.3, rel=1e-12)
+
+
+@pytest.mark.heavy
+def test_soft_peaks_are_near_the_exact_maxima_and_do_not_move_with_the_step(problem):
+    """On the short maneuver, the soft peaks of the smooth path error and torque sit within
+    their temperature below the run's exact maxima (a log-sum-exp put them up to T log N above),
+    the slip peak is below its maximum, and halving the step moves the slip peak by a small
+    fraction of its temperature (a log-sum-exp moved it by T log 2 = 0.035 per halving)."""
+    from tuning.objectives import vehicle as vo
+
+    cfg, nominal, spec, params0, scenarios, setup = problem
+    p = objectives.build_problem(cfg, nominal, default_init="vehicle")
+    weights, gain, dstatus, _ = vo._design(params0, p)
+    scenario = jax.tree_util.tree_map(lambda a: a[0], scenarios)
+    road = jglocal.vehicle.road_from_scenario(scenario, setup.tau)
+    ctrl = closed_loop.make_controller(initial_weights(cfg), road,
+                                       torque_limit=cfg.robot.torque_limit)
+    slip = {}
+    for dt, steps in ((cfg.vehicle.dt, setup.num_steps), (cfg.vehicle.dt / 2, 2 * setup.num_steps)):
+        p_dt = p._replace(config=make_cfg(vehicle={"dt": dt}))
+        terms = jax.jit(lambda s, p_dt=p_dt, steps=steps: vo._terms(
+            weights, gain, dstatus, s, p_dt, setup._replace(num_steps=steps)))(scenario)
+        run = closed_loop.simulate(setup.x0, setup.traj, setup.vehicle, road, ctrl, dt=dt,
+                                   num_steps=steps)
+        exact = closed_loop.run_metrics(run)
+        for soft, peak, T in ((terms.max_path, exact.max_path_error, 1e-4),
+                              (terms.peak_torque, exact.peak_torque, 0.01)):
+            assert float(peak) - T < float(soft) <= float(peak) * (1 + 1e-9)
+        # The slip ratio's start transient is a brief spike above a lower plateau, which the
+        # softmax weights count by its duration: between the mean and the maximum, nearer the
+        # maximum than a plain mean.
+        ratio = np.abs(np.asarray(run.slip)) / np.asarray(jglocal.friction.peak_slip(road.coeffs))
+        assert 0.5 * (np.mean(ratio) + np.max(ratio)) < float(terms.slip_peak) <= np.max(ratio)
+        slip[dt] = float(terms.slip_peak)
+    assert abs(slip[cfg.vehicle.dt] - slip[cfg.vehicle.dt / 2]) < 0.1 * cfg.vehicle.slip_temperature
 
 
 @pytest.mark.heavy

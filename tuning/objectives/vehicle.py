@@ -19,7 +19,7 @@ The same weights as the Section V objective (Q_i, R_i, r_g, r_pg through
   the held-out evaluation draws a fresh key per scenario;
 * per scenario, smooth terms (all differentiable, no exact metric in the loss):
   ``path``: RMS position error / ``path_scale_m``; ``heading``: RMS heading error /
-  ``heading_scale_rad``; ``slip``: soft peak (log-sum-exp over time and wheels) of
+  ``heading_scale_rad``; ``slip``: soft peak (:func:`soft_peak` over time and wheels) of
   ``|lambda_i| / lambda_peak,i`` (slip relative to the friction peak of the wheel's surface),
   penalized above ``slip_limit``; ``torque``: RMS torque / ``torque_scale``;
 * aggregated over scenarios as configured in ``[objective]`` (mean, soft worst case, CVaR),
@@ -65,7 +65,8 @@ from tuning.parametrize import TunableParams, to_weights
 ESTIMATOR_NAMES = ("force_rate", "bank_memory")
 
 __all__ = ["NAME", "INITIAL", "build", "VehicleAux", "VehicleTerms", "VehicleSetup",
-           "vehicle_setup", "vehicle_loss", "spectral_radius_estimate", "VEHICLE_METRICS",
+           "vehicle_setup", "vehicle_loss", "soft_peak", "spectral_radius_estimate",
+           "VEHICLE_METRICS",
            "NAMED_ROADS", "evaluate_weights", "vehicle_summary", "format_vehicle_table",
            "ESTIMATOR_NAMES", "estimation_of", "initial_estimator", "estimator_record"]
 
@@ -215,8 +216,16 @@ def _controller(weights, gain: Array, nominal: Plant, belief: Road,
     )
 
 
-def _soft_max(x: Array, temperature: float) -> Array:
-    return temperature * jax.nn.logsumexp(x.reshape(-1) / temperature)
+def soft_peak(x: Array, temperature: float) -> Array:
+    """Smooth maximum of ``x`` over all its samples: the softmax-weighted mean
+    ``sum_i softmax(x / T)_i x_i`` (docs/design.md#D15). It lies between the mean and the
+    maximum, equals the maximum of a flat signal, and sits about ``T / 2`` below the peak of a
+    smooth, finely sampled one, however many samples there are. (A log-sum-exp,
+    ``T logsumexp(x / T)``, lies up to ``T log N`` above the maximum: on the default
+    maneuver's 4 x 2,501 slip samples that was 0.46 at the slip temperature, ten times the
+    peak it stood for, and it grew by ``T log 2`` each time the step was halved.)"""
+    x = x.reshape(-1)
+    return jnp.sum(jax.nn.softmax(x / temperature) * x)
 
 
 def _terms(weights: Weights, gain: Array, dstatus: Array, scenario: Scenario,
@@ -240,7 +249,7 @@ def _terms(weights: Weights, gain: Array, dstatus: Array, scenario: Scenario,
     dphi = run.x[:, 2] - run.ref[:, 2]
     heading = jnp.sqrt(jnp.mean(jnp.sin(dphi) ** 2) + 1e-12)
     ratio = jnp.abs(run.slip) / friction.peak_slip(road.coeffs)
-    slip_peak = _soft_max(ratio, vc.slip_temperature)
+    slip_peak = soft_peak(ratio, vc.slip_temperature)
     rms_torque = jnp.sqrt(jnp.mean(run.torque ** 2))
     soft = (vc.path_weight * path / vc.path_scale_m
             + vc.heading_weight * heading / vc.heading_scale_rad
@@ -249,9 +258,9 @@ def _terms(weights: Weights, gain: Array, dstatus: Array, scenario: Scenario,
     failed = (run.status != 0) | (dstatus != 0)
     return VehicleTerms(
         path=path, heading=heading, slip_peak=slip_peak, rms_torque=rms_torque,
-        max_path=_soft_max(jnp.sqrt(jnp.sum(e * e, axis=-1) + 1e-12), 1e-4),
-        max_heading=_soft_max(jnp.abs(jnp.sin(dphi)), 1e-5),
-        peak_torque=_soft_max(jnp.abs(run.torque), 0.01), failed=failed, loss=soft + hard)
+        max_path=soft_peak(jnp.sqrt(jnp.sum(e * e, axis=-1) + 1e-12), 1e-4),
+        max_heading=soft_peak(jnp.abs(jnp.sin(dphi)), 1e-5),
+        peak_torque=soft_peak(jnp.abs(run.torque), 0.01), failed=failed, loss=soft + hard)
 
 
 def _design(params: TunableParams, problem: Problem):
