@@ -292,7 +292,7 @@ def simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks: int, block_len:
         # W-method).
         unlimited = partial(closed_loop_field, cmd=cmd, vehicle=vehicle, road=road,
                             ctrl=ctrl._replace(torque_limit=jnp.inf), gain=gain, phi_s=phi_s)
-        x_next = rosenbrock2_step(field, z[:-1], dt, J=jax.jacfwd(unlimited)(z[:-1]))
+        x_next = rosenbrock2_step(field, z[:-1], dt, jacobian_of=unlimited)
         ok = jnp.all(jnp.isfinite(x_next))
         z_next = jnp.concatenate([jnp.where(ok, x_next, z[:-1]), z[-1:] + dt])
         return z_next, (rec, ok)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -141,7 +142,8 @@ ROSENBROCK_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)  # a Python float: exact in float6
 
 
 def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
-                     J: Array | None = None) -> Array:
+                     J: Array | None = None, *,
+                     jacobian_of: Callable[[Array], Array] | None = None) -> Array:
     """One step of the two-stage Rosenbrock method (known as ROS2 in the numerical literature;
     nothing to do with the Robot Operating System) for ``dx/dt = field(x)``.
 
@@ -150,16 +152,88 @@ def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
     Hundsdorfer, SIAM J. Sci. Comput. 20, 1999). It is L-stable, so modes far faster than
     ``1/dt`` (tire-slip loops under high-gain control) are damped rather than amplified, and it
     is second order for any ``J`` (a W-method: expanding the two stages, the ``J`` terms cancel
-    to ``O(dt^3)`` in ``x+``); ``J`` defaults to the exact Jacobian ``jacfwd(field)(x)``.
+    to ``O(dt^3)`` in ``x+``). ``J`` is the Jacobian ``jacfwd(jacobian_of)(x)`` of
+    ``jacobian_of`` (default ``field``), or the matrix ``J`` when given.
     One LU factorization and two solves per step, no Newton iteration:
     cost is fixed, so it scans and vmaps. Time-varying inputs are held over the step by the
     caller (zero-order hold).
+
+    Differentiable in ``x``, ``dt`` and everything ``field`` and ``jacobian_of`` close over.
+    Without ``J``, reverse mode uses a hand-written rule (D14) with the same result as
+    autodiff: the cotangent of ``J`` is the rank-2 matrix ``gamma dt (u1 k1^T + u2 k2^T)``, so
+    the second derivatives of the field are needed along ``k1`` and ``k2`` only (two
+    Jacobian-vector products, not one per state), and the transposed solves reuse the
+    forward's LU factors.
     """
-    if J is None:
-        J = jax.jacfwd(field)(x)
+    if J is not None:
+        return _ros2(field, x, dt, J)[0]
+    g = field if jacobian_of is None else jacobian_of
+    f_conv, f_consts = jax.closure_convert(field, x)
+    g_conv, g_consts = jax.closure_convert(g, x)
+    return _ros2_structured(f_conv, g_conv, len(f_consts), x, jnp.asarray(dt, x.dtype),
+                            *f_consts, *g_consts)
+
+
+def _ros2(field, x, dt, J):
+    """The step with a given ``J``; also returns what the structured backward reuses."""
     n = x.shape[0]
     W = jnp.eye(n, dtype=x.dtype) - (ROSENBROCK_GAMMA * dt) * J
     lu = jsl.lu_factor(W)
     k1 = jsl.lu_solve(lu, field(x))
     k2 = jsl.lu_solve(lu, field(x + dt * k1) - 2.0 * k1)
-    return x + dt * (1.5 * k1 + 0.5 * k2)
+    return x + dt * (1.5 * k1 + 0.5 * k2), (lu, k1, k2)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))
+def _ros2_structured(f, g, nf, x, dt, *consts):
+    fc, gc = consts[:nf], consts[nf:]
+    J = jax.jacfwd(lambda z: g(z, *gc))(x)
+    return _ros2(lambda z: f(z, *fc), x, dt, J)[0]
+
+
+def _ros2_structured_fwd(f, g, nf, x, dt, *consts):
+    fc, gc = consts[:nf], consts[nf:]
+    J = jax.jacfwd(lambda z: g(z, *gc))(x)
+    out, (lu, k1, k2) = _ros2(lambda z: f(z, *fc), x, dt, J)
+    return out, (x, dt, consts, J, lu, k1, k2)
+
+
+def _ros2_structured_bwd(f, g, nf, res, c):
+    x, dt, consts, J, lu, k1, k2 = res
+    fc, gc = consts[:nf], consts[nf:]
+    gamma = ROSENBROCK_GAMMA
+    # x+ = x + dt (1.5 k1 + 0.5 k2)
+    x_bar = c
+    dt_bar = jnp.dot(c, 1.5 * k1 + 0.5 * k2)
+    k1_bar = (1.5 * dt) * c
+    # k2 = W^{-1} (f(y) - 2 k1), y = x + dt k1; W^T u2 = k2_bar
+    u2 = jsl.lu_solve(lu, (0.5 * dt) * c, trans=1)
+    y = x + dt * k1
+    _, pull_y = jax.vjp(f, y, *fc)
+    y_bar, *fc_bar = pull_y(u2)
+    x_bar = x_bar + y_bar
+    k1_bar = k1_bar + dt * y_bar - 2.0 * u2
+    dt_bar = dt_bar + jnp.dot(y_bar, k1)
+    # k1 = W^{-1} f(x)
+    u1 = jsl.lu_solve(lu, k1_bar, trans=1)
+    _, pull_x = jax.vjp(f, x, *fc)
+    x_bar_f, *fc_bar_x = pull_x(u1)
+    x_bar = x_bar + x_bar_f
+    fc_bar = [a + b for a, b in zip(fc_bar, fc_bar_x, strict=True)]
+    # W = I - gamma dt J, and W_bar = -(u1 k1^T + u2 k2^T) from the two solves, so
+    # J_bar = gamma dt (u1 k1^T + u2 k2^T): the VJP of J is the gradient of
+    # gamma dt (u1 . J k1 + u2 . J k2), two Jacobian-vector products differentiated once.
+    dt_bar = dt_bar + gamma * (jnp.dot(u1, J @ k1) + jnp.dot(u2, J @ k2))
+
+    def curvature(z, *gcs):
+        def jv(k):
+            return jax.jvp(lambda w: g(w, *gcs), (z,), (k,))[1]
+        return (gamma * dt) * (jnp.dot(u1, jv(k1)) + jnp.dot(u2, jv(k2)))
+
+    _, pull_j = jax.vjp(curvature, x, *gc)
+    x_bar_j, *gc_bar = pull_j(jnp.ones((), x.dtype))
+    x_bar = x_bar + x_bar_j
+    return (x_bar, dt_bar, *fc_bar, *gc_bar)
+
+
+_ros2_structured.defvjp(_ros2_structured_fwd, _ros2_structured_bwd)

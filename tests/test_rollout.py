@@ -106,3 +106,51 @@ def test_batch_over_scenarios_equals_python_loop(batch_axis_surfaces):
                                    rtol=1e-9, atol=1e-9)
     # Different surfaces really give different responses (the batch is not degenerate).
     assert np.max(np.abs(batched[0] - batched[2])) > 1.0
+
+
+def _stiff_fields(theta):
+    """A small stiff nonlinear field closed over ``theta`` and a second one for ``W``'s
+    Jacobian (as the vehicle loop's torque-unlimited field is)."""
+    def field(x):
+        return jnp.array([x[1],
+                          -theta[0] * jnp.sin(x[0]) - theta[1] * x[1] ** 3 - 1e3 * x[1],
+                          theta[2] * x[0] * x[2] - 50.0 * x[2]])
+
+    def for_jacobian(x):
+        return 1.1 * field(x) + theta[0] * x ** 2
+
+    return field, for_jacobian
+
+
+@pytest.mark.parametrize("separate_jacobian", [False, True])
+def test_rosenbrock_step_hand_written_gradient_matches_autodiff(separate_jacobian):
+    """The step's hand-written reverse rule (the rank-2 cotangent of J, D14) against JAX's
+    autodiff of the same step with ``J`` passed as a matrix, in the state, the step and the
+    parameters the fields close over, over 20 scanned steps; and a central difference."""
+    from jglocal.rollout import rosenbrock2_step
+
+    def roll(theta, x0, dt, structured):
+        field, for_jacobian = _stiff_fields(theta)
+        g = for_jacobian if separate_jacobian else field
+
+        def step(x, _):
+            if structured:
+                return rosenbrock2_step(field, x, dt,
+                                        jacobian_of=for_jacobian if separate_jacobian else None
+                                        ), None
+            return rosenbrock2_step(field, x, dt, J=jax.jacfwd(g)(x)), None
+
+        x, _ = jax.lax.scan(step, x0, None, length=20)
+        return jnp.sum(x * jnp.array([1.0, 2.0, -1.0]))
+
+    args = (jnp.array([2.0, 0.7, 3.0]), jnp.array([0.3, -0.2, 0.5]), jnp.asarray(0.01))
+    v_ref, g_ref = jax.value_and_grad(roll, argnums=(0, 1, 2))(*args, False)
+    v, g = jax.jit(jax.value_and_grad(roll, argnums=(0, 1, 2)), static_argnums=3)(*args, True)
+    assert float(v) == pytest.approx(float(v_ref), rel=1e-14)
+    for a, b in zip(g, g_ref, strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-11, atol=1e-16)
+    # central difference in theta_2, whose derivative reaches the loss through J as well
+    h = 1e-5
+    e = jnp.array([0.0, 0.0, 1.0])
+    fd = (roll(args[0] + h * e, *args[1:], True) - roll(args[0] - h * e, *args[1:], True)) / (2 * h)
+    assert float(g[0][2]) == pytest.approx(float(fd), rel=1e-6)
