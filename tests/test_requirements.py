@@ -170,6 +170,30 @@ def test_no_regret_template_and_bounds():
     assert rq.no_regret_bounds(template, np.ones(25), 6.0)[-1] == 6.0  # or the limit
 
 
+def test_no_regret_bounds_stop_at_the_metrics_resolution():
+    """A start value at rounding level (the nominal diagonal's heading error, ~4e-13 mrad)
+    is bounded by the metric's resolution, not by its own noise; values above it, the
+    margin and a start value that is not finite (no bound) are left as they were."""
+    template = rq.no_regret_template("vehicle")
+    metrics = [r.metric for r in template]
+    values = np.array([0.6 if m == "path_error_mm" else 4e-13 if m == "heading_error_mrad"
+                       else 0.9 for m in metrics])
+    bounds = rq.no_regret_bounds(template, values, torque_limit=6.0)
+    for m, v, b in zip(metrics, values, bounds, strict=True):
+        if m == "heading_error_mrad":
+            assert b == rq.NO_REGRET_FLOOR[m]
+        elif m != "peak_torque_Nm":
+            assert b == v
+    tight = rq.no_regret_bounds(template, values, 6.0, margin=0.1)
+    assert tight[metrics.index("path_error_mm")] == pytest.approx(0.54)
+    assert tight[metrics.index("heading_error_mrad")] == rq.NO_REGRET_FLOOR["heading_error_mrad"]
+    values[metrics.index("heading_error_mrad")] = np.nan
+    assert np.isnan(rq.no_regret_bounds(template, values, 6.0)[metrics.index("heading_error_mrad")])
+    # the verdict then meets a tuned value that is rounding too
+    req = rq.with_bounds(template, bounds)[metrics.index("heading_error_mrad")]
+    assert rq._met(req, 9.9e-14) and not rq._met(req, 2e-3)
+
+
 @pytest.fixture(scope="module")
 def tiny_objective():
     return objectives.build(TunerConfig(steps=2, scenarios=ScenarioConfig(count=4, heldout=8)))

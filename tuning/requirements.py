@@ -25,10 +25,12 @@ requirements add ``sum_s g_s``. Training uses the surrogates on the training sce
 verdict uses exact metrics on the held-out scenarios.
 
 **No regret.** With no requirement given, the hard goals are "no worse than the initial
-weights" on every rise, overshoot and settling metric of each wheel class and signal, on the
-nominal plant and on the held-out median, and the peak torque within the robot's limit (or
-the initial peak torque where the initial weights already exceed it, so that they satisfy
-every default goal). :func:`select` then returns the best candidate that meets every hard
+weights" on every rise, overshoot and settling metric of each wheel class and signal (the
+vehicle objective: RMS path error and maximum heading error), on the nominal plant and on the
+held-out median, and the peak torque within the robot's limit (or the initial peak torque where
+the initial weights already exceed it, so that they satisfy every default goal). A start value
+below the metric's resolution (:data:`NO_REGRET_FLOOR`, e.g. 1e-3 mrad) is bounded by that
+resolution instead. :func:`select` then returns the best candidate that meets every hard
 requirement on the held-out evaluation: the initial weights at worst.
 """
 
@@ -42,8 +44,8 @@ import numpy as np
 
 __all__ = ["Requirement", "parse_requirements", "STATISTICS", "METRICS", "normalized",
            "statistic", "value_of", "values_of", "worst_of", "penalty", "no_regret_template",
-           "no_regret_bounds", "with_bounds", "Verdict", "verdict", "summary_line",
-           "format_verdict"]
+           "no_regret_bounds", "NO_REGRET_FLOOR", "with_bounds", "Verdict", "verdict",
+           "summary_line", "format_verdict"]
 
 STATISTICS = ("nominal", "median", "p90", "worst")
 WHEELS = ("odd", "even", "all")
@@ -228,17 +230,28 @@ def no_regret_template(kind: str) -> tuple[Requirement, ...]:
     return tuple(reqs)
 
 
+#: The smallest bound a no-regret goal gets, in the metric's unit (1 um, 1 urad, 1 us,
+#: 0.001 %): a start whose value is below it (the symmetric diagonal maneuver's heading error
+#: on the nominal road is rounding, ~1e-13 mrad; a design without overshoot has 0 %) is held
+#: to "no more than this", not to its own rounding noise, which no optimizer could promise.
+NO_REGRET_FLOOR = {"rise_time_ms": 1e-3, "overshoot_pct": 1e-3, "settling_time_ms": 1e-3,
+                   "path_error_mm": 1e-3, "max_path_error_mm": 1e-3, "heading_error_mrad": 1e-3}
+
+
 def no_regret_bounds(template, initial_values, torque_limit: float,
                      margin: float = 0.0) -> np.ndarray:
     """Bounds of the no-regret ``template``: the initial weights' values (``[R]``, surrogates
-    in training, exact in the verdict), except the peak torque: the robot's limit, or the
-    initial peak where that is higher (so the initial weights meet every default goal)."""
+    in training, exact in the verdict), no lower than :data:`NO_REGRET_FLOOR`, except the peak
+    torque: the robot's limit, or the initial peak where that is higher (so the initial
+    weights meet every default goal)."""
     bounds = np.array(initial_values, dtype=float)
     for k, req in enumerate(template):
         if req.metric == "peak_torque_Nm":
             bounds[k] = max(float(torque_limit), bounds[k])
         else:  # tighter by ``margin`` (training keeps a safety margin for the exact verdict)
             bounds[k] -= (1.0 if req.sense == "max" else -1.0) * margin * abs(bounds[k])
+            if req.sense == "max" and np.isfinite(bounds[k]):
+                bounds[k] = max(bounds[k], NO_REGRET_FLOOR.get(req.metric, 0.0))
     return bounds
 
 
