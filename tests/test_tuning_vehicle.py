@@ -175,6 +175,15 @@ def test_soft_peak_stays_below_the_max_and_does_not_grow_with_the_samples():
     assert float(soft_peak(jnp.full((100, 4), 0.3), T)) == pytest.approx(0.3, rel=1e-12)
 
 
+def test_progress_line_keeps_small_path_errors_readable():
+    from tuning.objectives.vehicle import _progress
+
+    row = dict(path_mm=0.2022, worst_path_mm=0.2045, heading_mrad=0.0746, slip_ratio=0.03,
+               rms_torque=0.36, step_ratio=3.43)
+    assert "path 0.202 mm (worst 0.204) heading 0.0746 mrad" in _progress(row)
+    assert "(worst 517)" in _progress({**row, "worst_path_mm": 517.3})
+
+
 @pytest.mark.heavy
 def test_soft_peaks_are_near_the_exact_maxima_and_do_not_move_with_the_step(problem):
     """On the short maneuver, the soft peaks of the smooth path error and torque sit within

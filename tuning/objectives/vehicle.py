@@ -522,8 +522,9 @@ def _report(problem: Problem, setup: VehicleSetup, objective: Objective, out: Pa
 
 
 def _progress(row: dict) -> str:
-    return (f"path {row['path_mm']:.1f} mm (worst {row['worst_path_mm']:.0f}) "
-            f"heading {row['heading_mrad']:.1f} mrad slip/peak {row['slip_ratio']:.2f} "
+    # three significant digits: path errors run from 0.2 mm (dry roads) to 500 mm (ice)
+    return (f"path {row['path_mm']:.3g} mm (worst {row['worst_path_mm']:.3g}) "
+            f"heading {row['heading_mrad']:.3g} mrad slip/peak {row['slip_ratio']:.2f} "
             f"T {row['rms_torque']:.2f} N m dt*rho {row['step_ratio']:.2f}")
 
 
