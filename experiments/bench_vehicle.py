@@ -49,13 +49,21 @@ machine is shared and noisy):
    the largest final-position difference, and the differences in the max and final path
    errors against ``simulate_many``'s metrics, must be within ``AGREEMENT_TOL_M``.
 
+4. **Gradient** (``--gradient S``, off by default: two gradients to compile, about a
+   minute): one value-and-gradient of the tuner's vehicle objective
+   (:func:`tuning.objectives.vehicle.vehicle_loss`, the default config with ``S`` training
+   scenarios and this run's maneuver) with the Rosenbrock step's hand-written reverse rule
+   (docs/design.md#D14) and with JAX's autodiff of the same step (``J`` passed as a matrix),
+   compiled side by side and timed alternately in this process; their ratio, XLA's
+   temporaries for each, and the largest relative difference of their gradients.
+
 Writes the figures (every one printed, and the settings) to ``--out`` as
 ``bench_vehicle.json`` too.
 
 Usage::
 
     python -u experiments/bench_vehicle.py --out results/bench [--quick] [--sizes 1 1024 10000]
-        [--baseline-scenarios N] [--compare-methods]
+        [--baseline-scenarios N] [--compare-methods] [--gradient S]
 
 The plant and chassis are the library's defaults (assumptions: the paper gives no values). No
 test asserts these timings.
@@ -316,6 +324,89 @@ def bench_jax(x0, traj, chassis, roads, ctrl, sizes, chunk: int, repeats: int,
     return rows, batch_metrics
 
 
+class _AutodiffRosenbrock:
+    """While active, the closed loop's Rosenbrock steps take ``J`` as a matrix, so JAX
+    differentiates the step itself (the Jacobian column by column, the LU): the baseline of
+    the hand-written reverse rule (D14). Only tracing inside the block sees it."""
+
+    def __enter__(self):
+        from jglocal import estimated_loop, rollout
+
+        self._modules = (closed_loop, estimated_loop)
+        self._step = rollout.rosenbrock2_step
+
+        def autodiff_step(field, x, dt, J=None, *, jacobian_of=None):
+            if J is None:
+                J = jax.jacfwd(field if jacobian_of is None else jacobian_of)(x)
+            return self._step(field, x, dt, J=J)
+
+        for module in self._modules:
+            module.rosenbrock2_step = autodiff_step
+        return self
+
+    def __exit__(self, *exc):
+        for module in self._modules:
+            module.rosenbrock2_step = self._step
+        return False
+
+
+def bench_gradient(count: int, traj, repeats: int) -> dict:
+    """Value-and-gradient of the vehicle objective over ``count`` scenarios on ``traj``, the
+    hand-written reverse rule against autodiff of the step (module docstring, item 4)."""
+    import dataclasses
+
+    from tuning import objectives
+    from tuning.config import TunerConfig
+    from tuning.objectives import vehicle as vo
+
+    cfg = TunerConfig()
+    cfg = dataclasses.replace(cfg, objective_kind="vehicle",
+                              scenarios=dataclasses.replace(cfg.scenarios, count=count))
+    problem = objectives.build(cfg).problem
+    setup = vo.vehicle_setup(cfg, problem.nominal.vehicle)
+    setup = setup._replace(traj=traj, num_steps=closed_loop.num_steps_for(traj, cfg.vehicle.dt))
+    params0 = problem.initial_params
+
+    def loss(q):
+        return vo.vehicle_loss(q, problem.training, problem, setup)[0]
+
+    compiled, grads, out = {}, {}, {}
+    for name in ("hand_written", "autodiff"):
+        t0 = time.perf_counter()
+        if name == "autodiff":
+            with _AutodiffRosenbrock():
+                c = jax.jit(jax.value_and_grad(loss)).lower(params0).compile()
+        else:
+            c = jax.jit(jax.value_and_grad(loss)).lower(params0).compile()
+        _, g = jax.block_until_ready(c(params0))
+        compiled[name], grads[name] = c, g
+        out[name] = {"compile_s": time.perf_counter() - t0,
+                     "temp_GiB": c.memory_analysis().temp_size_in_bytes / 2 ** 30}
+    times = {name: [] for name in compiled}
+    for _ in range(repeats):  # alternately: the machine's speed drifts
+        for name, c in compiled.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(c(params0))
+            times[name].append(time.perf_counter() - t0)
+    for name in compiled:
+        out[name]["seconds"] = float(np.median(times[name]))
+        out[name]["seconds_all"] = times[name]
+    diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))) / np.max(np.abs(np.asarray(b))))
+               for a, b in zip(jax.tree_util.tree_leaves(grads["hand_written"]),
+                               jax.tree_util.tree_leaves(grads["autodiff"]), strict=True))
+    out.update(scenarios=count, num_steps=setup.num_steps, max_relative_gradient_difference=diff,
+               speedup=out["autodiff"]["seconds"] / out["hand_written"]["seconds"],
+               memory_ratio=out["autodiff"]["temp_GiB"] / out["hand_written"]["temp_GiB"])
+    print(f"\ngradient of the vehicle objective, {count} scenarios x {setup.num_steps} steps "
+          f"(median of {repeats}, alternately):")
+    for name in compiled:
+        print(f"  {name:>12}: {out[name]['seconds']:.3f} s, XLA temporaries "
+              f"{out[name]['temp_GiB']:.2f} GiB (compile {out[name]['compile_s']:.0f} s)")
+    print(f"  hand-written rule: {out['speedup']:.2f}x faster, {out['memory_ratio']:.1f}x less "
+          f"memory; gradients agree to {diff:.1e} relative")
+    return out
+
+
 def build_parser():
     parser = common.parser(__doc__, f"batches 1 and 16, maneuver time-scaled by "
                                     f"{QUICK_TIME_SCALE}")
@@ -330,6 +421,9 @@ def build_parser():
     parser.add_argument("--compare-methods", action="store_true",
                         help="also time Radau/BDF/LSODA at two tolerances (minutes)")
     parser.add_argument("--seed", type=int, default=0, help="scenario seed")
+    parser.add_argument("--gradient", type=int, default=0, metavar="S",
+                        help="also time the vehicle objective's gradient over S scenarios, "
+                             "hand-written reverse rule vs autodiff (item 4; about a minute)")
     return parser
 
 
@@ -393,6 +487,8 @@ def main(argv=None) -> int:
     sizes = tuple(args.sizes) if args.sizes else ((1, 16) if args.quick else (1, 1024, 10_000))
     if min(sizes) < 1:
         parser.error("--sizes must be positive")
+    if args.gradient < 0:
+        parser.error("--gradient must be a positive scenario count (or 0: off)")
     time_scale = args.time_scale or (QUICK_TIME_SCALE if args.quick else 1.0)
     n_base = args.baseline_scenarios or (1 if args.quick else 3)
     repeats = args.repeats or 3
@@ -436,6 +532,8 @@ def main(argv=None) -> int:
         base["row"]["vehicle_seconds_per_s"], dt, num_steps, peak)
     result["agreement"] = agreement(base, batch_metrics, sizes, n_base, x0, traj, chassis,
                                     roads, ctrl, dt, num_steps)
+    if args.gradient:
+        result["gradient"] = bench_gradient(args.gradient, traj, repeats)
     result["load_average_end"] = os.getloadavg()
     print_table(result)
     print(f"wrote {common.write_json(args.out / 'bench_vehicle.json', result)}")

@@ -261,9 +261,22 @@ def test_monte_carlo_rejects_bad_count(tmp_path):
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     out = tmp_path_factory.mktemp("bench")
-    proc = run_script("bench_vehicle.py", "--quick", "--out", str(out))
+    proc = run_script("bench_vehicle.py", "--quick", "--out", str(out), "--gradient", "2")
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads((out / "bench_vehicle.json").read_text()), proc
+
+
+def test_bench_vehicle_gradient_rules_agree_and_the_hand_written_one_keeps_less(bench):
+    """``--gradient``: the hand-written reverse rule of the Rosenbrock step and JAX's autodiff of
+    it give the same gradient of the vehicle objective, and the hand-written one needs less
+    of XLA's temporary memory (a compiled figure, not a timing)."""
+    result, proc = bench
+    g = result["gradient"]
+    assert g["scenarios"] == 2 and g["num_steps"] == result["num_steps"]
+    assert g["max_relative_gradient_difference"] < 1e-9
+    assert g["hand_written"]["temp_GiB"] < g["autodiff"]["temp_GiB"] / 2
+    assert g["speedup"] == pytest.approx(g["autodiff"]["seconds"] / g["hand_written"]["seconds"])
+    assert "hand-written rule:" in proc.stdout
 
 
 def test_bench_vehicle_reports_throughputs(bench):
