@@ -260,7 +260,8 @@ def _simulate(x0, traj, vehicle, road, ctrl, dt, num_blocks, block_len, schedule
 def simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks: int, block_len: int,
                   scheduled: bool, limits: ScheduleLimits = DEFAULT_LIMITS) -> VehicleRun:
     """The traced simulation (no validation): ``num_blocks * block_len`` steps. Pure;
-    vmappable; differentiable in every float leaf of ``ctrl``, ``road`` and ``vehicle``."""
+    vmappable; differentiable (reverse mode, D14) in every float leaf of ``ctrl``, ``road``
+    and ``vehicle``."""
     N = road.F_N.shape[0]
     z0 = jnp.concatenate([jnp.asarray(x0, dtype=dt.dtype), jnp.zeros((1,), dt.dtype)])
 

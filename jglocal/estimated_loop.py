@@ -198,7 +198,8 @@ def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Esti
     ``ctrl.gain``; an int: redesign every that many steps, module docstring) and ``limits``
     (None: :data:`ESTIMATED_LIMITS`) are Python values (they fix the sample periods and the
     loop's structure); everything else may be traced.
-    Pure; vmappable over roads, keys and controllers; differentiable in every float leaf."""
+    Pure; vmappable over roads, keys and controllers; differentiable (reverse mode, D14) in
+    every float leaf."""
     every = dict(zip(sn.Sensors._fields, _sample_steps(est, dt), strict=True))
     limits = ESTIMATED_LIMITS if limits is None else limits
     N = road.F_N.shape[0]

@@ -153,25 +153,51 @@ def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
     ``1/dt`` (tire-slip loops under high-gain control) are damped rather than amplified, and it
     is second order for any ``J`` (a W-method: expanding the two stages, the ``J`` terms cancel
     to ``O(dt^3)`` in ``x+``). ``J`` is the Jacobian ``jacfwd(jacobian_of)(x)`` of
-    ``jacobian_of`` (default ``field``), or the matrix ``J`` when given.
+    ``jacobian_of`` (default ``field``), or the matrix ``J`` when given (not both).
     One LU factorization and two solves per step, no Newton iteration:
     cost is fixed, so it scans and vmaps. Time-varying inputs are held over the step by the
-    caller (zero-order hold).
+    caller (zero-order hold). ``dt`` is taken in ``x``'s dtype.
 
     Differentiable in ``x``, ``dt`` and everything ``field`` and ``jacobian_of`` close over.
     Without ``J``, reverse mode uses a hand-written rule (D14) with the same result as
     autodiff: the cotangent of ``J`` is the rank-2 matrix ``gamma dt (u1 k1^T + u2 k2^T)``, so
-    the second derivatives of the field are needed along ``k1`` and ``k2`` only (two
+    the second derivatives of ``jacobian_of`` are needed along ``k1`` and ``k2`` only (two
     Jacobian-vector products, not one per state), and the transposed solves reuse the
-    forward's LU factors.
+    forward's LU factors. That path is reverse mode only (a ``custom_vjp``); for forward mode
+    (``jvp``, ``jacfwd``) through the step, pass ``J`` as a matrix.
     """
+    dt = jnp.asarray(dt, x.dtype)
     if J is not None:
+        if jacobian_of is not None:
+            raise ValueError("rosenbrock2_step: give J or jacobian_of, not both")
         return _ros2(field, x, dt, J)[0]
     g = field if jacobian_of is None else jacobian_of
-    f_conv, f_consts = jax.closure_convert(field, x)
-    g_conv, g_consts = jax.closure_convert(g, x)
-    return _ros2_structured(f_conv, g_conv, len(f_consts), x, jnp.asarray(dt, x.dtype),
-                            *f_consts, *g_consts)
+    f_conv, f_consts = _hoisted(field, x)
+    g_conv, g_consts = _hoisted(g, x)
+    # One argument per distinct closed-over value: the two fields share most of theirs (the
+    # command, the gains), and the custom rule saves its arguments for the backward pass.
+    consts, index = [], {}
+    for c in f_consts + g_consts:
+        if id(c) not in index:
+            index[id(c)] = len(consts)
+            consts.append(c)
+    f_idx = tuple(index[id(c)] for c in f_consts)
+    g_idx = tuple(index[id(c)] for c in g_consts)
+    return _ros2_structured(f_conv, g_conv, f_idx, g_idx, x, dt, *consts)
+
+
+def _hoisted(fn: Callable[[Array], Array], x: Array):
+    """``fn`` as ``fn_c(x, *consts)`` with every value it closes over (tracers of any dtype,
+    keys and constants alike) an explicit argument: a ``custom_vjp`` may close over none.
+    (``jax.closure_convert`` hoists only float values that may carry a tangent; an integer
+    tracer, or a value batched by an outer ``vmap``, would stay closed over and fail under
+    ``lax.scan``.)"""
+    closed = jax.make_jaxpr(fn)(x)
+
+    def fn_c(z, *consts):
+        return jax.core.eval_jaxpr(closed.jaxpr, consts, z)[0]
+
+    return fn_c, list(closed.consts)
 
 
 def _ros2(field, x, dt, J):
@@ -184,23 +210,28 @@ def _ros2(field, x, dt, J):
     return x + dt * (1.5 * k1 + 0.5 * k2), (lu, k1, k2)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))
-def _ros2_structured(f, g, nf, x, dt, *consts):
-    fc, gc = consts[:nf], consts[nf:]
+def _pick(consts, idx):
+    return tuple(consts[i] for i in idx)
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2, 3))
+def _ros2_structured(f, g, f_idx, g_idx, x, dt, *consts):
+    fc, gc = _pick(consts, f_idx), _pick(consts, g_idx)
     J = jax.jacfwd(lambda z: g(z, *gc))(x)
     return _ros2(lambda z: f(z, *fc), x, dt, J)[0]
 
 
-def _ros2_structured_fwd(f, g, nf, x, dt, *consts):
-    fc, gc = consts[:nf], consts[nf:]
+def _ros2_structured_fwd(f, g, f_idx, g_idx, x, dt, *consts):
+    fc, gc = _pick(consts, f_idx), _pick(consts, g_idx)
     J = jax.jacfwd(lambda z: g(z, *gc))(x)
     out, (lu, k1, k2) = _ros2(lambda z: f(z, *fc), x, dt, J)
-    return out, (x, dt, consts, J, lu, k1, k2)
+    # J itself is not kept: the backward pass needs it only as J k1 and J k2 (for dt).
+    return out, (x, dt, consts, lu, k1, k2, J @ k1, J @ k2)
 
 
-def _ros2_structured_bwd(f, g, nf, res, c):
-    x, dt, consts, J, lu, k1, k2 = res
-    fc, gc = consts[:nf], consts[nf:]
+def _ros2_structured_bwd(f, g, f_idx, g_idx, res, c):
+    x, dt, consts, lu, k1, k2, Jk1, Jk2 = res
+    fc, gc = _pick(consts, f_idx), _pick(consts, g_idx)
     gamma = ROSENBROCK_GAMMA
     # x+ = x + dt (1.5 k1 + 0.5 k2)
     x_bar = c
@@ -219,11 +250,10 @@ def _ros2_structured_bwd(f, g, nf, res, c):
     _, pull_x = jax.vjp(f, x, *fc)
     x_bar_f, *fc_bar_x = pull_x(u1)
     x_bar = x_bar + x_bar_f
-    fc_bar = [a + b for a, b in zip(fc_bar, fc_bar_x, strict=True)]
     # W = I - gamma dt J, and W_bar = -(u1 k1^T + u2 k2^T) from the two solves, so
     # J_bar = gamma dt (u1 k1^T + u2 k2^T): the VJP of J is the gradient of
     # gamma dt (u1 . J k1 + u2 . J k2), two Jacobian-vector products differentiated once.
-    dt_bar = dt_bar + gamma * (jnp.dot(u1, J @ k1) + jnp.dot(u2, J @ k2))
+    dt_bar = dt_bar + gamma * (jnp.dot(u1, Jk1) + jnp.dot(u2, Jk2))
 
     def curvature(z, *gcs):
         def jv(k):
@@ -233,7 +263,20 @@ def _ros2_structured_bwd(f, g, nf, res, c):
     _, pull_j = jax.vjp(curvature, x, *gc)
     x_bar_j, *gc_bar = pull_j(jnp.ones((), x.dtype))
     x_bar = x_bar + x_bar_j
-    return (x_bar, dt_bar, *fc_bar, *gc_bar)
+    # cotangents of the distinct closed-over values, summed over their uses
+    consts_bar = [None] * len(consts)
+    for idx, bars in ((f_idx, fc_bar), (f_idx, fc_bar_x), (g_idx, gc_bar)):
+        for i, b in zip(idx, bars, strict=True):
+            consts_bar[i] = b if consts_bar[i] is None else _add_cotangent(consts_bar[i], b)
+    return (x_bar, dt_bar, *consts_bar)
+
+
+def _add_cotangent(a, b):
+    """Sum of two cotangents of one argument (float0, the cotangent type of an integer or
+    key argument, has nothing to add)."""
+    if getattr(a, "dtype", None) == jax.dtypes.float0:
+        return a
+    return a + b
 
 
 _ros2_structured.defvjp(_ros2_structured_fwd, _ros2_structured_bwd)

@@ -154,3 +154,41 @@ def test_rosenbrock_step_hand_written_gradient_matches_autodiff(separate_jacobia
     e = jnp.array([0.0, 0.0, 1.0])
     fd = (roll(args[0] + h * e, *args[1:], True) - roll(args[0] - h * e, *args[1:], True)) / (2 * h)
     assert float(g[0][2]) == pytest.approx(float(fd), rel=1e-6)
+
+
+def test_rosenbrock_step_gradient_through_integer_and_batched_closures():
+    """The hand-written rule takes every closed-over value as an argument: a field that uses
+    the scan's integer step index, and one that closes over a value batched by an outer
+    ``vmap``, differentiate as autodiff of the same step does (``jax.closure_convert`` would
+    leave both closed over, and ``grad`` would fail under ``lax.scan``)."""
+    from jglocal.rollout import rosenbrock2_step
+
+    def roll(theta, scale, structured):
+        def step(x, k):
+            def field(z):
+                return jnp.array([z[1], -theta * jnp.sin(z[0]) * scale - 300.0 * z[1]
+                                  + (k % 3).astype(z.dtype)])
+            if structured:
+                return rosenbrock2_step(field, x, 0.01), None
+            return rosenbrock2_step(field, x, 0.01, J=jax.jacfwd(field)(x)), None
+
+        x, _ = jax.lax.scan(step, jnp.array([0.3, -0.2]), jnp.arange(12))
+        return jnp.sum(x)
+
+    scales = jnp.array([0.5, 1.0, 2.0])  # concrete, batched by the vmap below
+    for structured in (True, False):
+        grads = jax.jit(jax.vmap(jax.grad(roll), in_axes=(None, 0, None)),
+                        static_argnums=2)(jnp.asarray(2.0), scales, structured)
+        if structured:
+            got = np.asarray(grads)
+        else:
+            want = np.asarray(grads)
+    np.testing.assert_allclose(got, want, rtol=1e-11)
+    assert np.all(np.abs(want) > 0)
+
+
+def test_rosenbrock_step_takes_j_or_jacobian_of_not_both():
+    from jglocal.rollout import rosenbrock2_step
+
+    with pytest.raises(ValueError, match="J or jacobian_of"):
+        rosenbrock2_step(lambda z: -z, jnp.ones(2), 0.1, J=-jnp.eye(2), jacobian_of=lambda z: -z)
