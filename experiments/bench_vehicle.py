@@ -54,8 +54,9 @@ machine is shared and noisy):
    (:func:`tuning.objectives.vehicle.vehicle_loss`, the default config with ``S`` training
    scenarios and this run's maneuver) with the Rosenbrock step's hand-written reverse rule
    (docs/design.md#D14) and with JAX's autodiff of the same step (``J`` passed as a matrix),
-   compiled side by side and timed alternately in this process; their ratio, XLA's
-   temporaries for each, and the largest relative difference of their gradients.
+   compiled side by side and timed alternately in this process (with the loss alone, the
+   forward pass); their ratio, XLA's temporaries for each, and the largest relative
+   difference of their gradients (over the largest gradient entry).
 
 Writes the figures (every one printed, and the settings) to ``--out`` as
 ``bench_vehicle.json`` too.
@@ -382,28 +383,39 @@ def bench_gradient(count: int, traj, repeats: int) -> dict:
         compiled[name], grads[name] = c, g
         out[name] = {"compile_s": time.perf_counter() - t0,
                      "temp_GiB": c.memory_analysis().temp_size_in_bytes / 2 ** 30}
-    times = {name: [] for name in compiled}
+    t0 = time.perf_counter()
+    forward = jax.jit(loss).lower(params0).compile()
+    jax.block_until_ready(forward(params0))
+    out["forward"] = {"compile_s": time.perf_counter() - t0,
+                      "temp_GiB": forward.memory_analysis().temp_size_in_bytes / 2 ** 30}
+    timed_fns = {**compiled, "forward": forward}
+    times = {name: [] for name in timed_fns}
     for _ in range(repeats):  # alternately: the machine's speed drifts
-        for name, c in compiled.items():
+        for name, c in timed_fns.items():
             t0 = time.perf_counter()
             jax.block_until_ready(c(params0))
             times[name].append(time.perf_counter() - t0)
-    for name in compiled:
+    for name in timed_fns:
         out[name]["seconds"] = float(np.median(times[name]))
         out[name]["seconds_all"] = times[name]
-    diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))) / np.max(np.abs(np.asarray(b))))
-               for a, b in zip(jax.tree_util.tree_leaves(grads["hand_written"]),
-                               jax.tree_util.tree_leaves(grads["autodiff"]), strict=True))
+    pairs = list(zip(jax.tree_util.tree_leaves(grads["hand_written"]),
+                     jax.tree_util.tree_leaves(grads["autodiff"]), strict=True))
+    scale = max(float(np.max(np.abs(np.asarray(b)))) for _, b in pairs)  # 0 only if all are
+    diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in pairs) / max(
+        scale, np.finfo(float).tiny)
     out.update(scenarios=count, num_steps=setup.num_steps, max_relative_gradient_difference=diff,
                speedup=out["autodiff"]["seconds"] / out["hand_written"]["seconds"],
+               gradient_over_forward=out["hand_written"]["seconds"] / out["forward"]["seconds"],
                memory_ratio=out["autodiff"]["temp_GiB"] / out["hand_written"]["temp_GiB"])
     print(f"\ngradient of the vehicle objective, {count} scenarios x {setup.num_steps} steps "
           f"(median of {repeats}, alternately):")
-    for name in compiled:
+    for name in timed_fns:
         print(f"  {name:>12}: {out[name]['seconds']:.3f} s, XLA temporaries "
-              f"{out[name]['temp_GiB']:.2f} GiB (compile {out[name]['compile_s']:.0f} s)")
+              f"{out[name]['temp_GiB']:.2f} GiB (compile and first call "
+              f"{out[name]['compile_s']:.0f} s)")
     print(f"  hand-written rule: {out['speedup']:.2f}x faster, {out['memory_ratio']:.1f}x less "
-          f"memory; gradients agree to {diff:.1e} relative")
+          f"memory, {out['gradient_over_forward']:.1f}x the forward; gradients agree to "
+          f"{diff:.1e} relative")
     return out
 
 

@@ -182,6 +182,7 @@ def test_progress_line_keeps_small_path_errors_readable():
                rms_torque=0.36, step_ratio=3.43)
     assert "path 0.202 mm (worst 0.204) heading 0.0746 mrad" in _progress(row)
     assert "(worst 517)" in _progress({**row, "worst_path_mm": 517.3})
+    assert "(worst 1234)" in _progress({**row, "worst_path_mm": 1234.4})
 
 
 @pytest.mark.heavy
@@ -197,15 +198,14 @@ def test_soft_peaks_are_near_the_exact_maxima_and_do_not_move_with_the_step(prob
     weights, gain, dstatus, _ = vo._design(params0, p)
     scenario = jax.tree_util.tree_map(lambda a: a[0], scenarios)
     road = jglocal.vehicle.road_from_scenario(scenario, setup.tau)
-    ctrl = closed_loop.make_controller(initial_weights(cfg), road,
-                                       torque_limit=cfg.robot.torque_limit)
+    ctrl = vo._controller(weights, gain, p.nominal, road, cfg)  # the one _terms builds
     slip = {}
     for dt, steps in ((cfg.vehicle.dt, setup.num_steps), (cfg.vehicle.dt / 2, 2 * setup.num_steps)):
         p_dt = p._replace(config=make_cfg(vehicle={"dt": dt}))
         terms = jax.jit(lambda s, p_dt=p_dt, steps=steps: vo._terms(
             weights, gain, dstatus, s, p_dt, setup._replace(num_steps=steps)))(scenario)
-        run = closed_loop.simulate(setup.x0, setup.traj, setup.vehicle, road, ctrl, dt=dt,
-                                   num_steps=steps)
+        run = closed_loop.simulate_core(setup.x0, setup.traj, setup.vehicle, road, ctrl,
+                                        jnp.asarray(dt), 1, steps, False)
         exact = closed_loop.run_metrics(run)
         for soft, peak, T in ((terms.max_path, exact.max_path_error, 1e-4),
                               (terms.peak_torque, exact.peak_torque, 0.01)):

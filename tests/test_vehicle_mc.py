@@ -276,6 +276,7 @@ def test_bench_vehicle_gradient_rules_agree_and_the_hand_written_one_keeps_less(
     assert g["max_relative_gradient_difference"] < 1e-9
     assert g["hand_written"]["temp_GiB"] < g["autodiff"]["temp_GiB"] / 2
     assert g["speedup"] == pytest.approx(g["autodiff"]["seconds"] / g["hand_written"]["seconds"])
+    assert g["forward"]["temp_GiB"] < g["hand_written"]["temp_GiB"]  # no tape to keep
     assert "hand-written rule:" in proc.stdout
 
 

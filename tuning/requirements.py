@@ -232,7 +232,7 @@ def no_regret_template(kind: str) -> tuple[Requirement, ...]:
 
 #: The smallest bound a no-regret goal gets, in the metric's unit (1 um, 1 urad, 1 us,
 #: 0.001 %): a start whose value is below it (the symmetric diagonal maneuver's heading error
-#: on the nominal road is rounding, ~1e-13 mrad; a design without overshoot has 0 %) is held
+#: on the nominal road is rounding, 4e-13 mrad; a design without overshoot has 0 %) is held
 #: to "no more than this", not to its own rounding noise, which no optimizer could promise.
 NO_REGRET_FLOOR = {"rise_time_ms": 1e-3, "overshoot_pct": 1e-3, "settling_time_ms": 1e-3,
                    "path_error_mm": 1e-3, "max_path_error_mm": 1e-3, "heading_error_mrad": 1e-3}

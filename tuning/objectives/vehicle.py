@@ -219,8 +219,9 @@ def _controller(weights, gain: Array, nominal: Plant, belief: Road,
 def soft_peak(x: Array, temperature: float) -> Array:
     """Smooth maximum of ``x`` over all its samples: the softmax-weighted mean
     ``sum_i softmax(x / T)_i x_i`` (docs/design.md#D15). It lies between the mean and the
-    maximum, equals the maximum of a flat signal, and sits about ``T / 2`` below the peak of a
-    smooth, finely sampled one, however many samples there are. (A log-sum-exp,
+    maximum, equals the maximum of a flat signal, and sits about ``T / 2`` below a smooth
+    interior peak of a finely sampled one (about ``T`` below a maximum on the record's edge),
+    however many samples there are. (A log-sum-exp,
     ``T logsumexp(x / T)``, lies up to ``T log N`` above the maximum: on the default
     maneuver's 4 x 2,501 slip samples that was 0.46 at the slip temperature, ten times the
     peak it stood for, and it grew by ``T log 2`` each time the step was halved.)"""
@@ -521,10 +522,15 @@ def _report(problem: Problem, setup: VehicleSetup, objective: Objective, out: Pa
             "heldout_distributions.png")
 
 
+def _readable(v: float) -> str:
+    """Three significant digits below 100, whole numbers above: path errors run from 0.2 mm
+    (dry roads) to over 1,000 mm (ice)."""
+    return f"{v:.3g}" if abs(v) < 100 else f"{v:.0f}"
+
+
 def _progress(row: dict) -> str:
-    # three significant digits: path errors run from 0.2 mm (dry roads) to 500 mm (ice)
-    return (f"path {row['path_mm']:.3g} mm (worst {row['worst_path_mm']:.3g}) "
-            f"heading {row['heading_mrad']:.3g} mrad slip/peak {row['slip_ratio']:.2f} "
+    return (f"path {_readable(row['path_mm'])} mm (worst {_readable(row['worst_path_mm'])}) "
+            f"heading {_readable(row['heading_mrad'])} mrad slip/peak {row['slip_ratio']:.2f} "
             f"T {row['rms_torque']:.2f} N m dt*rho {row['step_ratio']:.2f}")
 
 
