@@ -354,15 +354,13 @@ class _AutodiffRosenbrock:
 def bench_gradient(count: int, traj, repeats: int) -> dict:
     """Value-and-gradient of the vehicle objective over ``count`` scenarios on ``traj``, the
     hand-written reverse rule against autodiff of the step (module docstring, item 4)."""
-    import dataclasses
+    import contextlib
 
     from tuning import objectives
-    from tuning.config import TunerConfig
+    from tuning.config import config_from_dict
     from tuning.objectives import vehicle as vo
 
-    cfg = TunerConfig()
-    cfg = dataclasses.replace(cfg, objective_kind="vehicle",
-                              scenarios=dataclasses.replace(cfg.scenarios, count=count))
+    cfg = config_from_dict({"objective_kind": "vehicle", "scenarios": {"count": count}})
     problem = objectives.build(cfg).problem
     setup = vo.vehicle_setup(cfg, problem.nominal.vehicle)
     setup = setup._replace(traj=traj, num_steps=closed_loop.num_steps_for(traj, cfg.vehicle.dt))
@@ -374,10 +372,7 @@ def bench_gradient(count: int, traj, repeats: int) -> dict:
     compiled, grads, out = {}, {}, {}
     for name in ("hand_written", "autodiff"):
         t0 = time.perf_counter()
-        if name == "autodiff":
-            with _AutodiffRosenbrock():
-                c = jax.jit(jax.value_and_grad(loss)).lower(params0).compile()
-        else:
+        with _AutodiffRosenbrock() if name == "autodiff" else contextlib.nullcontext():
             c = jax.jit(jax.value_and_grad(loss)).lower(params0).compile()
         _, g = jax.block_until_ready(c(params0))
         compiled[name], grads[name] = c, g

@@ -171,9 +171,8 @@ def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
         if jacobian_of is not None:
             raise ValueError("rosenbrock2_step: give J or jacobian_of, not both")
         return _ros2(field, x, dt, J)[0]
-    g = field if jacobian_of is None else jacobian_of
     f_conv, f_consts = _hoisted(field, x)
-    g_conv, g_consts = _hoisted(g, x)
+    g_conv, g_consts = (f_conv, f_consts) if jacobian_of is None else _hoisted(jacobian_of, x)
     # One argument per distinct closed-over value: the two fields share most of theirs (the
     # command, the gains), and the custom rule saves its arguments for the backward pass.
     consts, index = [], {}
@@ -216,9 +215,7 @@ def _pick(consts, idx):
 
 @partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2, 3))
 def _ros2_structured(f, g, f_idx, g_idx, x, dt, *consts):
-    fc, gc = _pick(consts, f_idx), _pick(consts, g_idx)
-    J = jax.jacfwd(lambda z: g(z, *gc))(x)
-    return _ros2(lambda z: f(z, *fc), x, dt, J)[0]
+    return _ros2_structured_fwd(f, g, f_idx, g_idx, x, dt, *consts)[0]  # residuals unused
 
 
 def _ros2_structured_fwd(f, g, f_idx, g_idx, x, dt, *consts):
