@@ -37,7 +37,7 @@ Called eagerly (concrete arrays), :func:`solve_care` raises instead.
 from __future__ import annotations
 
 import enum
-from functools import partial
+from functools import cache, partial
 from typing import NamedTuple
 
 import jax
@@ -46,6 +46,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jax import Array
 
+from jglocal import _batchminor as bm
 from jglocal.params import is_concrete
 
 __all__ = [
@@ -304,13 +305,242 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
     return CareSolution(P=P, status=status, residual=residual, iterations=iters)
 
 
+# ---------------------------------------------------------------------------------------------
+# Batched solves in batch-minor layout (D13, "batch-minor"). Under `vmap`, the forward solve and
+# the backward pass's Lyapunov solve run the same algorithm as above on `[n, n, batch]` arrays
+# (jglocal._batchminor): each step a handful of fused vector loops over the batch instead of
+# one small XLA kernel per matrix. The while loops mask members that have stopped, exactly as
+# `vmap` of a while loop does, so a member takes the same steps either way; only the order of
+# summation inside the products differs (rounding). Unbatched calls keep the code above.
+
+
+def _solve_r_bm(R: Array, X: Array) -> Array:
+    return X / R[0, 0][None, None] if R.shape[:2] == (1, 1) else bm.solve(R, X)
+
+
+def _care_residual_bm(P, A, B, Q, R):
+    PB = bm.mm(P, B)
+    return bm.mm(bm.tr(A), P) + bm.mm(P, A) - bm.mm(PB, _solve_r_bm(R, bm.tr(PB))) + Q
+
+
+def _relative_residual_bm(P, A, B, Q, R):
+    PB = bm.mm(P, B)
+    PGP = bm.mm(PB, _solve_r_bm(R, bm.tr(PB)))
+    AtP = bm.mm(bm.tr(A), P)
+    scale = 2 * bm.norm_fro(AtP) + bm.norm_fro(PGP) + bm.norm_fro(Q)
+    res = bm.norm_fro(AtP + bm.tr(AtP) - PGP + Q)
+    return res / jnp.maximum(scale, jnp.finfo(P.dtype).tiny)
+
+
+def _sign_iteration_bm(Z0, max_iter: int, tol: float, C0=None, extra_step: bool = True):
+    """:func:`_sign_iteration` on ``[n, n, b]`` arrays, with per-member stopping."""
+    n, b = Z0.shape[0], Z0.shape[-1]
+    carry_c = C0 is not None
+    C0 = jnp.zeros((0, 0, b), Z0.dtype) if C0 is None else C0
+
+    def step(Z, C):
+        Zinv, logdet = bm.inverse_and_logdet(Z)
+        mu = jnp.exp(-logdet / n)
+        mu = jnp.where(jnp.isfinite(mu) & (mu > 0), mu, 1.0)
+        Z_new = 0.5 * (mu * Z + Zinv / mu)
+        C_new = 0.5 * (mu * C + bm.mm(bm.mm(Zinv, C), bm.tr(Zinv)) / mu) if carry_c else C
+        delta = bm.norm1(Z_new - Z) / jnp.maximum(bm.norm1(Z_new), 1.0)
+        return Z_new, C_new, jnp.where(jnp.isfinite(delta), delta, 0.0)
+
+    def active(k, delta):
+        return (k < max_iter) & (delta > tol)
+
+    def body(state):
+        Z, C, k, delta = state
+        go = active(k, delta)
+        Z_new, C_new, delta_new = step(Z, C)
+        return (jnp.where(go, Z_new, Z), jnp.where(go, C_new, C), k + go.astype(k.dtype),
+                jnp.where(go, delta_new, delta))
+
+    init = (Z0, C0, jnp.zeros(b, jnp.int32), jnp.full(b, jnp.inf, Z0.dtype))
+    Z, C, k, delta = jax.lax.while_loop(lambda s: jnp.any(active(s[2], s[3])), body, init)
+    if extra_step:  # every member, as in the unbatched code
+        Z, C, _ = step(Z, C)
+        k = k + 1
+    converged = (delta <= tol) & bm.all_finite(Z) & bm.all_finite(C)
+    return Z, C, k, converged
+
+
+def _lyapunov_bm(A, C, max_iter: int, extra_step: bool = True):
+    """:func:`_lyapunov` on ``[n, n, b]`` arrays."""
+    E, C_inf, _, converged = _sign_iteration_bm(bm.tr(A), max_iter, _tol(A.dtype), C0=C,
+                                                extra_step=extra_step)
+    hurwitz = converged & (bm.max_abs(E + bm.eye(A.shape[0], A)) < 1e-3)
+    return 0.5 * C_inf, hurwitz
+
+
+def _validity_bm(A, B, Q, R):
+    tol = _input_tol(Q.dtype)
+    scale = bm.max_abs(Q)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    sym = bm.max_abs(Q - bm.tr(Q)) <= tol * scale
+    psd = bm.cholesky_ok(0.5 * (Q + bm.tr(Q)) / scale + tol * bm.eye(Q.shape[0], Q))
+    r_pd = bm.cholesky_ok(0.5 * (R + bm.tr(R))) & (bm.max_abs(R - bm.tr(R)) <= tol * bm.max_abs(R))
+    finite = bm.all_finite(A) & bm.all_finite(B) & bm.all_finite(Q) & bm.all_finite(R)
+    return finite & sym & psd & r_pd
+
+
+def _care_forward_bm(A, B, Q, R, max_iter, refine, residual_tol):
+    """:func:`_care_forward` on ``[n, n, b]`` arrays (the same steps and tests)."""
+    n, b = A.shape[0], A.shape[-1]
+    dtype = A.dtype
+    G = bm.mm(B, _solve_r_bm(R, bm.tr(B)))
+    H = jnp.concatenate([jnp.concatenate([A, -G], axis=1),
+                         jnp.concatenate([-Q, -bm.tr(A)], axis=1)], axis=0)
+    W, _, iters, converged = _sign_iteration_bm(H, max_iter, _tol(dtype), extra_step=refine == 0)
+    eye = bm.eye(n, A)
+    M = jnp.concatenate([W[:n, n:], W[n:, n:] + eye], axis=0)
+    rhs = -jnp.concatenate([W[:n, :n] + eye, W[n:, :n]], axis=0)
+    Mt = bm.tr(M)
+    P = bm.solve(bm.mm(Mt, M), bm.mm(Mt, rhs))
+    P = 0.5 * (P + bm.tr(P))
+    target = 100 * jnp.finfo(dtype).eps
+
+    def refining(k, res, go):
+        return (k < refine) & go & (res > target)
+
+    def refine_body(state):
+        P, hurwitz, k, res, go = state
+        on = refining(k, res, go)
+        dP, hurwitz_new = _lyapunov_bm(A - bm.mm(G, P), _care_residual_bm(P, A, B, Q, R),
+                                       max_iter, extra_step=False)
+        P_new = P + 0.5 * (dP + bm.tr(dP))
+        res_new = _relative_residual_bm(P_new, A, B, Q, R)
+        accept = hurwitz_new & (res_new < res)
+        go_new = hurwitz_new & (res_new < 0.5 * res)
+        return (jnp.where(on & accept, P_new, P), jnp.where(on, hurwitz_new, hurwitz),
+                k + on.astype(k.dtype), jnp.where(on & accept, res_new, res),
+                jnp.where(on, go_new, go))
+
+    P, hurwitz, _, _, _ = jax.lax.while_loop(
+        lambda s: jnp.any(refining(s[2], s[3], s[4])), refine_body,
+        (P, jnp.ones(b, bool), jnp.zeros(b, jnp.int32), jnp.full(b, jnp.inf, dtype),
+         jnp.ones(b, bool)),
+    )
+    if refine == 0:
+        _, hurwitz = _lyapunov_bm(A - bm.mm(G, P), jnp.zeros_like(P), max_iter)
+
+    residual = _relative_residual_bm(P, A, B, Q, R)
+    status = jnp.select(
+        [~_validity_bm(A, B, Q, R), ~converged, ~(hurwitz & bm.all_finite(P)),
+         ~(residual <= residual_tol)],
+        [CareStatus.INVALID_INPUT, CareStatus.NOT_CONVERGED, CareStatus.NOT_STABILIZING,
+         CareStatus.INACCURATE],
+        default=CareStatus.OK,
+    ).astype(jnp.int32)
+    P = jnp.where(status == CareStatus.OK, P, jnp.nan)
+    return CareSolution(P=P, status=status, residual=residual, iterations=iters)
+
+
+#: Batch-minor solves on CPU run in chunks of this many problems (a `lax.map` over chunks):
+#: the working set of a chunk stays in cache. At 16,384 tuner wheels in one process, one
+#: unchunked batch took 35-40 us per solve, chunks of 128 to 2,048 took 16-20 (D13).
+_CPU_CHUNK = 1024
+
+
+def _in_chunks(fn, args):
+    """``fn(*args)`` on batch-minor ``args``, in chunks of :data:`_CPU_CHUNK` on CPU (the last
+    chunk padded with copies of the last problem). Each problem's result does not depend on
+    its chunk: the loops mask members that have stopped."""
+    b = args[0].shape[-1]
+    if b <= _CPU_CHUNK or jax.default_backend() != "cpu":
+        return fn(*args)
+    n_chunks = -(-b // _CPU_CHUNK)
+    pad = n_chunks * _CPU_CHUNK - b
+    if pad:
+        args = [jnp.concatenate([x, jnp.repeat(x[..., -1:], pad, axis=-1)], axis=-1)
+                for x in args]
+    chunks = [jnp.moveaxis(x.reshape(x.shape[:-1] + (n_chunks, _CPU_CHUNK)), -2, 0)
+              for x in args]
+    out = jax.lax.map(lambda c: fn(*c), chunks)
+    return jax.tree.map(
+        lambda y: jnp.moveaxis(y, 0, -2).reshape(y.shape[1:-1] + (n_chunks * _CPU_CHUNK,))[
+            ..., :b], out)
+
+
+#: Largest state dimension solved batch-minor under ``vmap``. Above it, plain ``vmap`` of the
+#: one-problem code is faster and compiles in a fraction of the time: the unrolled kernels
+#: grow with n. Batches of 1,024 random systems here, us per solve (batch-minor / vmap):
+#: n = 4: 43 / 86, n = 5: 30 / 37, n = 6: 75 / 62, n = 8: 170 / 95 (D13).
+_MINOR_MAX_N = 5
+
+
+def _batched(major_fn, minor_fn):
+    """``major_fn`` (one problem), batched under ``vmap`` by ``minor_fn`` (batch-minor).
+
+    Returns a ``custom_vmap`` function of the unbatched arguments. Its batching rule moves
+    the batch axis last and calls a second ``custom_vmap`` function of batch-minor
+    arguments, whose own rule folds any further (outer) ``vmap`` axis into the same batch
+    axis: nested vmaps (scenarios x wheels) become one batch. Outputs: a pytree of
+    per-member matrices and per-member scalars.
+    """
+    import jax.tree_util as jtu
+
+    @jax.custom_batching.custom_vmap
+    def minor(*args):
+        return _in_chunks(minor_fn, args)
+
+    @minor.def_vmap
+    def _minor_rule(axis_size, in_batched, *args):
+        # args: [axis, ..., b] (batched) or [..., b]; fold `axis` into the batch axis.
+        b = next(x.shape[-1] for x, bt in zip(args, in_batched, strict=True) if bt)
+        folded = [
+            (jnp.moveaxis(x, 0, -1) if bt
+             else jnp.broadcast_to(x[..., None], x.shape + (axis_size,))).reshape(
+                 x.shape[1:-1] + (b * axis_size,) if bt else x.shape[:-1] + (b * axis_size,))
+            for x, bt in zip(args, in_batched, strict=True)
+        ]
+        out = minor(*folded)
+        leaves, tree = jtu.tree_flatten(out)
+        unfolded = [jnp.moveaxis(x.reshape(x.shape[:-1] + (b, axis_size)), -1, 0)
+                    for x in leaves]
+        return jtu.tree_unflatten(tree, unfolded), jtu.tree_unflatten(tree, [True] * len(leaves))
+
+    @jax.custom_batching.custom_vmap
+    def major(*args):
+        return major_fn(*args)
+
+    @major.def_vmap
+    def _major_rule(axis_size, in_batched, *args):
+        full = [x if bt else jnp.broadcast_to(x, (axis_size,) + x.shape)
+                for x, bt in zip(args, in_batched, strict=True)]
+        if full[0].shape[-1] > _MINOR_MAX_N:
+            out = jax.vmap(major_fn)(*full)
+            return out, jax.tree.map(lambda _: True, out)
+        out = minor(*(bm.to_minor(x) for x in full))
+        leaves, tree = jtu.tree_flatten(out)
+        leaves = [bm.to_major(x) if x.ndim > 1 else x for x in leaves]
+        return jtu.tree_unflatten(tree, leaves), jtu.tree_unflatten(tree, [True] * len(leaves))
+
+    return major
+
+
+@cache
+def _care_batchable(max_iter: int, refine: int, residual_tol: float):
+    return _batched(
+        lambda A, B, Q, R: _care_forward(A, B, Q, R, max_iter, refine, residual_tol),
+        lambda A, B, Q, R: _care_forward_bm(A, B, Q, R, max_iter, refine, residual_tol)
+    )
+
+
+@cache
+def _lyapunov_batchable(max_iter: int):
+    return _batched(lambda A, C: _lyapunov(A, C, max_iter),
+                    lambda A, C: _lyapunov_bm(A, C, max_iter))
+
+
 @partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))
 def _care(A, B, Q, R, max_iter, refine, residual_tol):
-    return _care_forward(A, B, Q, R, max_iter, refine, residual_tol)
+    return _care_batchable(max_iter, refine, residual_tol)(A, B, Q, R)
 
 
 def _care_fwd(A, B, Q, R, max_iter, refine, residual_tol):
-    sol = _care_forward(A, B, Q, R, max_iter, refine, residual_tol)
+    sol = _care_batchable(max_iter, refine, residual_tol)(A, B, Q, R)
     return sol, (sol.P, A, B, Q, R)
 
 
@@ -323,7 +553,7 @@ def _care_bwd(max_iter, refine, residual_tol, saved, ct):
     G = B @ _solve_r(R, B.T)
     A_cl = A - G @ P
     # Adjoint of L(X) = A_cl^T X + X A_cl is L^T(Y) = A_cl Y + Y A_cl^T; solve L^T(Y) = P_bar.
-    Y, _ = _lyapunov(A_cl.T, -P_bar, max_iter)
+    Y, _ = _lyapunov_batchable(max_iter)(A_cl.T, -P_bar)
     _, pullback = jax.vjp(lambda a, b, q, r: care_residual(P, a, b, q, r), A, B, Q, R)
     return pullback(-Y)
 

@@ -1,0 +1,179 @@
+"""Batch-minor small-matrix kernels (jglocal._batchminor) and the batched CARE built on them
+(docs/design.md#D13, "batch-minor").
+
+Oracles: numpy's solve, slogdet and Cholesky per matrix; the unbatched solver (the code that
+runs outside ``vmap``) for the batched one.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jglocal import _batchminor as bm
+from jglocal import riccati
+from jglocal.riccati import CareStatus, solve_care
+
+jax.config.update("jax_enable_x64", True)
+
+
+def minor(X):
+    return jnp.asarray(np.moveaxis(X, 0, -1))
+
+
+def major(X):
+    return np.moveaxis(np.asarray(X), -1, 0)
+
+
+def hard_matrices(rng, n, count):
+    """Random matrices, plus ones that need pivoting: a zero (1,1) entry, a permutation, a
+    tiny leading entry, and a badly scaled one."""
+    M = rng.standard_normal((count, n, n))
+    M[0, 0, 0] = 0.0
+    M[1] = np.eye(n)[rng.permutation(n)]
+    M[2, 0, 0] = 1e-14
+    M[3] = np.diag(10.0 ** rng.uniform(-6, 6, n)) @ M[3]
+    return M
+
+
+@pytest.mark.parametrize("n", [2, 4, 8])
+def test_gauss_jordan_matches_numpy(n):
+    rng = np.random.default_rng(n)
+    M = hard_matrices(rng, n, 64)
+    rhs = rng.standard_normal((64, n, 3))
+    X, logdet = jax.jit(bm.gauss_jordan)(minor(M), minor(rhs))
+    X_ref = np.linalg.solve(M, rhs)
+    cond = np.linalg.cond(M)
+    err = np.abs(major(X) - X_ref).max(axis=(1, 2)) / np.abs(X_ref).max(axis=(1, 2))
+    # Backward stable like LU with partial pivoting: forward error within cond * eps * n.
+    assert np.all(err <= 10 * n * cond * np.finfo(float).eps), err.max()
+    _, ld_ref = np.linalg.slogdet(M)
+    np.testing.assert_allclose(np.asarray(logdet), ld_ref, rtol=0, atol=1e-10 * n)
+    inv, _ = jax.jit(bm.inverse_and_logdet)(minor(M))
+    assert np.abs(major(inv) @ M - np.eye(n)).max(axis=(1, 2)).max() < 1e-8
+
+
+def test_gauss_jordan_singular_or_nan_is_not_finite():
+    M = np.stack([np.ones((4, 4)), np.full((4, 4), np.nan), np.eye(4)])
+    X, _ = jax.jit(bm.inverse_and_logdet)(minor(M))
+    finite = np.asarray(bm.all_finite(X))
+    assert finite.tolist() == [False, False, True]
+    np.testing.assert_array_equal(major(X)[2], np.eye(4))
+
+
+def test_products_norms_and_cholesky_match_numpy():
+    rng = np.random.default_rng(3)
+    X, Y = rng.standard_normal((2, 32, 5, 5))
+    Z = rng.standard_normal((32, 5, 2))
+    np.testing.assert_allclose(major(bm.mm(minor(X), minor(Z))), X @ Z, rtol=1e-13, atol=1e-13)
+    np.testing.assert_array_equal(major(bm.tr(minor(X))), np.swapaxes(X, 1, 2))
+    np.testing.assert_allclose(bm.norm1(minor(X)), np.linalg.norm(X, 1, axis=(1, 2)), rtol=1e-14)
+    np.testing.assert_allclose(bm.norm_fro(minor(X)), np.linalg.norm(X, axis=(1, 2)),
+                               rtol=1e-14)
+    np.testing.assert_array_equal(bm.max_abs(minor(X)), np.abs(X).max(axis=(1, 2)))
+
+    S = X @ np.swapaxes(X, 1, 2)  # PD
+    S[1] = np.diag([1.0, 1, 1, 1, 0])  # PSD, singular
+    S[2] = np.diag([1.0, 1, -1e-9, 1, 1])  # indefinite
+    S[3, 2, 3] = S[3, 3, 2] = np.nan
+    S[4] = -Y[4] @ Y[4].T  # negative definite
+    expected = []
+    for M in S:
+        try:
+            L = np.linalg.cholesky(M)
+            expected.append(bool(np.all(np.isfinite(L)) and np.all(np.diag(L) > 0)))
+        except np.linalg.LinAlgError:
+            expected.append(False)
+    assert expected[:5] == [True, False, False, False, False]
+    assert np.asarray(bm.cholesky_ok(minor(S))).tolist() == expected
+
+
+def wheel_problems(count, seed=0):
+    """Wheel-like 4 x 1 problems (the tuner's kind, with Q and R varied) and two failures:
+    one not stabilizable, one with R < 0."""
+    rng = np.random.default_rng(seed)
+    A = -np.abs(rng.standard_normal((count, 4, 4))) * np.eye(4) + 0.3 * rng.standard_normal(
+        (count, 4, 4))
+    B = rng.standard_normal((count, 4, 1))
+    Q = np.einsum("bi,ij->bij", 10.0 ** rng.uniform(0, 5, (count, 4)), np.eye(4))
+    R = 10.0 ** rng.uniform(0, 2, (count, 1, 1))
+    A[0] = np.diag([1.0, -1, -1, -1])  # unstable mode the input cannot reach
+    B[0] = np.array([[0.0], [1], [1], [1]])
+    R[1] = -1.0
+    return A, B, Q, R
+
+
+_flat = jax.jit(jax.vmap(lambda a, b, q, r: solve_care(a, b, q, r, check=False)))
+
+
+def _looped(A, B, Q, R):
+    single = jax.jit(lambda a, b, q, r: solve_care(a, b, q, r, check=False))
+    return [single(*(x[k] for x in (A, B, Q, R))) for k in range(len(A))]
+
+
+def test_batched_solve_equals_unbatched_solve_member_by_member():
+    A, B, Q, R = wheel_problems(24)
+    batched = _flat(A, B, Q, R)
+    looped = _looped(A, B, Q, R)
+    status = np.asarray(batched.status)
+    assert status[0] in (CareStatus.NOT_CONVERGED, CareStatus.NOT_STABILIZING)
+    assert status[1] == CareStatus.INVALID_INPUT
+    assert np.all(status[2:] == CareStatus.OK)
+    for k, sol in enumerate(looped):
+        assert int(sol.status) == status[k]
+        if status[k] == CareStatus.OK:
+            assert int(sol.iterations) == int(batched.iterations[k])
+            P = np.asarray(sol.P)
+            assert np.abs(np.asarray(batched.P[k]) - P).max() / np.abs(P).max() < 1e-13
+        else:
+            assert np.all(np.isnan(np.asarray(batched.P[k])))
+
+
+def test_nested_vmap_and_unbatched_arguments_fold_into_one_batch():
+    """Scenarios x wheels (the tuner's nesting), with Q shared by all (in_axes None): the
+    inner rule broadcasts it, the outer rule folds the scenario axis into the batch."""
+    A, B, _, R = wheel_problems(12, seed=1)
+    A, B, R = (x[2:].reshape((5, 2) + x.shape[1:]) for x in (A, B, R))
+    Q = np.diag([1e5, 1e5, 10.0, 10.0])
+    inner = jax.vmap(lambda a, b, q, r: solve_care(a, b, q, r, check=False),
+                     in_axes=(0, 0, None, 0))
+    nested = jax.jit(jax.vmap(inner, in_axes=(0, 0, None, 0)))(A, B, Q, R)
+    assert nested.P.shape == (5, 2, 4, 4) and nested.status.shape == (5, 2)
+    flat = _flat(*(x.reshape((10,) + x.shape[2:]) for x in (A, B)),
+                 np.broadcast_to(Q, (10, 4, 4)), R.reshape(10, 1, 1))
+    np.testing.assert_array_equal(np.asarray(nested.status).ravel(), np.asarray(flat.status))
+    np.testing.assert_allclose(np.asarray(nested.P).reshape(10, 4, 4), np.asarray(flat.P),
+                               rtol=1e-13, atol=0)
+
+
+def test_chunked_batch_equals_one_batch(monkeypatch):
+    """Chunks of 5 over 23 problems (the last chunk padded) give each problem's own answer."""
+    A, B, Q, R = wheel_problems(23, seed=2)
+    whole = _flat(A, B, Q, R)
+    monkeypatch.setattr(riccati, "_CPU_CHUNK", 5)
+    chunked = jax.jit(jax.vmap(lambda a, b, q, r: solve_care(a, b, q, r, check=False)))(
+        A, B, Q, R)
+    np.testing.assert_array_equal(np.asarray(chunked.status), np.asarray(whole.status))
+    np.testing.assert_array_equal(np.asarray(chunked.iterations), np.asarray(whole.iterations))
+    np.testing.assert_allclose(np.asarray(chunked.P), np.asarray(whole.P), rtol=1e-13, atol=0)
+
+
+def test_gradient_under_nested_vmap_equals_unbatched_gradient():
+    """The backward pass's Lyapunov solve runs batch-minor under vmap too."""
+    A, B, Q, R = wheel_problems(8, seed=3)
+    A, B, Q, R = (x[2:] for x in (A, B, Q, R))
+    rng = np.random.default_rng(4)
+    W = rng.standard_normal((6, 4, 4))
+
+    def loss(a, b, q, r, w):
+        return jnp.sum(w * solve_care(a, b, q, r, check=False).P) / 1e3
+
+    g = jax.grad(loss, argnums=(0, 1, 2, 3))
+    nested = jax.jit(jax.vmap(jax.vmap(g)))(*(x.reshape((3, 2) + x.shape[1:])
+                                              for x in (A, B, Q, R, W)))
+    single = jax.jit(g)
+    for k in range(6):
+        ref = single(A[k], B[k], Q[k], R[k], W[k])
+        for j in range(4):
+            got = np.asarray(nested[j]).reshape((6,) + ref[j].shape)[k]
+            assert np.abs(got - ref[j]).max() <= 1e-10 * np.abs(ref[j]).max(), (k, "ABQR"[j])
