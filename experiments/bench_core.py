@@ -269,27 +269,34 @@ def bench_breakdown(batch: int, repeats: int):
     """Where jglocal's batched solve spends its time (tuner workload): the Hamiltonian sign
     iteration alone, the forward pass without refinement (its one Lyapunov solve is then the
     Hurwitz check), with at most 1 and 2 refinement steps, and the default (at most 4,
-    stopping at 1e-12 or where a step no longer halves the residual: D13)."""
+    stopping at 1e-12 or where a step no longer halves the residual: D13). All in the
+    batch-minor layout that ``vmap(solve_care)`` runs, beside ``vmap`` of the one-problem
+    code (the batch-major layout plain ``vmap`` would give; D13, "batch-minor")."""
+    from jglocal import _batchminor as bm
     from jglocal import riccati
 
     args = tuple(jnp.asarray(M) for M in tuner_batch(batch))
 
-    def sign_only(A, B, Q, R):
-        G = B @ (B.T / R[0, 0])
-        H = jnp.block([[A, -G], [-Q, -A.T]])
-        return riccati._sign_iteration(H, 100, riccati._tol(A.dtype))[0]
+    def sign_only(A, B, Q, R):  # batch-minor arrays
+        G = bm.mm(B, bm.tr(B) / R[0, 0][None, None])
+        H = jnp.concatenate([jnp.concatenate([A, -G], axis=1),
+                             jnp.concatenate([-Q, -bm.tr(A)], axis=1)], axis=0)
+        return riccati._sign_iteration_bm(H, 100, riccati._tol(A.dtype))[0]
 
     def forward(refine):
-        return lambda A, B, Q, R: riccati._care_forward(A, B, Q, R, 100, refine, 1e-6).P
+        return jax.vmap(riccati._care_batchable(100, refine, 1e-6))
 
-    parts = {"sign iteration only": sign_only, "forward, no refinement": forward(0),
+    parts = {"sign iteration only": lambda *a: sign_only(*(bm.to_minor(x) for x in a)),
+             "forward, no refinement": forward(0),
              "forward, <= 1 refinement step": forward(1),
              "forward, <= 2 refinement steps": forward(2),
-             "forward, default (<= 4 steps)": forward(4)}
+             "forward, default (<= 4 steps)": forward(4),
+             "vmap of one-problem code": jax.vmap(
+                 lambda A, B, Q, R: riccati._care_forward(A, B, Q, R, 100, 4, 1e-6))}
     out = {}
     print(f"\n[where the time goes] jglocal, tuner workload, batch {batch}")
     for name, fn in parts.items():
-        f = jax.jit(jax.vmap(fn))
+        f = jax.jit(fn)
         jax.block_until_ready(f(*args))
         out[name] = common.median_time(lambda f=f: f(*args), repeats) / batch * 1e6
         print(f"  {name:32s} {out[name]:8.1f} us per solve")

@@ -49,7 +49,7 @@ def test_bench_core_quick(tmp_path):
     assert set(result["care"]["large_q"]) == {"1e+05", "1e+06", "1e+07"}
     assert result["care"]["latency"]["python-control care"] > 0
     assert result["care"]["latency"]["jglocal solve_care (eager checks)"] > 0
-    assert len(result["care"]["breakdown"]) == 5
+    assert len(result["care"]["breakdown"]) == 6
     grad = result["gradient"]
     assert grad["finite_difference_ratio"] == 28 and grad["time_steps"] == 860
     assert grad["value_and_grad_ms"] > 0 and grad["ratio"] > 0
