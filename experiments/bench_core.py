@@ -283,10 +283,13 @@ def bench_breakdown(batch: int, repeats: int):
                              jnp.concatenate([-Q, -bm.tr(A)], axis=1)], axis=0)
         return riccati._sign_iteration_bm(H, 100, riccati._tol(A.dtype))[0]
 
+    def sign_chunked(*a):  # in the solver's CPU chunks, as the forward pass runs it
+        return riccati._in_chunks(sign_only, [bm.to_minor(x) for x in a])
+
     def forward(refine):
         return jax.vmap(riccati._care_batchable(100, refine, 1e-6))
 
-    parts = {"sign iteration only": lambda *a: sign_only(*(bm.to_minor(x) for x in a)),
+    parts = {"sign iteration only": sign_chunked,
              "forward, no refinement": forward(0),
              "forward, <= 1 refinement step": forward(1),
              "forward, <= 2 refinement steps": forward(2),

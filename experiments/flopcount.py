@@ -11,7 +11,7 @@ module counts them instead, on the jaxpr, with concrete inputs:
   its slowest lane is done, and so does its count: these are the flops the machine executes,
   not only the useful ones);
 * every other equation counts as often as its enclosing body runs: a ``scan`` body its
-  length times, a call (``jit``, custom JVP/VJP, ``custom_linear_solve``'s solve) once;
+  length times, a call (``jit``, custom JVP/VJP/vmap, ``custom_linear_solve``'s solve) once;
 * per equation: ``dot_general`` ``2 M N K`` (per batch element, as XLA counts it); LU
   ``2/3 n^3`` (``m n^2 - n^3/3`` rectangular), triangular solve ``m^2 k``, Cholesky ``n^3/3``,
   nonsymmetric eigenvalues ``10 n^3``, symmetric ``4/3 n^3`` (``9 n^3`` with vectors), QR
@@ -148,6 +148,8 @@ def _walk(closed, key, factor: float, terms: list, counts: dict):
             _walk(params["jaxprs"].solve, key, factor, terms, counts)
         elif name in ("custom_jvp_call", "custom_vjp_call"):
             params["call_jaxpr"] = _walk(params["call_jaxpr"], key, factor, terms, counts)
+        elif name == "custom_vmap_call":  # riccati's batch-minor rules (D13)
+            params["call"] = _walk(params["call"], key, factor, terms, counts)
         elif "jaxpr" in params and hasattr(params["jaxpr"], "jaxpr"):  # jit and other calls
             params["jaxpr"] = _walk(params["jaxpr"], key, factor, terms, counts)
         else:

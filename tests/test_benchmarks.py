@@ -88,8 +88,8 @@ def test_bench_tuning_quick(tmp_path):
 def test_flop_counter_counts_loops_as_often_as_they_run():
     """The counter behind every benchmark's GFLOP/s: a 100-step scan of 64 x 64 products is
     100 x 2 * 64^3 flops (XLA's cost analysis says one step's), a while loop counts its actual
-    trip count, LAPACK is counted (XLA says 0), and on a loop-free function without LAPACK the
-    count agrees with XLA's."""
+    trip count, LAPACK is counted (XLA says 0), a custom batching rule's work is counted, and
+    on a loop-free function without LAPACK the count agrees with XLA's."""
     import sys
     from pathlib import Path
 
@@ -112,3 +112,16 @@ def test_flop_counter_counts_loops_as_often_as_they_run():
     assert lu["lapack"] == pytest.approx(2 * 64**3 / 3, rel=0.01)
     check = flopcount.check_against_xla(lambda a: jnp.tanh(a @ a) + a, x)
     assert check["ratio"] == pytest.approx(1.0, rel=0.02) and check["lapack"] == 0
+
+    # A custom batching rule's own computation counts (riccati's batch-minor path, D13), not
+    # zero and not the unbatched function's.
+    @jax.custom_batching.custom_vmap
+    def double(v):
+        return 2.0 * v
+
+    @double.def_vmap
+    def _rule(axis_size, in_batched, v):
+        return 2.0 * v + 0.0 * v, True  # 3 operations per element; the primal has 1
+
+    assert flopcount.count_flops(double, x)["elementwise"] == 64 * 64  # a custom_vmap_call
+    assert flopcount.count_flops(jax.vmap(double), x)["elementwise"] == 3 * 64 * 64
