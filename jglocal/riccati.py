@@ -42,11 +42,11 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 from jax import Array
 
 from jglocal import _batchminor as bm
+from jglocal import _lu
 from jglocal.params import is_concrete
 
 __all__ = [
@@ -130,8 +130,8 @@ def _tol(dtype) -> float:
 
 
 def _lu_inverse_and_logdet(Z: Array) -> tuple[Array, Array]:
-    lu, piv = jsl.lu_factor(Z)
-    inv = jsl.lu_solve((lu, piv), jnp.eye(Z.shape[0], dtype=Z.dtype))
+    lu, perm, inv_perm = _lu.lu_factor(Z)
+    inv = _lu.lu_solve((lu, perm, inv_perm), jnp.eye(Z.shape[0], dtype=Z.dtype))
     logabsdet = jnp.sum(jnp.log(jnp.abs(jnp.diag(lu))))
     return inv, logabsdet
 

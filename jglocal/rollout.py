@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jax import Array
 
+from jglocal import _lu
 from jglocal.params import OperatingPoint, Plant
 from jglocal.wheel import network_field
 
@@ -203,9 +204,9 @@ def _ros2(field, x, dt, J):
     """The step with a given ``J``; also returns what the structured backward reuses."""
     n = x.shape[0]
     W = jnp.eye(n, dtype=x.dtype) - (ROSENBROCK_GAMMA * dt) * J
-    lu = jsl.lu_factor(W)
-    k1 = jsl.lu_solve(lu, field(x))
-    k2 = jsl.lu_solve(lu, field(x + dt * k1) - 2.0 * k1)
+    lu = _lu.lu_factor(W)
+    k1 = _lu.lu_solve(lu, field(x))
+    k2 = _lu.lu_solve(lu, field(x + dt * k1) - 2.0 * k1)
     return x + dt * (1.5 * k1 + 0.5 * k2), (lu, k1, k2)
 
 
@@ -235,7 +236,7 @@ def _ros2_structured_bwd(f, g, f_idx, g_idx, res, c):
     dt_bar = jnp.dot(c, 1.5 * k1 + 0.5 * k2)
     k1_bar = (1.5 * dt) * c
     # k2 = W^{-1} (f(y) - 2 k1), y = x + dt k1; W^T u2 = k2_bar
-    u2 = jsl.lu_solve(lu, (0.5 * dt) * c, trans=1)
+    u2 = _lu.lu_solve(lu, (0.5 * dt) * c, trans=1)
     y = x + dt * k1
     _, pull_y = jax.vjp(f, y, *fc)
     y_bar, *fc_bar = pull_y(u2)
@@ -243,7 +244,7 @@ def _ros2_structured_bwd(f, g, f_idx, g_idx, res, c):
     k1_bar = k1_bar + dt * y_bar - 2.0 * u2
     dt_bar = dt_bar + jnp.dot(y_bar, k1)
     # k1 = W^{-1} f(x)
-    u1 = jsl.lu_solve(lu, k1_bar, trans=1)
+    u1 = _lu.lu_solve(lu, k1_bar, trans=1)
     _, pull_x = jax.vjp(f, x, *fc)
     x_bar_f, *fc_bar_x = pull_x(u1)
     x_bar = x_bar + x_bar_f
