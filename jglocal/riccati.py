@@ -444,23 +444,25 @@ _CPU_CHUNK = 1024
 
 
 def _in_chunks(fn, args):
-    """``fn(*args)`` on batch-minor ``args``, in chunks of :data:`_CPU_CHUNK` on CPU (the last
-    chunk padded with copies of the last problem). Each problem's result does not depend on
-    its chunk: the loops mask members that have stopped."""
+    """``fn(*args)`` on batch-minor ``args``, on CPU in the fewest chunks of at most
+    :data:`_CPU_CHUNK` problems, all of one size (the last padded with copies of the last
+    problem: fewer than one per chunk, where chunks of exactly ``_CPU_CHUNK`` padded the
+    tuner's 4,100 wheels to 5,120). Each problem's result does not depend on its chunk: the
+    loops mask members that have stopped."""
     b = args[0].shape[-1]
     if b <= _CPU_CHUNK or jax.default_backend() != "cpu":
         return fn(*args)
     n_chunks = -(-b // _CPU_CHUNK)
-    pad = n_chunks * _CPU_CHUNK - b
+    size = -(-b // n_chunks)
+    pad = n_chunks * size - b
     if pad:
         args = [jnp.concatenate([x, jnp.repeat(x[..., -1:], pad, axis=-1)], axis=-1)
                 for x in args]
-    chunks = [jnp.moveaxis(x.reshape(x.shape[:-1] + (n_chunks, _CPU_CHUNK)), -2, 0)
-              for x in args]
+    chunks = [jnp.moveaxis(x.reshape(x.shape[:-1] + (n_chunks, size)), -2, 0) for x in args]
     out = jax.lax.map(lambda c: fn(*c), chunks)
     return jax.tree.map(
-        lambda y: jnp.moveaxis(y, 0, -2).reshape(y.shape[1:-1] + (n_chunks * _CPU_CHUNK,))[
-            ..., :b], out)
+        lambda y: jnp.moveaxis(y, 0, -2).reshape(y.shape[1:-1] + (n_chunks * size,))[..., :b],
+        out)
 
 
 #: Largest state dimension solved batch-minor under ``vmap``. Above it, plain ``vmap`` of the

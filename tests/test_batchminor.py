@@ -147,12 +147,19 @@ def test_nested_vmap_and_unbatched_arguments_fold_into_one_batch():
 
 
 def test_chunked_batch_equals_one_batch(monkeypatch):
-    """Chunks of 5 over 23 problems (the last chunk padded) give each problem's own answer."""
+    """Chunks of at most 5 over 23 problems (5 chunks of 5, the last padded) give each
+    problem's own answer."""
     A, B, Q, R = wheel_problems(23, seed=2)
     whole = _flat(A, B, Q, R)
     monkeypatch.setattr(riccati, "_CPU_CHUNK", 5)
-    chunked = jax.jit(jax.vmap(lambda a, b, q, r: solve_care(a, b, q, r, check=False)))(
-        A, B, Q, R)
+    # The chunk size is read when the batching rule is traced: without clearing, JAX reuses
+    # the batched trace of `whole` (same shapes) and nothing here would run in chunks.
+    jax.clear_caches()
+    try:
+        chunked = jax.jit(jax.vmap(lambda a, b, q, r: solve_care(a, b, q, r, check=False)))(
+            A, B, Q, R)
+    finally:
+        jax.clear_caches()  # no later test may reuse a trace with chunks of 5
     np.testing.assert_array_equal(np.asarray(chunked.status), np.asarray(whole.status))
     np.testing.assert_array_equal(np.asarray(chunked.iterations), np.asarray(whole.iterations))
     np.testing.assert_allclose(np.asarray(chunked.P), np.asarray(whole.P), rtol=1e-13, atol=0)
