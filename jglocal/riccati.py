@@ -293,10 +293,15 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
     if refine == 0:
         _, hurwitz = _lyapunov(A - G @ P, jnp.zeros_like(P), max_iter)
 
-    residual = relative_residual(P, A, B, Q, R)
-    finite = jnp.all(jnp.isfinite(P))
+    return _solution(P, iters, _validity(A, B, Q, R), converged,
+                     hurwitz & jnp.all(jnp.isfinite(P)), relative_residual(P, A, B, Q, R),
+                     residual_tol)
+
+
+def _solution(P, iters, valid, converged, stabilizing, residual, residual_tol) -> CareSolution:
+    """The status (first failed test wins) and ``P`` (NaN unless OK), both layouts alike."""
     status = jnp.select(
-        [~_validity(A, B, Q, R), ~converged, ~(hurwitz & finite), ~(residual <= residual_tol)],
+        [~valid, ~converged, ~stabilizing, ~(residual <= residual_tol)],
         [CareStatus.INVALID_INPUT, CareStatus.NOT_CONVERGED, CareStatus.NOT_STABILIZING,
          CareStatus.INACCURATE],
         default=CareStatus.OK,
@@ -425,16 +430,9 @@ def _care_forward_bm(A, B, Q, R, max_iter, refine, residual_tol):
     if refine == 0:
         _, hurwitz = _lyapunov_bm(A - bm.mm(G, P), jnp.zeros_like(P), max_iter)
 
-    residual = _relative_residual_bm(P, A, B, Q, R)
-    status = jnp.select(
-        [~_validity_bm(A, B, Q, R), ~converged, ~(hurwitz & bm.all_finite(P)),
-         ~(residual <= residual_tol)],
-        [CareStatus.INVALID_INPUT, CareStatus.NOT_CONVERGED, CareStatus.NOT_STABILIZING,
-         CareStatus.INACCURATE],
-        default=CareStatus.OK,
-    ).astype(jnp.int32)
-    P = jnp.where(status == CareStatus.OK, P, jnp.nan)
-    return CareSolution(P=P, status=status, residual=residual, iterations=iters)
+    return _solution(P, iters, _validity_bm(A, B, Q, R), converged,
+                     hurwitz & bm.all_finite(P), _relative_residual_bm(P, A, B, Q, R),
+                     residual_tol)
 
 
 #: Batch-minor solves on CPU run in chunks of this many problems (a `lax.map` over chunks):
