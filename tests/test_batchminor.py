@@ -147,22 +147,28 @@ def test_nested_vmap_and_unbatched_arguments_fold_into_one_batch():
 
 
 def test_chunked_batch_equals_one_batch(monkeypatch):
-    """Chunks of at most 5 over 23 problems (5 chunks of 5, the last padded) give each
-    problem's own answer."""
+    """Chunks of at most 5 over 29 problems (6 chunks of 5, the last padded) give each
+    problem its own answer: the first 23 as in one batch of 23, the 6 repeated ones alike."""
     A, B, Q, R = wheel_problems(23, seed=2)
     whole = _flat(A, B, Q, R)
+    more = [jnp.concatenate([x, x[:6]]) for x in (A, B, Q, R)]
     monkeypatch.setattr(riccati, "_CPU_CHUNK", 5)
-    # The chunk size is read when the batching rule is traced: without clearing, JAX reuses
-    # the batched trace of `whole` (same shapes) and nothing here would run in chunks.
-    jax.clear_caches()
-    try:
-        chunked = jax.jit(jax.vmap(lambda a, b, q, r: solve_care(a, b, q, r, check=False)))(
-            A, B, Q, R)
-    finally:
-        jax.clear_caches()  # no later test may reuse a trace with chunks of 5
-    np.testing.assert_array_equal(np.asarray(chunked.status), np.asarray(whole.status))
-    np.testing.assert_array_equal(np.asarray(chunked.iterations), np.asarray(whole.iterations))
-    np.testing.assert_allclose(np.asarray(chunked.P), np.asarray(whole.P), rtol=1e-13, atol=0)
+
+    def solve(a, b, q, r):
+        return solve_care(a, b, q, r, check=False)
+
+    # The chunk size is read when the batching rule is traced, and JAX caches batched traces
+    # by batch size: a batch of 29 is traced here with chunks of 5 unless some earlier trace
+    # of that size is reused, which this assertion would catch (a lax.map is a scan).
+    assert "scan[" in str(jax.make_jaxpr(jax.vmap(solve))(*more))
+    chunked = jax.jit(jax.vmap(solve))(*more)
+    for part, ref in ((slice(0, 23), slice(0, 23)), (slice(23, 29), slice(0, 6))):
+        np.testing.assert_array_equal(np.asarray(chunked.status[part]),
+                                      np.asarray(whole.status[ref]))
+        np.testing.assert_array_equal(np.asarray(chunked.iterations[part]),
+                                      np.asarray(whole.iterations[ref]))
+        np.testing.assert_allclose(np.asarray(chunked.P[part]), np.asarray(whole.P[ref]),
+                                   rtol=1e-13, atol=0)
 
 
 def test_gradient_under_nested_vmap_equals_unbatched_gradient():
