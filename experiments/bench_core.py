@@ -278,9 +278,7 @@ def bench_breakdown(batch: int, repeats: int):
     args = tuple(jnp.asarray(M) for M in tuner_batch(batch))
 
     def sign_only(A, B, Q, R):  # batch-minor arrays
-        G = bm.mm(B, bm.tr(B) / R[0, 0][None, None])
-        H = jnp.concatenate([jnp.concatenate([A, -G], axis=1),
-                             jnp.concatenate([-Q, -bm.tr(A)], axis=1)], axis=0)
+        H = riccati._hamiltonian_bm(A, B, Q, R)[1]
         return riccati._sign_iteration_bm(H, 100, riccati._tol(A.dtype))[0]
 
     def sign_chunked(*a):  # in the solver's CPU chunks, as the forward pass runs it

@@ -390,13 +390,18 @@ def _validity_bm(A, B, Q, R):
     return finite & sym & psd & r_pd
 
 
+def _hamiltonian_bm(A, B, Q, R):
+    """``G = B R^{-1} B^T`` and the Hamiltonian ``[[A, -G], [-Q, -A^T]]``, batch-minor."""
+    G = bm.mm(B, _solve_r_bm(R, bm.tr(B)))
+    return G, jnp.concatenate([jnp.concatenate([A, -G], axis=1),
+                               jnp.concatenate([-Q, -bm.tr(A)], axis=1)], axis=0)
+
+
 def _care_forward_bm(A, B, Q, R, max_iter, refine, residual_tol):
     """:func:`_care_forward` on ``[n, n, b]`` arrays (the same steps and tests)."""
     n, b = A.shape[0], A.shape[-1]
     dtype = A.dtype
-    G = bm.mm(B, _solve_r_bm(R, bm.tr(B)))
-    H = jnp.concatenate([jnp.concatenate([A, -G], axis=1),
-                         jnp.concatenate([-Q, -bm.tr(A)], axis=1)], axis=0)
+    G, H = _hamiltonian_bm(A, B, Q, R)
     W, _, iters, converged = _sign_iteration_bm(H, max_iter, _tol(dtype), extra_step=refine == 0)
     eye = bm.eye(n, A)
     M = jnp.concatenate([W[:n, n:], W[n:, n:] + eye], axis=0)
@@ -477,9 +482,11 @@ def _batched(major_fn, minor_fn):
     the batch axis last and calls a second ``custom_vmap`` function of batch-minor
     arguments, whose own rule folds any further (outer) ``vmap`` axis into the same batch
     axis: nested vmaps (scenarios x wheels) become one batch. Outputs: a pytree of
-    per-member matrices and per-member scalars.
+    per-member matrices and per-member scalars, every leaf batched.
     """
-    import jax.tree_util as jtu
+
+    def all_batched(out):
+        return out, jax.tree.map(lambda _: True, out)
 
     @jax.custom_batching.custom_vmap
     def minor(*args):
@@ -495,11 +502,9 @@ def _batched(major_fn, minor_fn):
                  x.shape[1:-1] + (b * axis_size,) if bt else x.shape[:-1] + (b * axis_size,))
             for x, bt in zip(args, in_batched, strict=True)
         ]
-        out = minor(*folded)
-        leaves, tree = jtu.tree_flatten(out)
-        unfolded = [jnp.moveaxis(x.reshape(x.shape[:-1] + (b, axis_size)), -1, 0)
-                    for x in leaves]
-        return jtu.tree_unflatten(tree, unfolded), jtu.tree_unflatten(tree, [True] * len(leaves))
+        return all_batched(jax.tree.map(
+            lambda x: jnp.moveaxis(x.reshape(x.shape[:-1] + (b, axis_size)), -1, 0),
+            minor(*folded)))
 
     @jax.custom_batching.custom_vmap
     def major(*args):
@@ -510,12 +515,9 @@ def _batched(major_fn, minor_fn):
         full = [x if bt else jnp.broadcast_to(x, (axis_size,) + x.shape)
                 for x, bt in zip(args, in_batched, strict=True)]
         if full[0].shape[-1] > _MINOR_MAX_N:
-            out = jax.vmap(major_fn)(*full)
-            return out, jax.tree.map(lambda _: True, out)
-        out = minor(*(bm.to_minor(x) for x in full))
-        leaves, tree = jtu.tree_flatten(out)
-        leaves = [bm.to_major(x) if x.ndim > 1 else x for x in leaves]
-        return jtu.tree_unflatten(tree, leaves), jtu.tree_unflatten(tree, [True] * len(leaves))
+            return all_batched(jax.vmap(major_fn)(*full))
+        return all_batched(jax.tree.map(lambda x: bm.to_major(x) if x.ndim > 1 else x,
+                                        minor(*(bm.to_minor(x) for x in full))))
 
     return major
 
