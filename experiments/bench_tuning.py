@@ -291,11 +291,12 @@ def stage_losses(objective, spec: WeightSpec, cfg: ObjectiveConfig) -> dict:
     -> scalar`` (the mean over the batch, the nominal plant first as in the objective) that
     read every output of the stage, so that their gradients run its whole backward pass:
     design (the four local CAREs, the hierarchical gain and its diagnostics), + discretization
-    (``expm`` of each grid segment), + rollout (the scans and the torques), and the full
-    objective (+ the surrogates, the hard terms and the aggregation)."""
+    (each grid segment's one-step map, :func:`jglocal.rollout.segment_maps`), + rollout (the
+    scans and the torques), and the full objective (+ the surrogates, the hard terms and the
+    aggregation)."""
     import jax.numpy as jnp
 
-    from jglocal.rollout import discretize
+    from jglocal.rollout import segment_maps
     from tuning.objectives.base import with_nominal_first
 
     problem = objective.problem
@@ -313,7 +314,7 @@ def stage_losses(objective, spec: WeightSpec, cfg: ObjectiveConfig) -> dict:
 
     def discretized(params, scenario):
         d, value = designed(params, scenario)
-        return value + sum(jnp.sum(discretize(d.A_cl, dt)) for dt, _ in segments)
+        return value + sum(jnp.sum(Phi) for Phi in segment_maps(d.A_cl, segments))
 
     def rolled_out(params, scenario):
         d, value = designed(params, scenario)
@@ -331,7 +332,7 @@ def stage_losses(objective, spec: WeightSpec, cfg: ObjectiveConfig) -> dict:
             "surrogates": lambda params, scenarios: objective.loss(params, scenarios)[0]}
 
 
-STAGE_LABELS = {"design": "design (4 CAREs, gain)", "discretization": "discretization (expm)",
+STAGE_LABELS = {"design": "design (4 CAREs, gain)", "discretization": "discretization (maps)",
                 "rollout": "rollout (scans, torques)", "surrogates": "surrogates, hard terms, loss"}
 
 

@@ -30,6 +30,7 @@ from jglocal.wheel import network_field
 
 __all__ = [
     "discretize",
+    "segment_maps",
     "rollout_linear",
     "rollout_segments",
     "rk4_step",
@@ -56,13 +57,48 @@ def rollout_linear(Phi: Array, x0: Array, num_steps: int) -> Array:
     return jnp.concatenate([x0[None], X], axis=0)
 
 
+#: Largest step ratio that :func:`segment_maps` takes as a matrix power (D13).
+MAX_POWER = 64
+
+
+def _integer_ratio(dt: float, dt_prev: float) -> int | None:
+    """``dt / dt_prev`` when both are static and it is an integer in ``[1, MAX_POWER]`` (to
+    1e-9), else None."""
+    if not all(isinstance(v, int | float) for v in (dt, dt_prev)):
+        return None  # traced or array steps: no static ratio
+    ratio = float(dt) / float(dt_prev)
+    m = round(ratio)
+    return m if 1 <= m <= MAX_POWER and abs(ratio - m) <= 1e-9 * ratio else None
+
+
+def segment_maps(A: Array, segments) -> list[Array]:
+    """The one-step maps ``expm(A dt)`` of a segmented grid ``((dt, steps), ...)`` (static
+    steps). A segment whose step is an integer multiple ``m <= MAX_POWER`` of an earlier
+    one's reuses that map: ``expm(A m dt) = expm(A dt)^m``, a matrix power by repeated
+    squaring (at most ``2 log2 m`` products) instead of a second scaling-and-squaring
+    exponential, which under ``vmap`` evaluates all of its Pade degrees and 16 masked squarings
+    (D13). Exact in exact arithmetic; in float64 as accurate as a fresh ``expm``
+    (tests/test_rollout.py)."""
+    maps: list[Array] = []
+    for k, (dt, _) in enumerate(segments):
+        for dt_prev, Phi_prev in zip((d for d, _ in segments[:k]), maps, strict=True):
+            m = _integer_ratio(dt, dt_prev)
+            if m is not None:
+                maps.append(Phi_prev if m == 1 else jnp.linalg.matrix_power(Phi_prev, m))
+                break
+        else:
+            maps.append(discretize(A, dt))
+    return maps
+
+
 def rollout_segments(A: Array, x0: Array, segments) -> Array:
     """``x' = A x`` exactly discretized on a segmented grid ``((dt, steps), ...)``: each
-    segment's ``expm(A dt)`` iterated ``steps`` times from where the last one ended. Returns
-    ``X: [1 + sum(steps), n]`` (``X[0] = x0``), the samples of ``regulation.time_grid``."""
+    segment's ``expm(A dt)`` (:func:`segment_maps`) iterated ``steps`` times from where the
+    last one ended. Returns ``X: [1 + sum(steps), n]`` (``X[0] = x0``), the samples of
+    ``regulation.time_grid``."""
     pieces, x = [x0[None]], x0
-    for dt, steps in segments:
-        X = rollout_linear(discretize(A, dt), x, steps)
+    for Phi, (_, steps) in zip(segment_maps(A, segments), segments, strict=True):
+        X = rollout_linear(Phi, x, steps)
         pieces.append(X[1:])
         x = X[-1]
     return jnp.concatenate(pieces, axis=0)

@@ -8,7 +8,14 @@ import scipy.linalg as sl
 
 import jglocal
 from jglocal import regulation as reg
-from jglocal.rollout import discretize, rollout_linear, rollout_rk4, simulate_network
+from jglocal.rollout import (
+    discretize,
+    rollout_linear,
+    rollout_rk4,
+    rollout_segments,
+    segment_maps,
+    simulate_network,
+)
 
 
 def test_exact_discretization_matches_matrix_exponential():
@@ -21,6 +28,56 @@ def test_exact_discretization_matches_matrix_exponential():
     for k in (0, 1, 17, 50):
         expected = sl.expm(A * k * dt) @ x0
         np.testing.assert_allclose(X[k], expected, rtol=1e-10, atol=1e-12)
+
+
+def _fig5_closed_loop():
+    plant = jglocal.default_plant()
+    return np.asarray(jglocal.design(plant, jglocal.paper_weights("fig5")).A_cl)
+
+
+@pytest.mark.parametrize("grid", ["COARSE_GRID", "QUICK_GRID", "DEFAULT_GRID"])
+def test_segment_maps_are_the_exponential_of_each_step(grid):
+    # Every grid of jglocal.regulation has a second step that is an integer multiple of the
+    # first (25, 25, 20): its map is a matrix power of the first (D13). It must agree with a
+    # fresh exponential of that step, on the stiff Fig. 5 closed loop (poles ~1e4-1e5 rad/s).
+    A = _fig5_closed_loop()
+    segments = getattr(reg, grid)
+    maps = jax.jit(lambda a: segment_maps(a, segments))(jnp.asarray(A))
+    for Phi, (dt, _) in zip(maps, segments, strict=True):
+        expected = sl.expm(A * dt)
+        err = np.linalg.norm(np.asarray(Phi) - expected) / np.linalg.norm(expected)
+        assert err < 1e-11, (grid, dt, err)
+
+
+def test_segment_maps_take_a_power_only_for_integer_step_ratios():
+    # 2.5x and 1x: a non-integer ratio gets its own exponential, an equal step reuses the map;
+    # 3x: a power. Each agrees with scipy; the jaxpr shows which were exponentials.
+    A = _fig5_closed_loop() * 1e-2
+    segments = ((1e-4, 2), (2.5e-4, 2), (1e-4, 1), (3e-4, 1))
+    maps = segment_maps(jnp.asarray(A), segments)
+    for Phi, (dt, _) in zip(maps, segments, strict=True):
+        np.testing.assert_allclose(np.asarray(Phi), sl.expm(A * dt), rtol=1e-11, atol=1e-13)
+    assert maps[2] is maps[0]
+    jaxpr = str(jax.make_jaxpr(lambda a: segment_maps(a, segments))(jnp.asarray(A)))
+    assert jaxpr.count("name=expm") == 2  # 1e-4 and 2.5e-4; 3e-4 is (1e-4)^3
+
+
+def test_rollout_segments_gradient_matches_finite_differences():
+    # Through the matrix power: d/dA of a weighted sum of the coarse grid's samples.
+    rng = np.random.default_rng(1)
+    A0 = _fig5_closed_loop()
+    x0 = jnp.asarray(rng.normal(size=A0.shape[0]))
+    W = jnp.asarray(rng.normal(size=(1 + sum(n for _, n in reg.COARSE_GRID), A0.shape[0])))
+    V = rng.normal(size=A0.shape) * A0  # a direction of A, entry by entry to scale
+
+    def f(s):
+        return jnp.sum(W * rollout_segments(jnp.asarray(A0) + s * V, x0, reg.COARSE_GRID))
+
+    g = jax.grad(lambda a: jnp.sum(W * rollout_segments(a, x0, reg.COARSE_GRID)))(
+        jnp.asarray(A0))
+    h = 1e-7  # the stiff loop: truncation error 7e-6 at 1e-6, 7e-8 here
+    fd = (f(h) - f(-h)) / (2 * h)
+    np.testing.assert_allclose(float(jnp.sum(g * V)), float(fd), rtol=1e-6)
 
 
 def test_rk4_is_fourth_order():
