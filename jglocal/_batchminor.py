@@ -6,7 +6,7 @@ matrices of the wheel Riccati equations that is microseconds per matrix, almost 
 overhead. With the batch in the last axis every operation below is an elementwise vector
 operation over the batch, unrolled over the (static, small) matrix dimensions, and XLA fuses
 them into a few loops: an 8 x 8 product is ~0.08 us per matrix against ~0.1-0.2 us batched,
-an 8 x 8 inverse with partial pivoting ~0.8 us against LAPACK's ~1.5 us (D13, "batch-minor").
+an 8 x 8 inverse with partial pivoting ~0.7-1.0 us against LAPACK's ~1.5 us (D13, "batch-minor").
 
 Everything here is pure and jittable; shapes are static. Dimensions are unrolled in Python,
 so these are for small matrices only (n up to ~16).
@@ -115,8 +115,44 @@ def gauss_jordan(M: Array, rhs: Array) -> tuple[Array, Array]:
 
 
 def inverse_and_logdet(M: Array) -> tuple[Array, Array]:
-    """``M^{-1}`` and ``log |det M|`` (:func:`gauss_jordan` against the identity)."""
-    return gauss_jordan(M, eye(M.shape[0], M))
+    """``M^{-1}`` and ``log |det M|`` by in-place Gauss-Jordan exchanges with partial pivoting.
+
+    With ``y = M x``, exchanging at ``(r, k)`` makes row ``r`` give ``x_k`` and column ``k`` take
+    ``y_r``: ``B[r, k] = 1 / p``, ``B[r, j] = -B[r, j] / p``, ``B[i, k] = B[i, k] / p`` and
+    ``B[i, j] -= B[i, k] B[r, j] / p`` elsewhere, ``p = B[r, k]``. One exchange per column, at
+    the unused row of largest magnitude in it (the pivots :func:`gauss_jordan` takes), leaves
+    ``B[r_k, k'] = M^{-1}[k, r_k']``: a row gather and a column gather undo the relabelling.
+    Each step updates ``n x n`` entries where elimination against an appended identity updates
+    ``n x 2n``: an 8 x 8 inverse in ~1.0 us per matrix against ~1.5 (D13). A singular or
+    non-finite ``M`` gives non-finite output.
+    """
+    n, b = M.shape[0], M.shape[-1]
+    B = M
+    used = jnp.zeros((n, b), bool)
+    rows = jnp.arange(n)[:, None]
+    logdet = jnp.zeros(b, M.dtype)
+    pivots = []
+    for k in range(n):
+        col = B[:, k, :]
+        p = jnp.argmax(jnp.where(used, -1.0, jnp.abs(col)), axis=0)
+        onehot = rows == p[None, :]
+        pivot_row = jnp.take_along_axis(B, p[None, None, :], axis=0)[0]
+        pk = pivot_row[k]
+        logdet = logdet + jnp.log(jnp.abs(pk))
+        inv_pk = 1.0 / pk
+        scaled = pivot_row * inv_pk[None, :]
+        B = (B - col[:, None, :] * scaled[None]).at[:, k, :].set(col * inv_pk[None, :])
+        # Row r, blended in with a 0/1 mask (exact; faster than `jnp.where` on XLA CPU).
+        mask = onehot[:, None, :].astype(M.dtype)
+        B = B * (1 - mask) + mask * (-scaled).at[k].set(inv_pk)[None]
+        used = used | onehot
+        pivots.append(p)
+    order = jnp.stack(pivots)  # [n, b]: r_k, the row that took column k's pivot
+    X = jnp.take_along_axis(B, order[:, None, :], axis=0)  # X[k, k'] = M^{-1}[k, r_k']
+    slots = jnp.arange(n)
+    where_from = jnp.sum(slots[:, None, None] * (order[:, None, :] == slots[None, :, None]),
+                         axis=0)  # [n, b]: the k' with r_k' = m
+    return jnp.take_along_axis(X, where_from[None, :, :], axis=1), logdet
 
 
 def solve(M: Array, rhs: Array) -> Array:

@@ -53,6 +53,26 @@ def test_gauss_jordan_matches_numpy(n):
     assert np.abs(major(inv) @ M - np.eye(n)).max(axis=(1, 2)).max() < 1e-8
 
 
+@pytest.mark.parametrize("n", [1, 3, 4, 8])
+def test_exchange_inverse_matches_numpy_and_elimination(n):
+    # inverse_and_logdet works in place (Gauss-Jordan exchanges) and undoes its row and
+    # column relabelling at the end: the pivoting cases of hard_matrices exercise both.
+    rng = np.random.default_rng(10 + n)
+    M = hard_matrices(rng, n, 64) if n > 1 else rng.standard_normal((64, 1, 1))
+    inv, logdet = jax.jit(bm.inverse_and_logdet)(minor(M))
+    ref = np.linalg.inv(M)
+    cond = np.linalg.cond(M)
+    err = np.abs(major(inv) - ref).max(axis=(1, 2)) / np.abs(ref).max(axis=(1, 2))
+    assert np.all(err <= 10 * n * cond * np.finfo(float).eps), err.max()
+    np.testing.assert_allclose(np.asarray(logdet), np.linalg.slogdet(M)[1], rtol=0,
+                               atol=1e-10 * n)
+    # The same pivots as elimination against an appended identity, so the same answer to
+    # rounding (it is the same arithmetic, stored in half the space).
+    X, ld = jax.jit(bm.gauss_jordan)(minor(M), minor(np.broadcast_to(np.eye(n), M.shape)))
+    np.testing.assert_allclose(major(inv), major(X), rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    np.testing.assert_allclose(np.asarray(logdet), np.asarray(ld), rtol=0, atol=1e-13)
+
+
 def test_gauss_jordan_singular_or_nan_is_not_finite():
     M = np.stack([np.ones((4, 4)), np.full((4, 4), np.nan), np.eye(4)])
     X, _ = jax.jit(bm.inverse_and_logdet)(minor(M))
