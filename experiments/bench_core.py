@@ -24,7 +24,8 @@ Usage::
 
     python experiments/bench_core.py --out results/bench [--quick]
 
-Times are medians of repeated runs after a warm-up (compile time reported separately).
+Times are medians of repeated runs after a warm-up (compile time reported separately);
+the calls that are compared with each other are interleaved (``common.median_times``).
 """
 
 from __future__ import annotations
@@ -169,9 +170,15 @@ def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
             args = tuple(jnp.asarray(M[:batch]) for M in (A, B, Q, R))
             line = {}
             sol = jax.block_until_ready(jg(*args))
-            t = common.median_time(lambda args=args: jg(*args), repeats)
             jax.block_until_ready(jg_vg(*args))
-            t_vg = common.median_time(lambda args=args: jg_vg(*args), repeats)
+            calls = {"jglocal": lambda args=args: jg(*args),
+                     "jglocal_vg": lambda args=args: jg_vg(*args)}
+            if cx is not None:
+                S = jax.block_until_ready(cx(*args))
+                calls["contrax"] = lambda args=args: cx(*args)
+            # interleaved, so that jglocal and its peer see the same moments of the machine
+            times = common.median_times(calls, repeats)
+            t, t_vg = times["jglocal"], times["jglocal_vg"]
             iters = float(np.mean(np.asarray(sol.iterations)))
             flops = flopcount.count_flops(jg, *args)
             line["jglocal"] = {"us_per_solve": t / batch * 1e6,
@@ -184,8 +191,7 @@ def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
                                "flops_by_kind": flops,
                                **common.distance_to_peak(flops["total"], t, peak)}
             if cx is not None:
-                S = jax.block_until_ready(cx(*args))
-                t_cx = common.median_time(lambda args=args: cx(*args), repeats)
+                t_cx = times["contrax"]
                 line["contrax"] = {"us_per_solve": t_cx / batch * 1e6,
                                    **_accuracy(S, A, B, Q, R, X[:min(n, batch)],
                                                trusted[:min(n, batch)])}
@@ -221,7 +227,7 @@ def bench_latency(contrax, control, repeats: int):
              "python-control care": lambda: control.care(A, B, Q, R)[0]}
     if contrax is not None:
         calls["contrax care (eager)"] = lambda: contrax.care(A, B, Q, R).S
-    out = {}
+    out, answered = {}, {}
     print("\n[batch-1 latency] one 4x4 wheel CARE, as called from Python")
     for name, call in calls.items():
         try:
@@ -229,7 +235,9 @@ def bench_latency(contrax, control, repeats: int):
         except Exception as exc:  # a peer refusing this problem is the result reported
             out[name] = f"refused: {type(exc).__name__}: {str(exc).splitlines()[0][:90]}"
             continue
-        out[name] = common.median_time(call, repeats) * 1e6
+        answered[name] = call
+    out.update({name: t * 1e6 for name, t in common.median_times(answered, repeats).items()})
+    out = {name: out[name] for name in calls}  # the order above
     base = out["python-control care"]
     for name, us in out.items():
         if isinstance(us, str):
@@ -294,13 +302,15 @@ def bench_breakdown(batch: int, repeats: int):
              "forward, default (<= 4 steps)": forward(4),
              "vmap of one-problem code": jax.vmap(
                  lambda A, B, Q, R: riccati._care_forward(A, B, Q, R, 100, 4, 1e-6))}
-    out = {}
-    print(f"\n[where the time goes] jglocal, tuner workload, batch {batch}")
+    print(f"\n[where the time goes] jglocal, tuner workload, batch {batch} (interleaved calls)")
+    calls = {}
     for name, fn in parts.items():
         f = jax.jit(fn)
         jax.block_until_ready(f(*args))
-        out[name] = common.median_time(lambda f=f: f(*args), repeats) / batch * 1e6
-        print(f"  {name:32s} {out[name]:8.1f} us per solve")
+        calls[name] = lambda f=f: f(*args)
+    out = {name: t / batch * 1e6 for name, t in common.median_times(calls, repeats).items()}
+    for name, us in out.items():
+        print(f"  {name:32s} {us:8.1f} us per solve")
     return out
 
 
@@ -316,8 +326,9 @@ def bench_gradient(segments, repeats: int):
     value_and_grad = jax.jit(jax.value_and_grad(loss))
     jax.block_until_ready(forward(theta))
     jax.block_until_ready(value_and_grad(theta))
-    t_f = common.median_time(lambda: forward(theta), repeats)
-    t_g = common.median_time(lambda: value_and_grad(theta), repeats)
+    times = common.median_times({"f": lambda: forward(theta), "g": lambda: value_and_grad(theta)},
+                                repeats)
+    t_f, t_g = times["f"], times["g"]
     steps = sum(n for _, n in segments)
     print(f"Section V loss ({steps} time steps, {theta.size} log-weights): forward "
           f"{t_f * 1e3:.2f} ms, value-and-grad {t_g * 1e3:.2f} ms = {t_g / t_f:.2f} x forward "

@@ -339,19 +339,23 @@ STAGE_LABELS = {"design": "design (4 CAREs, gain)", "discretization": "discretiz
 def breakdown(nominal, scenarios, params0, spec: WeightSpec, cfg: ObjectiveConfig,
               repeats: int) -> dict:
     """Where a scenario-gradient's time goes: the jitted forward pass and value-and-grad of
-    each truncated pipeline (:func:`stage_losses`) on the same ``S`` scenarios, timed (medians)
-    and differenced: a stage's forward cost is its pipeline's forward time minus the previous
-    one's, its backward cost the same difference of value-and-grad minus forward. Differences
-    of noisy medians: a small stage can come out slightly negative on a busy machine."""
+    each truncated pipeline (:func:`stage_losses`) on the same ``S`` scenarios, timed (medians
+    of interleaved calls) and differenced: a stage's forward cost is its pipeline's forward
+    time minus the previous one's, its backward cost the same difference of value-and-grad
+    minus forward. Differences of noisy medians: a small stage can come out slightly negative
+    on a busy machine."""
     S = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
     objective = objectives.build(TunerConfig(objective=cfg), nominal)
     stages = stage_losses(objective, spec, cfg)
-    cum_fwd, cum_vag = {}, {}
+    calls = {}
     for name, fn in stages.items():
         fwd, vag = jax.jit(fn), jax.jit(jax.value_and_grad(fn))
         jax.block_until_ready((fwd(params0, scenarios), vag(params0, scenarios)))
-        cum_fwd[name] = common.median_time(lambda f=fwd: f(params0, scenarios), repeats) / S
-        cum_vag[name] = common.median_time(lambda g=vag: g(params0, scenarios), repeats) / S
+        calls[("fwd", name)] = lambda f=fwd: f(params0, scenarios)
+        calls[("vag", name)] = lambda g=vag: g(params0, scenarios)
+    times = common.median_times(calls, repeats)  # interleaved: the machine's speed drifts
+    cum_fwd = {name: times[("fwd", name)] / S for name in stages}
+    cum_vag = {name: times[("vag", name)] / S for name in stages}
     rows, prev_f, prev_g = [], 0.0, 0.0
     total = cum_vag["surrogates"]
     for name in stages:
@@ -376,6 +380,34 @@ def breakdown(nominal, scenarios, params0, spec: WeightSpec, cfg: ObjectiveConfi
             "backward_share": backward / total,
             "cumulative_forward_us": {k: v * 1e6 for k, v in cum_fwd.items()},
             "cumulative_value_and_grad_us": {k: v * 1e6 for k, v in cum_vag.items()}}
+
+
+def bench_training_bounds(nominal, scenarios, params0, cfg: ObjectiveConfig,
+                          repeats: int) -> dict:
+    """The headline times the objective with every requirement off (``bounds`` None), as
+    the no-regret bounds are before they are measured. ``tune-gains`` trains with them in
+    force, and then the gradient also runs through the requirements' sharper surrogates
+    (D15). This times both on the same ``S`` scenarios, interleaved; the bounds are the
+    start's own requirement values (the no-regret bounds with no margin)."""
+    S = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
+    objective = objectives.build(TunerConfig(objective=cfg), nominal)
+    _, (_, values) = jax.jit(objective.loss)(params0, scenarios)
+    values = np.asarray(values)
+    bounds = jax.numpy.asarray(np.where(np.isfinite(values), values, np.inf))
+    off = jax.jit(jax.value_and_grad(lambda p, s: objective.loss(p, s)[0]))
+    on = jax.jit(jax.value_and_grad(lambda p, s, b: objective.loss(p, s, b)[0]))
+    jax.block_until_ready((off(params0, scenarios), on(params0, scenarios, bounds)))
+    times = common.median_times({"off": lambda: off(params0, scenarios),
+                                 "on": lambda: on(params0, scenarios, bounds)}, repeats)
+    out = {"scenarios": S, "requirements": int(values.size),
+           "bounded": int(np.isfinite(values).sum()),
+           "off_us": times["off"] / S * 1e6, "on_us": times["on"] / S * 1e6,
+           "on_over_off": times["on"] / times["off"]}
+    print(f"\nas tune-gains trains (S = {S}; its {out['bounded']} no-regret bounds in force, "
+          f"interleaved calls): {out['on_us']:.0f} us per scenario-gradient against "
+          f"{out['off_us']:.0f} with every requirement off ({out['on_over_off']:.2f}x: the "
+          f"gradient also runs through the requirements' sharper surrogates)")
+    return out
 
 
 # ------------------------------------------------------------------------------------- the CLI
@@ -474,6 +506,8 @@ def main(argv=None) -> int:
     if s_break:
         result["breakdown"] = breakdown(nominal, training_batch(nominal, s_break), params0, spec,
                                         cfg, repeats)
+        result["training_bounds"] = bench_training_bounds(
+            nominal, training_batch(nominal, s_break), params0, cfg, repeats)
     result["other_grids"] = {}
     for grid in grids[1:]:
         other = ObjectiveConfig(grid=grid)

@@ -93,6 +93,21 @@ def median_time(fn, repeats: int) -> float:
     return float(times[len(times) // 2])
 
 
+def median_times(fns: dict, repeats: int) -> dict:
+    """``{name: median wall time (s)}`` of ``repeats`` calls of each ``fn()``, interleaved (one
+    call of each in turn, ``repeats`` times): on a shared machine whose speed drifts within a
+    run, the ratios of interleaved medians hold where back-to-back blocks of calls moved 1.4x."""
+    import jax
+
+    times = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            jax.block_until_ready(fn())
+            times[name].append(time.perf_counter() - start)
+    return {name: float(sorted(ts)[len(ts) // 2]) for name, ts in times.items()}
+
+
 def matmul_peak(size: int = 1024, repeats: int = 5) -> dict:
     """This machine's float64 matrix-multiply rate, measured now: the median time of a jitted
     ``size x size`` product on JAX's default device, as ``2 size^3 / t`` GFLOP/s. It is the

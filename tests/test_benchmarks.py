@@ -83,6 +83,34 @@ def test_bench_tuning_quick(tmp_path):
         assert all(math.isfinite(r[k]) for k in ("forward_us", "backward_us", "us", "share"))
     assert math.isfinite(split["total_us"]) and split["total_us"] > 0
     assert "where a scenario-gradient goes" in proc.stdout
+    bounds = result["training_bounds"]  # the gradient as tune-gains trains, requirements on
+    assert bounds["scenarios"] == 16 and 0 < bounds["bounded"] <= bounds["requirements"]
+    assert all(math.isfinite(bounds[k]) and bounds[k] > 0 for k in ("off_us", "on_us"))
+    assert "as tune-gains trains" in proc.stdout
+
+
+def test_median_times_interleaves_the_calls_it_compares():
+    """Benchmarks compare medians of interleaved calls (the machine's speed drifts within a
+    run): one call of each function in turn, and each median from its own calls."""
+    import sys
+    import time
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import common
+
+    order = []
+
+    def call(name, seconds):
+        def run():
+            order.append(name)
+            time.sleep(seconds)
+            return 0
+        return run
+
+    times = common.median_times({"a": call("a", 0.0), "b": call("b", 0.02)}, 3)
+    assert order == ["a", "b", "a", "b", "a", "b"]
+    assert times["b"] >= 0.02 > times["a"]
 
 
 def test_flop_counter_counts_loops_as_often_as_they_run():
