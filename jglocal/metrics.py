@@ -237,13 +237,15 @@ def _soft_first_reach(t, w, level, k):
 
 def _reach_pieces(w, c, dt, level, k):
     """The sum of :func:`_soft_first_reach` (without ``t_0``) and the intermediates its
-    derivatives reuse. Each softplus is ``max(x, 0) + log1p(exp(-|x|))`` (``jax.nn``'s
-    formula), so that the sigmoids of the derivatives come from the same ``exp(-|x|)``.
+    derivatives reuse. The survival's ``log_sigmoid(x)`` is ``min(x, 0) - log1p(exp(-|x|))``
+    (``jax.nn``'s formula), so that the sigmoids of the derivatives come from the same
+    ``exp(-|x|)``.
 
-    ``f = k softplus(r/k) - k softplus((r-1)/k)`` is a C-infinity ``clip(r, 0, 1)`` of width
-    ``k``; ``r`` is bounded to ``|r| <= 1e3`` first (beyond that ``f`` is 0 or 1 to rounding),
-    which keeps the cancellation between the two terms below ``1e3 eps`` (2e-13 in float64,
-    6e-5 in float32)."""
+    ``f = (1 + sqrt(r^2 + k^2) - sqrt((r - 1)^2 + k^2)) / 2`` is a C-infinity, increasing
+    ``clip(r, 0, 1)`` of width ``k`` (``f(0) ~ k / 2``, tails ``O(k^2 / r^2)``), algebraic so
+    that it costs two square roots where a softplus pair cost two exponentials and two
+    logarithms (D9); ``r`` is bounded to ``|r| <= 1e3`` first, which keeps the cancellation
+    between the two roots below ``1e3 eps`` (2e-13 in float64, 6e-5 in float32)."""
     x = (level - w) / k
     ex = jnp.exp(-jnp.abs(x))
     log_sig = jnp.minimum(x, 0.0) - jnp.log1p(ex)  # log_sigmoid(x)
@@ -253,14 +255,11 @@ def _reach_pieces(w, c, dt, level, k):
     den_safe = jnp.where(ok, den, 1.0)
     ratio = jnp.where(ok, (level - w[:-1]) / den_safe, 0.0)
     r = jnp.clip(ratio, -1e3, 1e3)
-    a, b = r / k, (r - 1.0) / k
-    ea, eb = jnp.exp(-jnp.abs(a)), jnp.exp(-jnp.abs(b))
-    sp_a = jnp.maximum(a, 0.0) + jnp.log1p(ea)
-    sp_b = jnp.maximum(b, 0.0) + jnp.log1p(eb)
-    frac = k * (sp_a - sp_b)
+    qa, qb = jnp.sqrt(r * r + k * k), jnp.sqrt((r - 1.0) * (r - 1.0) + k * k)
+    frac = 0.5 * (1.0 + qa - qb)
     dtb = _bcast(dt, frac)
     value = jnp.sum(dtb * (S[1:] + (S[:-1] - S[1:]) * frac), axis=0)
-    return value, (x, ex, log_sig, S, ok, den_safe, ratio, a, b, ea, eb, sp_a, sp_b, frac, dtb)
+    return value, (x, ex, log_sig, S, ok, den_safe, ratio, r, qa, qb, frac, dtb)
 
 
 @jax.custom_jvp
@@ -276,7 +275,7 @@ def _reach_jvp(primals, tangents):
     tangent is a sum of products with it (its transpose, the backward pass, is a product).
     ``value = sum_n dt_n ((1 - f_n) S_{n+1} + f_n S_n)`` with ``S = exp(cumsum(c log_sig))``."""
     w, c, dt, level, k = primals
-    value, (x, ex, log_sig, S, ok, den_safe, ratio, a, b, ea, eb, sp_a, sp_b, frac,
+    value, (x, ex, log_sig, S, ok, den_safe, ratio, r, qa, qb, frac,
             dtb) = _reach_pieces(w, c, dt, level, k)
     zeros = jnp.zeros_like(value[None])
     # d value / d S_j, then through S = exp(L) and the cumulative sum L = cumsum(c log_sig)
@@ -285,12 +284,10 @@ def _reach_jvp(primals, tangents):
     R = jax.lax.cumsum(g_S * S, axis=0, reverse=True)  # d value / d L summed forward
     cb = _bcast(c, w)
     g_x = cb * R * jnp.where(x >= 0, ex, 1.0) / (1.0 + ex)  # times sigmoid(-x)
-    # d value / d f_n, then through f = k (softplus(a) - softplus(b)), a = r/k, b = (r-1)/k
+    # d value / d f_n, then through f = (1 + qa - qb) / 2, qa = |(r, k)|, qb = |(r - 1, k)|
     g_f = dtb * (S[:-1] - S[1:])
     inside = ok & (jnp.abs(ratio) <= 1e3)  # jnp.clip and the den == 0 guard pass nothing
-    sig_a = jnp.where(a >= 0, 1.0, ea) / (1.0 + ea)
-    sig_b = jnp.where(b >= 0, 1.0, eb) / (1.0 + eb)
-    g_r = jnp.where(inside, g_f * (sig_a - sig_b), 0.0)
+    g_r = jnp.where(inside, 0.5 * g_f * (r / qa - (r - 1.0) / qb), 0.0)
     w_dot, c_dot, dt_dot, level_dot, k_dot = tangents
     out = jnp.zeros_like(value)
     if not isinstance(w_dot, SymbolicZero):
@@ -308,7 +305,7 @@ def _reach_jvp(primals, tangents):
         out = out + g_level * level_dot
     if not isinstance(k_dot, SymbolicZero):
         g_k = (-jnp.sum(g_x * x, axis=0) / k
-               + jnp.sum(g_f * ((sp_a - sp_b) - (a * sig_a - b * sig_b)), axis=0))
+               + jnp.sum(g_f * (0.5 * k) * (1.0 / qa - 1.0 / qb), axis=0))
         out = out + g_k * k_dot
     return value, out
 

@@ -66,7 +66,10 @@ def test_surrogate_loss_gradient_matches_finite_differences(compiled, start):
     # Perturb the paper's weights so that no symmetry makes a gradient entry vanish.
     theta = theta_of(start) + np.random.default_rng(0).normal(0.0, 0.3, size=14)
     value, grad = value_and_grad(theta)
-    fd = five_point(loss, theta, h=1e-2)  # wide steps on log weights (D13)
+    # Wide steps on log weights (D13), but not 1e-2 here: the algebraic clip of D9 gives this
+    # loss larger fifth derivatives, and the stencil's truncation at 1e-2 reached 1.5e-4
+    # relative (5e-3: 2.8e-5; 1e-3: 7e-8, the forward noise still below it).
+    fd = five_point(loss, theta, h=5e-3)
     assert np.isfinite(value) and np.all(np.isfinite(grad))
     scale = np.max(np.abs(fd))
     err = np.abs(np.asarray(grad) - fd)

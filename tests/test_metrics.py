@@ -406,7 +406,8 @@ def test_first_reach_rule_matches_autodiff_of_its_own_formula():
     w[:, 2] = np.linspace(0.0, 0.2, T)  # never reaches the level
     args = tuple(jnp.asarray(a) for a in (w, c, dt, 0.5, 0.03))
     plain = jax.jit(lambda *a: _reach_pieces(*a)[0])
-    np.testing.assert_array_equal(_reach(*args), plain(*args))
+    # Both compiled: eager op-by-op evaluation rounds r * r + k * k without XLA's fused FMA.
+    np.testing.assert_array_equal(jax.jit(_reach)(*args), plain(*args))
     ones = jnp.ones(3)
     for i in range(5):
         ours = jax.jit(jax.grad(lambda *a: ones @ _reach(*a), argnums=i))(*args)
