@@ -239,6 +239,24 @@ def _validity(A: Array, B: Array, Q: Array, R: Array) -> Array:
     return finite & sym & psd & r_pd
 
 
+#: Near the rounding floor (relative residual below ``_NEAR_FLOOR`` times the refinement's
+#: 100 eps target) a Newton-Kleinman step must gain ``_FLOOR_GAIN`` to earn another; above it,
+#: a factor 2 (D13).
+_NEAR_FLOOR = 1e3
+_FLOOR_GAIN = 0.1
+_REFINE_PROGRESS = 0.5
+
+
+def _still_converging(res_new, res, target):
+    """Whether the refinement takes another step after one that took ``res`` to ``res_new``.
+    Quadratic convergence cuts the residual by orders of magnitude per step until it meets its
+    rounding floor; there a step changes it by a random factor of order one, so near the floor
+    a step that does not gain 10x has met it (a factor 2 would keep some members stepping at
+    random, and a batch runs as many steps as its slowest member: D13)."""
+    gain = jnp.where(res_new < _NEAR_FLOOR * target, _FLOOR_GAIN, _REFINE_PROGRESS)
+    return res_new < gain * res
+
+
 def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
     n = A.shape[0]
     dtype = A.dtype
@@ -254,10 +272,11 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
     # Newton-Kleinman refinement, A_cl^T dP + dP A_cl + F(P) = 0, until the relative residual
     # reaches ~100 eps, stops improving, or `refine` steps are spent. Quadratic convergence
     # cuts the residual by orders of magnitude per step until it meets its rounding floor;
-    # a step that does not halve it has met that floor, so the loop stops there (D13) and
-    # keeps the better of the two iterates. The floor is often above 100 eps: on the tuner's
-    # wheels it is ~1e-13, reached in one step (the second, not halving it, ends the loop),
-    # where the target alone ran all 4 steps. (A looser target, 1e-12, saved that second
+    # a step that does not halve it (near the floor: gain 10x, _still_converging) has met
+    # that floor, so the loop stops there (D13) and keeps the better of the two iterates. The
+    # floor is often above 100 eps: on the tuner's wheels it is ~1e-13, reached in one step
+    # (the second, gaining less than 10x, ends the loop), where the target alone ran all 4
+    # steps. (A looser target, 1e-12, saved that second
     # step but left P short of its floor, and a vmapped design then differed from a looped
     # one by 1e-12 instead of by rounding: D13.)
     target = 100 * jnp.finfo(dtype).eps
@@ -275,7 +294,7 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
         P_new = P + 0.5 * (dP + dP.T)
         res_new = relative_residual(P_new, A, B, Q, R)
         accept = hurwitz & (res_new < res)  # False for a NaN residual
-        go = hurwitz & (res_new < 0.5 * res)  # still converging
+        go = hurwitz & _still_converging(res_new, res, target)
         return (jnp.where(accept, P_new, P), hurwitz, k + 1, jnp.where(accept, res_new, res),
                 go)
 
@@ -422,7 +441,7 @@ def _care_forward_bm(A, B, Q, R, max_iter, refine, residual_tol):
         P_new = P + 0.5 * (dP + bm.tr(dP))
         res_new = _relative_residual_bm(P_new, A, B, Q, R)
         accept = hurwitz_new & (res_new < res)
-        go_new = hurwitz_new & (res_new < 0.5 * res)
+        go_new = hurwitz_new & _still_converging(res_new, res, target)
         return (jnp.where(on & accept, P_new, P), jnp.where(on, hurwitz_new, hurwitz),
                 k + on.astype(k.dtype), jnp.where(on & accept, res_new, res),
                 jnp.where(on, go_new, go))
