@@ -277,7 +277,7 @@ def bench_breakdown(batch: int, repeats: int):
     """Where jglocal's batched solve spends its time (tuner workload): the Hamiltonian sign
     iteration alone, the forward pass without refinement (its one Lyapunov solve is then the
     Hurwitz check), with at most 1 and 2 refinement steps, and the default (at most 4,
-    stopping at 1e-12 or where a step no longer halves the residual: D13). All in the
+    stopping at 100 eps or where a step stops converging: D13). All in the
     batch-minor layout that ``vmap(solve_care)`` runs, beside ``vmap`` of the one-problem
     code (the batch-major layout plain ``vmap`` would give; D13, "batch-minor")."""
     from jglocal import _batchminor as bm
