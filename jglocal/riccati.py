@@ -653,7 +653,12 @@ def solve_care(
     if is_concrete(A, B, Q, R):
         # Eager call: convert on the host. Four jnp conversions and casts would each be a
         # dispatch of their own, several times the cost of a 4x4 solve (batch-1 latency).
-        dtype = jnp.result_type(*(np.asarray(M) for M in (A, B, Q, R)), jnp.float32)
+        A, B, Q, R = (np.asarray(M) for M in (A, B, Q, R))
+        if A.dtype == B.dtype == Q.dtype == R.dtype and A.dtype in (np.float32, np.float64):
+            # One float dtype: what jnp.result_type would say, for 1 us instead of 20.
+            dtype = jax.dtypes.canonicalize_dtype(A.dtype)
+        else:
+            dtype = jnp.result_type(A, B, Q, R, jnp.float32)
         A, B, Q, R = (np.asarray(M, dtype=dtype) for M in (A, B, Q, R))
     else:
         A, B, Q, R = jnp.asarray(A), jnp.asarray(B), jnp.asarray(Q), jnp.asarray(R)
