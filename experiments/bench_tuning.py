@@ -504,10 +504,9 @@ def main(argv=None) -> int:
     s_break = args.breakdown_size if args.breakdown_size is not None else max(
         [S for S in sizes if S <= cap] or [min(sizes)])
     if s_break:
-        result["breakdown"] = breakdown(nominal, training_batch(nominal, s_break), params0, spec,
-                                        cfg, repeats)
-        result["training_bounds"] = bench_training_bounds(
-            nominal, training_batch(nominal, s_break), params0, cfg, repeats)
+        batch = training_batch(nominal, s_break)
+        result["breakdown"] = breakdown(nominal, batch, params0, spec, cfg, repeats)
+        result["training_bounds"] = bench_training_bounds(nominal, batch, params0, cfg, repeats)
     result["other_grids"] = {}
     for grid in grids[1:]:
         other = ObjectiveConfig(grid=grid)

@@ -82,15 +82,7 @@ def save_figure(fig, path: Path, dpi: int = 110) -> Path:
 
 def median_time(fn, repeats: int) -> float:
     """Median wall time (s) of ``repeats`` calls of ``fn`` (its result blocked on)."""
-    import jax
-
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - start)
-    times.sort()
-    return float(times[len(times) // 2])
+    return median_times({"fn": fn}, repeats)["fn"]
 
 
 def median_times(fns: dict, repeats: int) -> dict:

@@ -276,9 +276,9 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
     # that floor, so the loop stops there (D13) and keeps the better of the two iterates. The
     # floor is often above 100 eps: on the tuner's wheels it is ~1e-13, reached in one step
     # (the second, gaining less than 10x, ends the loop), where the target alone ran all 4
-    # steps. (A looser target, 1e-12, saved that second
-    # step but left P short of its floor, and a vmapped design then differed from a looped
-    # one by 1e-12 instead of by rounding: D13.)
+    # steps. (A looser target, 1e-12, saved that second step but left P short of its floor,
+    # and a vmapped design then differed from a looped one by 1e-12 instead of by rounding:
+    # D13.)
     target = 100 * jnp.finfo(dtype).eps
 
     def refine_cond(state):
