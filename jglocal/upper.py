@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -110,17 +111,34 @@ def slip_reference(f: Array, F_N: Array, coeffs: friction.Burckhardt,
                    iterations: int = 12) -> Array:
     """``[N]`` slip that makes ``F_N mu(lambda) = f`` on the rising branch (sign-aware).
 
-    ``|f|`` above the curve's peak maps to the peak slip; ``F_N = 0`` maps to 0.
+    ``|f|`` above the curve's peak maps to the peak slip (from below, to within 0.1 %: at the
+    peak ``mu' = 0`` and Newton converges only linearly); ``F_N = 0`` maps to 0.
+
+    Differentiated implicitly (D14): the first ``iterations - 1`` Newton steps run without
+    derivatives and only the last is differentiated, with its starting point held. At a root
+    of ``g = mu(lambda) - |f| / F_N`` that step's derivative is the implicit function theorem's,
+    ``d lambda = -dg / g'``, which autodiff through every step also converges to; the value is
+    the same ``iterations``-step Newton either way, and reverse mode no longer keeps and
+    retraces the other steps.
     """
     lam_peak = friction.peak_slip(coeffs)
     mu_peak = friction.mu(coeffs, lam_peak)
     target = jnp.clip(jnp.abs(f) / jnp.maximum(F_N, 1e-9), 0.0, mu_peak)
-    lam = target / jnp.maximum(friction.dmu(coeffs, 0.0), 1e-9)
-    lam = jnp.clip(lam, 0.0, lam_peak)
-    for _ in range(iterations):  # mu is concave on [0, peak]: Newton from the tangent converges
+
+    def step(lam, target, coeffs, lam_peak):
         g = friction.mu(coeffs, lam) - target
         slope = jnp.maximum(friction.dmu(coeffs, lam), 1e-6)
-        lam = jnp.clip(lam - g / slope, 0.0, lam_peak)
+        return jnp.clip(lam - g / slope, 0.0, lam_peak)
+
+    held = jax.lax.stop_gradient((target, coeffs, lam_peak))
+    lam = held[0] / jnp.maximum(friction.dmu(held[1], 0.0), 1e-9)
+    lam = jnp.clip(lam, 0.0, held[2])
+    for _ in range(iterations - 1):  # mu is concave on [0, peak]: Newton from the tangent
+        lam = step(lam, *held)  # converges
+    if iterations > 0:
+        lam = step(lam, target, coeffs, lam_peak)
+    else:  # no Newton step: the tangent's slip, differentiated as it is
+        lam = jnp.clip(target / jnp.maximum(friction.dmu(coeffs, 0.0), 1e-9), 0.0, lam_peak)
     return jnp.sign(f) * jnp.where(F_N > 0, lam, 0.0)
 
 

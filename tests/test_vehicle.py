@@ -587,6 +587,55 @@ def test_slip_ratio_is_bounded_and_zero_only_when_rolling():
         np.asarray(vehicle.slip_ratio(jnp.asarray(v_t), jnp.asarray(v_t), CHASSIS.v_eps)), 0.0)
 
 
+@pytest.mark.parametrize("surface", ["dry_concrete", "wet_asphalt", "ice"])
+def test_slip_reference_solves_the_curve_and_differentiates_implicitly(surface):
+    """upper.slip_reference (D14): F_N mu(lambda*) = f on the rising branch, the peak slip above
+    the peak, 0 without load; its derivative is the implicit function theorem's
+    d lambda* / d f = 1 / (F_N mu'(lambda*)), agrees with central differences and with autodiff
+    through every Newton step, although only the last step is differentiated."""
+    from jglocal import upper
+
+    coeffs = friction.surface(surface)
+    F_N = jnp.asarray([120.0, 80.0, 150.0, 0.0])
+    mu_peak = float(friction.mu(coeffs, friction.peak_slip(coeffs)))
+    f = jnp.asarray([0.6, -0.3, 0.05, 0.4]) * mu_peak * F_N.at[3].set(100.0)
+    lam = upper.slip_reference(f, F_N, coeffs)
+    residual = F_N[:3] * friction.mu(coeffs, lam[:3]) - f[:3]
+    assert float(jnp.max(jnp.abs(residual))) < 1e-12 * float(jnp.max(F_N))
+    assert float(lam[3]) == 0.0  # no load, no slip
+    above = upper.slip_reference(jnp.asarray([2.0, -2.0]) * mu_peak * F_N[:2], F_N[:2], coeffs)
+    # at the peak mu' = 0 and Newton converges linearly: 12 steps end within 0.1 % of it
+    np.testing.assert_allclose(above, [float(friction.peak_slip(coeffs)),
+                                       -float(friction.peak_slip(coeffs))], rtol=1e-3)
+    assert float(above[0]) <= float(friction.peak_slip(coeffs))  # never past it
+
+    def each(f):
+        return upper.slip_reference(f, F_N, coeffs)
+
+    jac = jnp.diagonal(jax.jacrev(each)(f))
+    implicit = 1.0 / (F_N[:3] * friction.dmu(coeffs, lam[:3]))
+    np.testing.assert_allclose(jac[:3], implicit, rtol=1e-10)
+    assert float(jac[3]) == 0.0
+    h = 1e-6 * float(jnp.max(jnp.abs(f)))
+    fd = jnp.asarray([(each(f.at[i].add(h))[i] - each(f.at[i].add(-h))[i]) / (2 * h)
+                      for i in range(3)])
+    np.testing.assert_allclose(jac[:3], fd, rtol=1e-6)
+
+    def every_step(f, iterations=12):  # the same Newton, every step differentiated
+        lam_peak = friction.peak_slip(coeffs)
+        target = jnp.clip(jnp.abs(f) / jnp.maximum(F_N, 1e-9), 0.0,
+                          friction.mu(coeffs, lam_peak))
+        lam = jnp.clip(target / jnp.maximum(friction.dmu(coeffs, 0.0), 1e-9), 0.0, lam_peak)
+        for _ in range(iterations):
+            lam = jnp.clip(lam - (friction.mu(coeffs, lam) - target)
+                           / jnp.maximum(friction.dmu(coeffs, lam), 1e-6), 0.0, lam_peak)
+        return jnp.sign(f) * jnp.where(F_N > 0, lam, 0.0)
+
+    np.testing.assert_array_equal(every_step(f), lam)  # the same value, to the last bit
+    np.testing.assert_allclose(jnp.diagonal(jax.jacrev(every_step)(f)), jac, rtol=1e-10,
+                               atol=0)
+
+
 def test_a_wheel_without_normal_load_transmits_no_force(controllers):
     """A lifted wheel (F_N = 0, allowed by check_road) transmits no force at any time and the
     run stays finite; with a controller that knows it, the other three wheels (which still
