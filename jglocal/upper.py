@@ -126,8 +126,12 @@ def slip_reference(f: Array, F_N: Array, coeffs: friction.Burckhardt,
     target = jnp.clip(jnp.abs(f) / jnp.maximum(F_N, 1e-9), 0.0, mu_peak)
 
     def step(lam, target, coeffs, lam_peak):
-        g = friction.mu(coeffs, lam) - target
-        slope = jnp.maximum(friction.dmu(coeffs, lam), 1e-6)
+        # friction.mu and friction.dmu at lam >= 0 (every iterate is clipped to [0, peak]),
+        # written out to share one exp: the same operations, so the same bits
+        c1, c2, c3 = (jnp.asarray(c) for c in coeffs)
+        e = jnp.exp(-c2 * lam)
+        g = (c1 * (1.0 - e) - c3 * lam) - target
+        slope = jnp.maximum(c1 * c2 * e - c3, 1e-6)
         return jnp.clip(lam - g / slope, 0.0, lam_peak)
 
     held = jax.lax.stop_gradient((target, coeffs, lam_peak))
