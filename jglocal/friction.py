@@ -29,6 +29,7 @@ __all__ = [
     "surface_names",
     "mu",
     "dmu",
+    "mu_and_slope_rising",
     "tangent",
     "Scenario",
     "scenario",
@@ -99,6 +100,16 @@ def dmu(coeffs: Burckhardt, lam: Array | float) -> Array:
     c1, c2, c3 = (jnp.asarray(c) for c in coeffs)
     a = jnp.abs(lam)
     return c1 * c2 * jnp.exp(-c2 * a) - c3
+
+
+def mu_and_slope_rising(coeffs: Burckhardt, lam: Array) -> tuple[Array, Array]:
+    """``(mu(lambda), dmu(lambda))`` for ``lambda >= 0``, sharing one ``exp(-c2 lambda)``:
+    the operations of :func:`mu` and :func:`dmu` there, so the same bits (each takes its own
+    exponential of a differently formed ``|lambda|``, which XLA does not merge). For Newton
+    iterations on the rising branch (:func:`jglocal.upper.slip_reference`, D14)."""
+    c1, c2, c3 = (jnp.asarray(c) for c in coeffs)
+    e = jnp.exp(-c2 * lam)
+    return c1 * (1.0 - e) - c3 * lam, c1 * c2 * e - c3
 
 
 def tangent(coeffs: Burckhardt, lam0: Array | float, F_N: Array | float) -> tuple[Array, Array]:

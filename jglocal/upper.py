@@ -125,24 +125,18 @@ def slip_reference(f: Array, F_N: Array, coeffs: friction.Burckhardt,
     mu_peak = friction.mu(coeffs, lam_peak)
     target = jnp.clip(jnp.abs(f) / jnp.maximum(F_N, 1e-9), 0.0, mu_peak)
 
-    def step(lam, target, coeffs, lam_peak):
-        # friction.mu and friction.dmu at lam >= 0 (every iterate is clipped to [0, peak]),
-        # written out to share one exp: the same operations, so the same bits
-        c1, c2, c3 = (jnp.asarray(c) for c in coeffs)
-        e = jnp.exp(-c2 * lam)
-        g = (c1 * (1.0 - e) - c3 * lam) - target
-        slope = jnp.maximum(c1 * c2 * e - c3, 1e-6)
-        return jnp.clip(lam - g / slope, 0.0, lam_peak)
+    def step(lam, target, coeffs, lam_peak):  # every iterate is clipped to [0, peak]
+        value, slope = friction.mu_and_slope_rising(coeffs, lam)
+        return jnp.clip(lam - (value - target) / jnp.maximum(slope, 1e-6), 0.0, lam_peak)
 
-    held = jax.lax.stop_gradient((target, coeffs, lam_peak))
-    lam = held[0] / jnp.maximum(friction.dmu(held[1], 0.0), 1e-9)
-    lam = jnp.clip(lam, 0.0, held[2])
-    for _ in range(iterations - 1):  # mu is concave on [0, peak]: Newton from the tangent
-        lam = step(lam, *held)  # converges
+    # Newton starts from the tangent at 0's slip (differentiated only without Newton steps)
+    lam = jnp.clip(target / jnp.maximum(friction.dmu(coeffs, 0.0), 1e-9), 0.0, lam_peak)
     if iterations > 0:
+        held = jax.lax.stop_gradient((lam, target, coeffs, lam_peak))
+        lam = held[0]
+        for _ in range(iterations - 1):  # mu is concave on [0, peak]: Newton converges
+            lam = step(lam, *held[1:])
         lam = step(lam, target, coeffs, lam_peak)
-    else:  # no Newton step: the tangent's slip, differentiated as it is
-        lam = jnp.clip(target / jnp.maximum(friction.dmu(coeffs, 0.0), 1e-9), 0.0, lam_peak)
     return jnp.sign(f) * jnp.where(F_N > 0, lam, 0.0)
 
 
