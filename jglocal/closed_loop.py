@@ -34,7 +34,15 @@ from jglocal.lower import (
     torque_command,
     wheel_coordinates,
 )
-from jglocal.params import Plant, Vehicle, Weights, check_plant, check_weights, is_concrete
+from jglocal.params import (
+    Plant,
+    Vehicle,
+    Weights,
+    check_plant,
+    check_weights,
+    is_concrete,
+    strong_floats,
+)
 from jglocal.rollout import rosenbrock2_step
 from jglocal.status import StatusFlags
 from jglocal.trajectory import Trajectory, check_trajectory, reference_at
@@ -449,17 +457,17 @@ def make_controller(weights: Weights, belief: Road, *, design_plant: Plant | Non
     default plant (D8) at the Sec. V operating point, omega_i = 20 rad/s, phi = phi_dot = 0).
     Raises if that design fails (:func:`jglocal.hlqr.design` names the wheel).
 
-    Python float leaves (of the weights, gains and plant) become float arrays, so that
-    controllers of the same shapes share one compiled simulation (a Python float is weakly
-    typed: mixing it with an array leaf would retrace)."""
+    Float leaves of the weights, gains and plant that are weakly typed (Python floats, or
+    arrays made from them such as ``jnp.full(shape, 10.0)``) become strongly typed float
+    arrays, so that controllers of the same shapes share one compiled simulation (a weak leaf
+    where another controller has a strong one retraces and recompiles it)."""
     from jglocal.hlqr import design
     from jglocal.params import default_plant
     from jglocal.upper import default_tracking
 
     design_plant = default_plant() if design_plant is None else design_plant
     d = design(design_plant, weights)
-    return jax.tree_util.tree_map(
-        lambda a: jnp.asarray(a, dtype=float) if isinstance(a, float) else a,
+    return strong_floats(
         Controller(tracking=default_tracking() if tracking is None else tracking,
                    gain=d.F, weights=weights, design_plant=design_plant,
                    torque_limit=jnp.asarray(torque_limit, dtype=float), belief=belief))

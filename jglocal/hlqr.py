@@ -40,7 +40,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from jglocal.linearize import LinearNetwork, block_diag, linearize
-from jglocal.params import Plant, Weights, check_plant, check_weights, is_concrete
+from jglocal.params import Plant, Weights, check_plant, check_weights, is_concrete, strong_floats
 from jglocal.riccati import STATUS_HINT, CareError, CareStatus, solve_care
 from jglocal.status import StatusFlags
 
@@ -219,7 +219,8 @@ def design(plant: Plant, weights: Weights, *, check: bool = True) -> HlqrDesign:
     """
     check_plant(plant)
     check_weights(weights, plant.num_wheels)
-    result = _design_jit(plant, weights)
+    # Python-float weights (the paper's r_g) and array ones share one compiled design.
+    result = _design_jit(*strong_floats((plant, weights)))
     if check and is_concrete(result):
         local = [int(v) for v in result.diagnostics.local_status]
         for i, code in enumerate(local):

@@ -45,6 +45,7 @@ __all__ = [
     "WHEEL_CLASSES",
     "static_normal_load",
     "is_concrete",
+    "strong_floats",
     "check_plant",
     "check_weights",
     "check_robot",
@@ -354,7 +355,7 @@ def paper_weights(name: str = "fig4", num_wheels: int = 4) -> Weights:
     q_odd, q_even = _PAPER_Q[name]
     scales = np.where(wheel_signs(num_wheels) < 0, q_odd, q_even)
     Q = jnp.asarray(scales[:, None, None] * np.eye(N_STATES))
-    R = jnp.full((num_wheels, N_INPUTS, N_INPUTS), 10.0)
+    R = jnp.full((num_wheels, N_INPUTS, N_INPUTS), 10.0, dtype=float)
     return Weights(Q=Q, R=R, r_g1=0.01, r_g2=0.01, r_pg1=0.01, r_pg2=0.01)
 
 
@@ -371,7 +372,7 @@ def vehicle_weights(q_force: float = 1e-2, q_slip: float = 1e4, R: float = 1.0,
     Q = np.diag([q_force, q_force, q_slip, q_slip])
     return Weights(
         Q=jnp.asarray(np.broadcast_to(Q, (num_wheels, N_STATES, N_STATES)).copy()),
-        R=jnp.full((num_wheels, N_INPUTS, N_INPUTS), float(R)),
+        R=jnp.full((num_wheels, N_INPUTS, N_INPUTS), float(R), dtype=float),
         r_g1=r_global, r_g2=r_global, r_pg1=r_global, r_pg2=r_global,
     )
 
@@ -384,6 +385,26 @@ def is_concrete(*trees) -> bool:
     """True when no leaf is a JAX tracer, i.e. values can be inspected in Python."""
     leaves = jax.tree_util.tree_leaves(trees)
     return not any(isinstance(x, jax.core.Tracer) for x in leaves)
+
+
+def _weak_float(x) -> bool:
+    return isinstance(x, float) or (getattr(x, "weak_type", False)
+                                    and jnp.issubdtype(jnp.result_type(x), jnp.floating))
+
+
+def strong_floats(tree):
+    """``tree`` with its weakly typed float leaves (Python floats, or arrays made from them
+    such as ``jnp.full(shape, 10.0)``) made strongly typed, in the float dtype that the tree's
+    float leaves promote to together (a float32 tree stays float32). Trees that differ only in
+    which leaves are weak then share one jit trace and one compilation instead of two."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    floats = [x for x in leaves if isinstance(x, float)
+              or jnp.issubdtype(jnp.result_type(x), jnp.floating)]
+    if not any(_weak_float(x) for x in floats):
+        return tree
+    dtype = jnp.result_type(*floats)
+    return jax.tree_util.tree_unflatten(
+        treedef, [jnp.asarray(x, dtype=dtype) if _weak_float(x) else x for x in leaves])
 
 
 def _shape(name: str, x, expected: tuple[int, ...]) -> None:

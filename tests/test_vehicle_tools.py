@@ -102,12 +102,45 @@ def hand_runs(setup):
             for road, belief in zip(roads, beliefs, strict=True)]
 
 
-def test_make_controller_has_no_python_float_leaves(setup):
-    """Python floats are weakly typed: mixed with array leaves they would retrace."""
+def _signature(tree):
+    return [(np.shape(x), jnp.result_type(x), bool(getattr(x, "weak_type", True)))
+            for x in jax.tree_util.tree_leaves(tree)]
+
+
+def test_make_controller_has_no_weakly_typed_leaves(setup, monkeypatch):
+    """Python floats and arrays made from them (``jnp.full(shape, 10.0)``) are weakly typed:
+    where another controller has a strong leaf they retrace the simulation and the design.
+    The paper's Fig. 4 weights (Python-float r_g) and the tuner's kind (arrays) reach the
+    compiled design with one signature and give controllers of one signature."""
+    from jglocal import hlqr
+
     ctrl = setup[3]
     leaves = jax.tree_util.tree_leaves(ctrl)
     assert leaves and all(hasattr(leaf, "dtype") for leaf in leaves)
+    assert not any(sig[2] for sig in _signature(ctrl))
     assert float(ctrl.weights.r_g1) == pytest.approx(0.01)
+    seen, compiled = [], hlqr._design_jit
+    monkeypatch.setattr(hlqr, "_design_jit", lambda *a: (seen.append(_signature(a)),
+                                                          compiled(*a))[1])
+    paper = params.paper_weights("fig4")
+    assert isinstance(paper.r_g1, float)  # as users write them
+    tuned = paper._replace(**{k: jnp.asarray(0.02, dtype=float) for k in ("r_g1", "r_g2", "r_pg1",
+                                                                          "r_pg2")})
+    controllers = [cl.make_controller(w, ctrl.belief) for w in (paper, tuned)]
+    assert len(seen) == 2 and seen[0] == seen[1]
+    assert _signature(controllers[0]) == _signature(controllers[1]) == _signature(ctrl)
+
+
+def test_strong_floats_keeps_the_trees_precision():
+    tree = {"a": 0.5, "b": jnp.full((2,), 3.0), "c": jnp.ones(2, jnp.float32), "n": 3}
+    out = params.strong_floats(tree)
+    assert [jnp.result_type(out[k]) for k in "abc"] == [jnp.float32] * 3  # promotes like + does
+    assert not any(out[k].weak_type for k in "abc") and out["n"] == 3
+    strong = {"x": jnp.ones(2)}
+    assert params.strong_floats(strong) is strong  # nothing weak: the tree itself
+    wide = params.strong_floats((0.5, jnp.full((2,), 3.0)))
+    assert [(x.dtype, x.weak_type) for x in wide] == [(jnp.float64, False)] * 2
+    np.testing.assert_array_equal(wide[1], [3.0, 3.0])
 
 
 def test_simulate_many_gives_each_scenario_its_belief(setup, hand_runs):
