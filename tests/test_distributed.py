@@ -418,3 +418,57 @@ if __name__ == "__main__":
     if len(sys.argv) != 5 or sys.argv[1] != "worker":
         sys.exit("usage: test_distributed.py worker HOST:PORT PROCESS_ID OUT")
     sys.exit(worker(sys.argv[2], int(sys.argv[3]), Path(sys.argv[4])))
+
+
+# ------------------------------------------------------------- several CPU devices, one pool
+def test_configure_widens_the_cpu_pool_for_several_devices(monkeypatch):
+    """With N forced CPU devices, runtime.configure sizes the XLA CPU pool to the usable cores
+    plus N (PJRT_NPROC), so that N devices' batched LAPACK kernels cannot take every pool
+    thread while waiting for their own tasks (D18); a user's setting is kept, and one device
+    keeps XLA's default."""
+    from jglocal import runtime
+
+    cores = len(os.sched_getaffinity(0))
+    monkeypatch.setenv(runtime.CPU_POOL_ENV, "")  # restored (to unset) after the test
+    for flags, preset, expected in (
+            ("--xla_force_host_platform_device_count=3", None, str(cores + 3)),
+            ("--foo --xla_force_host_platform_device_count=2", "7", "7"),
+            ("", None, None), ("--xla_force_host_platform_device_count=1", None, None)):
+        monkeypatch.setenv("XLA_FLAGS", flags)
+        if preset is None:
+            monkeypatch.delenv(runtime.CPU_POOL_ENV, raising=False)
+        else:
+            monkeypatch.setenv(runtime.CPU_POOL_ENV, preset)
+        runtime.configure()
+        assert os.environ.get(runtime.CPU_POOL_ENV) == expected, flags
+        assert runtime.CPU_SCHEDULER_FLAG in os.environ["XLA_FLAGS"]
+    assert runtime.cpu_devices_requested("--xla_force_host_platform_device_count=4 -x") == 4
+    assert runtime.cpu_devices_requested("--xla_force_host_platform_device_count=oops") == 1
+
+
+@pytest.mark.heavy
+def test_two_cpu_devices_finish_a_large_sharded_batch(tmp_path):
+    """The hang D18 records: a Monte Carlo of 512 scenarios sharded over 2 CPU devices of one
+    process (256 each, where the time step's batched LU runs on the pool) never returned on a
+    2-core machine with XLA's default pool; the entry point's runtime.configure widens it. The
+    run must finish and report its 2 devices; the process group is killed on every path."""
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
+             if not f.startswith("--xla_force_host_platform_device_count")]
+    env = {k: v for k, v in os.environ.items() if k != "PJRT_NPROC"}
+    env.update(XLA_FLAGS=" ".join([*flags, "--xla_force_host_platform_device_count=2"]),
+               JAX_PLATFORMS="cpu", MPLBACKEND="Agg")
+    argv = [sys.executable, str(ROOT / "experiments" / "monte_carlo.py"), "--out",
+            str(tmp_path / "mc"), "--count", "512", "--chunk", "512", "--time-scale", "0.3",
+            "--belief", "true"]
+    proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    try:
+        output, _ = proc.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        _kill([proc])
+        output, _ = proc.communicate()
+        pytest.fail(f"the 2-device Monte Carlo did not finish in 240 s:\n{output[-3000:]}")
+    finally:
+        _kill([proc])
+    assert proc.returncode == 0, output[-3000:]
+    assert "512 scenarios, sharded over 2 devices" in output
