@@ -414,12 +414,6 @@ def test_entry_points_refuse_bad_settings(tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "mc").exists()
 
 
-if __name__ == "__main__":
-    if len(sys.argv) != 5 or sys.argv[1] != "worker":
-        sys.exit("usage: test_distributed.py worker HOST:PORT PROCESS_ID OUT")
-    sys.exit(worker(sys.argv[2], int(sys.argv[3]), Path(sys.argv[4])))
-
-
 # ------------------------------------------------------------- several CPU devices, one pool
 def test_configure_widens_the_cpu_pool_for_several_devices(monkeypatch):
     """With N forced CPU devices, runtime.configure sizes the XLA CPU pool to the usable cores
@@ -449,7 +443,7 @@ def test_configure_widens_the_cpu_pool_for_several_devices(monkeypatch):
 @pytest.mark.heavy
 def test_two_cpu_devices_finish_a_large_sharded_batch(tmp_path):
     """The hang D18 records: a Monte Carlo of 512 scenarios sharded over 2 CPU devices of one
-    process (256 each, where the time step's batched LU runs on the pool) never returned on a
+    process (256 each: the time step's batched LAPACK kernels run on the pool) never returned on a
     2-core machine with XLA's default pool; the entry point's runtime.configure widens it. The
     run must finish and report its 2 devices; the process group is killed on every path."""
     flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
@@ -472,3 +466,10 @@ def test_two_cpu_devices_finish_a_large_sharded_batch(tmp_path):
         _kill([proc])
     assert proc.returncode == 0, output[-3000:]
     assert "512 scenarios, sharded over 2 devices" in output
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 5 or sys.argv[1] != "worker":
+        sys.exit("usage: test_distributed.py worker HOST:PORT PROCESS_ID OUT")
+    sys.exit(worker(sys.argv[2], int(sys.argv[3]), Path(sys.argv[4])))
+
