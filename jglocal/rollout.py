@@ -289,10 +289,13 @@ def _ros2_structured_bwd(f, g, f_idx, g_idx, res, c):
     # gamma dt (u1 . J k1 + u2 . J k2), two Jacobian-vector products differentiated once.
     dt_bar = dt_bar + gamma * (jnp.dot(u1, Jk1) + jnp.dot(u2, Jk2))
 
+    # Both directions in one vmapped JVP: one trace of g and half as many (twice as wide)
+    # operations as two JVPs, which on small batches is what XLA's CPU time goes by (D14).
+    directions, weights = jnp.stack([k1, k2]), jnp.stack([u1, u2])
+
     def curvature(z, *gcs):
-        def jv(k):
-            return jax.jvp(lambda w: g(w, *gcs), (z,), (k,))[1]
-        return (gamma * dt) * (jnp.dot(u1, jv(k1)) + jnp.dot(u2, jv(k2)))
+        jk = jax.vmap(lambda k: jax.jvp(lambda w: g(w, *gcs), (z,), (k,))[1])(directions)
+        return (gamma * dt) * jnp.sum(weights * jk)
 
     _, pull_j = jax.vjp(curvature, x, *gc)
     x_bar_j, *gc_bar = pull_j(jnp.ones((), x.dtype))
