@@ -18,6 +18,14 @@ decompositions) split a large batch into tasks on that pool and wait for them fr
 thread, so N devices running such kernels at once on a pool of N threads wait for each other
 forever (docs/design.md#D18: a Monte Carlo of 512 scenarios over 2 devices of a 2-core
 machine hung every time; with a pool of 4 it ran in 16.5 s).
+
+``configure(cpu_devices=...)`` splits the CPU into several JAX devices itself, before the
+backend starts: ``"auto"`` one per usable core (:func:`auto_cpu_devices`; a count the user
+asked for in ``XLA_FLAGS`` or ``jax_num_cpu_devices`` is kept), an integer that many. A
+program sharded over them (the tuner's scenario batch) then runs one part per core:
+docs/design.md#D18 "One device per core" has the measurements. ``tune-gains`` does it by
+default (``--cpu-devices``); library code never does it on import, and without the argument
+:func:`configure` leaves the device count alone.
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ import os
 import jax
 
 __all__ = ["configure", "plain_warnings", "CPU_SCHEDULER_FLAG", "CPU_POOL_ENV",
-           "cpu_devices_requested"]
+           "cpu_devices_requested", "auto_cpu_devices", "parse_cpu_devices"]
 
 CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 #: The XLA CPU client's intra-op thread pool size, read when the CPU backend starts.
@@ -43,9 +51,13 @@ def _usable_cores() -> int:
 
 
 def cpu_devices_requested(xla_flags: str | None = None) -> int:
-    """The number of CPU devices the CPU backend will create in this process: the larger of
-    ``--xla_force_host_platform_device_count`` in ``xla_flags`` (default: ``XLA_FLAGS``) and
-    ``jax_num_cpu_devices`` (1 when neither asks for more)."""
+    """The number of CPU devices the CPU backend will create in this process:
+    ``jax_num_cpu_devices`` when it is set (JAX passes it to the CPU client, which then ignores
+    the flag), else ``--xla_force_host_platform_device_count`` in ``xla_flags`` (default:
+    ``XLA_FLAGS``), else 1."""
+    configured = int(getattr(jax.config, "jax_num_cpu_devices", -1))
+    if configured >= 1:
+        return configured
     flags = os.environ.get("XLA_FLAGS", "") if xla_flags is None else xla_flags
     count = 1
     for flag in flags.split():
@@ -54,12 +66,57 @@ def cpu_devices_requested(xla_flags: str | None = None) -> int:
                 count = int(flag[len(_FORCE_DEVICES):])
             except ValueError:
                 pass  # XLA reports a malformed flag itself
-    return max(count, int(getattr(jax.config, "jax_num_cpu_devices", -1)), 1)
+    return max(count, 1)
 
 
-def configure(*, x64: bool = True, cpu_scheduler_workaround: bool = True) -> None:
+def auto_cpu_devices() -> int:
+    """What ``cpu_devices="auto"`` asks for: the count already requested when it is more than
+    one (``XLA_FLAGS`` or ``jax_num_cpu_devices``: the user's choice wins), else one device
+    per usable core."""
+    requested = cpu_devices_requested()
+    return requested if requested > 1 else _usable_cores()
+
+
+def parse_cpu_devices(text: str) -> int | str:
+    """``"auto"`` or a positive integer, from a command-line value; ``ValueError`` otherwise."""
+    if text == "auto":
+        return text
+    try:
+        count = int(text)
+    except ValueError:
+        count = 0
+    if count < 1:
+        raise ValueError(f"cpu devices must be 'auto' or a positive integer, got {text!r}")
+    return count
+
+
+def _set_cpu_devices(cpu_devices: int | str) -> None:
+    wanted = auto_cpu_devices() if cpu_devices == "auto" else cpu_devices
+    if isinstance(wanted, bool) or not isinstance(wanted, int) or wanted < 1:
+        raise ValueError(f"configure: cpu_devices must be 'auto' or a positive integer, got "
+                         f"{cpu_devices!r}")
+    try:
+        jax.config.update("jax_num_cpu_devices", wanted)
+    except RuntimeError:  # the backend has started: its device count is fixed
+        if cpu_devices == "auto":
+            return  # e.g. a CLI's main() called from a running session: keep what it has
+        have = len(jax.devices("cpu"))
+        if have != wanted:
+            raise RuntimeError(
+                f"configure: cpu_devices = {wanted} asked for after JAX's CPU backend started "
+                f"with {have} device(s); set it before the first JAX computation") from None
+
+
+def configure(*, x64: bool = True, cpu_scheduler_workaround: bool = True,
+              cpu_devices: int | str | None = None) -> None:
     """Enable float64 and (optionally) the XLA CPU workarounds for this process: the scheduler
-    flag, and with several CPU devices a pool wide enough for them (module docstring)."""
+    flag, and with several CPU devices a pool wide enough for them (module docstring).
+    ``cpu_devices``: ``None`` leaves the CPU device count alone; ``"auto"`` (one per usable
+    core unless the user asked for a count) or an integer sets it before the backend starts
+    (``"auto"`` after that is a no-op; an integer that differs from the running backend's is a
+    ``RuntimeError``)."""
+    if cpu_devices is not None:
+        _set_cpu_devices(cpu_devices)
     if cpu_scheduler_workaround:
         flags = os.environ.get("XLA_FLAGS", "")
         if CPU_SCHEDULER_FLAG.split("=")[0] not in flags:

@@ -30,3 +30,10 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # before JAX is imported: it 
 from jglocal import runtime  # noqa: E402
 
 runtime.configure()
+
+import jax  # noqa: E402
+
+# Start the backend now, with its one CPU device: a CLI's main() that a test calls in this
+# process (tune-gains splits the CPU per core by default, D18) then keeps this session's device
+# count instead of fixing it for every test that runs after it in this worker.
+jax.devices()

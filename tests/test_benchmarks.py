@@ -89,6 +89,28 @@ def test_bench_tuning_quick(tmp_path):
     assert "as tune-gains trains" in proc.stdout
 
 
+@pytest.mark.heavy
+def test_bench_devices_quick(tmp_path):
+    """The one-device-per-core benchmark compiles the tuner's step on one device and sharded
+    over two, in one process, and both give the same loss (to summation order)."""
+    proc = run_script("bench_devices.py", "--quick", "--devices", "2", "--out", str(tmp_path))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    result = json.loads((tmp_path / "bench_devices.json").read_text())
+    assert result["devices"] == 2 and result["sharded_over"] == 2
+    assert result["objective"] == "section5" and result["scenarios"] == 8
+    one, split = result["rows"]
+    assert (one["program"], split["program"]) == ("one device", "2 devices")
+    assert math.isfinite(one["loss"]) and split["loss"] == pytest.approx(one["loss"], rel=1e-12)
+    assert result["loss_relative_difference"] <= 1e-12
+    for r in (one, split):
+        assert r["step_s"] > 0 and r["compile_s"] > 0 and r["cpu_per_wall"] > 0
+    assert result["speedup"] == pytest.approx(one["step_s"] / split["step_s"])
+    assert "speed-up of 2 devices" in proc.stdout
+    # one device has nothing to compare, and says so
+    proc = run_script("bench_devices.py", "--quick", "--devices", "1", "--out", str(tmp_path))
+    assert proc.returncode == 2 and "nothing to compare" in proc.stderr
+
+
 def test_median_times_interleaves_the_calls_it_compares():
     """Benchmarks compare medians of interleaved calls (the machine's speed drifts within a
     run): one call of each function in turn, and each median from its own calls."""

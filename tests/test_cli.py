@@ -541,6 +541,13 @@ def test_sigint_writes_a_checkpoint_and_says_how_to_resume(interrupted_process):
     assert run.signalled_at is not None, f"no 3 steps seen before the deadline:\n{stderr[-3000:]}"
     assert run.proc.returncode == 130, stderr[-3000:]
     assert f"tune-gains --resume {run.out}" in stderr
+    # By default a tune-gains process splits the CPU into one device per core (D18) and
+    # shards its 4 training scenarios over as many as divide them; the checkpoint such a run
+    # wrote loads below in this one-device session.
+    cores = len(os.sched_getaffinity(0))
+    used = max(k for k in range(1, cores + 1) if run.cfg.scenarios.count % k == 0)
+    shown = str(used) if used == cores else f"{used} of {cores}"
+    assert f"seed 0, {shown} cpu device(s) ->" in stderr, stderr[:2000]
     assert temporaries(run.out) == []
     assert not (run.out / "gains.json").exists()
     # The checkpoint loads, with the run's config, and is consistent: as many history rows as

@@ -440,6 +440,71 @@ def test_configure_widens_the_cpu_pool_for_several_devices(monkeypatch):
     assert runtime.cpu_devices_requested("--xla_force_host_platform_device_count=oops") == 1
 
 
+def _devices_in_a_fresh_process(code: str, xla_flags: str = "") -> list[str]:
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("XLA_FLAGS", "PJRT_NPROC", "JAX_NUM_CPU_DEVICES")}
+    env.update(JAX_PLATFORMS="cpu", **({"XLA_FLAGS": xla_flags} if xla_flags else {}))
+    out = subprocess.run([sys.executable, "-c", "import os\nfrom jglocal import runtime\n"
+                          + code + "\nimport jax\nprint(len(jax.devices()), "
+                          "os.environ.get('PJRT_NPROC'))"],
+                         env=env, capture_output=True, text=True, timeout=120, check=True)
+    return out.stdout.split()
+
+
+def test_configure_splits_the_cpu_into_one_device_per_core():
+    """runtime.configure(cpu_devices=...) in a process whose backend has not started: "auto"
+    gives one device per usable core (and the widened pool of D18), a count in XLA_FLAGS is the
+    user's and wins over "auto", an integer is taken as given (over XLA_FLAGS too, as JAX
+    itself does), and no argument leaves one device."""
+    cores = len(os.sched_getaffinity(0))
+    pool = str(2 * cores) if cores > 1 else "None"
+    assert _devices_in_a_fresh_process("runtime.configure(cpu_devices='auto')") == [
+        str(cores), pool]
+    assert _devices_in_a_fresh_process("runtime.configure()") == ["1", "None"]
+    forced = "--xla_force_host_platform_device_count=3"
+    assert _devices_in_a_fresh_process("runtime.configure(cpu_devices='auto')", forced) == [
+        "3", str(cores + 3)]
+    assert _devices_in_a_fresh_process("runtime.configure(cpu_devices=1)", forced) == [
+        "1", "None"]
+
+
+def test_cpu_device_settings_are_checked():
+    """In a session whose backend has started, "auto" keeps its devices (a CLI's main() called
+    from a notebook or a test), the same count is accepted, another count is an error that says
+    why; the command-line value is "auto" or a positive integer."""
+    import jax
+
+    from jglocal import runtime
+
+    have = len(jax.devices("cpu"))
+    runtime.configure(cpu_devices="auto")
+    runtime.configure(cpu_devices=have)
+    assert len(jax.devices("cpu")) == have
+    with pytest.raises(RuntimeError, match=f"cpu_devices = {have + 1} asked for after JAX's "
+                       f"CPU backend started with {have} device"):
+        runtime.configure(cpu_devices=have + 1)
+    with pytest.raises(ValueError, match="cpu_devices must be 'auto' or a positive integer"):
+        runtime.configure(cpu_devices=0)
+    assert runtime.parse_cpu_devices("auto") == "auto"
+    assert runtime.parse_cpu_devices("3") == 3
+    for bad in ("0", "-2", "two", ""):
+        with pytest.raises(ValueError, match="'auto' or a positive integer"):
+            runtime.parse_cpu_devices(bad)
+
+
+def test_training_scenarios_use_the_largest_device_count_that_divides_them():
+    """The tuner shards its training batch over every device when their number divides it,
+    else (one process) over the first k, k the largest divisor of the count not above the
+    device count."""
+    from tuning.scenarios import training_devices
+
+    devices = [f"d{i}" for i in range(4)]
+    for count, used in ((32, 4), (30, 3), (33, 3), (31, 1), (2, 2), (4, 4), (6, 3)):
+        assert training_devices(count, devices) == devices[:used], count
+    assert training_devices(33, devices[:2]) == devices[:1]
+    assert training_devices(5, devices[:1]) == devices[:1]
+
+
 @pytest.mark.heavy
 def test_two_cpu_devices_finish_a_large_sharded_batch(tmp_path):
     """The hang D18 records: a Monte Carlo of 512 scenarios sharded over 2 CPU devices of one

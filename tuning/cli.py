@@ -71,11 +71,23 @@ def build_parser() -> argparse.ArgumentParser:
                    "npz (controller.npz), at [export] control_rate_hz over [export] "
                    "wheel_speeds; repeat for both (gains.json always holds it)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--cpu-devices", type=_cpu_devices, default="auto", metavar="N|auto",
+                   help="split the CPU into N JAX devices, the training scenarios sharded over "
+                   "them (default auto: one per usable core, unless XLA_FLAGS or "
+                   "jax_num_cpu_devices asks for a count; 1: one device). Only where the CPU "
+                   "runs JAX: a GPU stays the default device")
     distributed.add_arguments(p)
     return p
 
 
 MARKER = ".tune-gains"  # written first into every output directory of a run
+
+
+def _cpu_devices(text: str):
+    try:
+        return runtime.parse_cpu_devices(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def check_out_dir(out: Path, *, resume: bool, force: bool) -> None:
@@ -150,7 +162,9 @@ def resolve_config(args):
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    runtime.configure()  # float64 and the XLA CPU workaround, before any computation
+    # float64, the XLA CPU workarounds and one CPU device per core (D18), before any
+    # computation; called from a running session, the session's devices are kept
+    runtime.configure(cpu_devices=args.cpu_devices)
     runtime.plain_warnings()
 
     from tuning.config import ConfigError
@@ -220,9 +234,12 @@ def run(cfg, out: Path, *, resume: bool = False, quiet: bool = False, callback=N
                 old.unlink(missing_ok=True)
         atomic_write_text(out / MARKER, "This directory was written by tune-gains.\n")
         atomic_write_text(out / "config.toml", dumps_toml(cfg))
+    from tuning.scenarios import training_devices
+
     hosts = f" on {jax.process_count()} processes" if jax.process_count() > 1 else ""
+    used, have = len(training_devices(cfg.scenarios.count)), len(jax.devices())
     say(f"tune-gains: {cfg.objective_kind} objective, {cfg.scenarios.count} scenarios, "
-        f"{cfg.steps} steps, seed {cfg.seed}, {len(jax.devices())} "
+        f"{cfg.steps} steps, seed {cfg.seed}, {used if used == have else f'{used} of {have}'} "
         f"{jax.devices()[0].platform} device(s){hosts} -> {out}")
     t0 = time.perf_counter()
     objective = objectives.build(cfg)

@@ -27,7 +27,7 @@ from jglocal.friction import Burckhardt, Scenario
 from tuning.config import DEFAULT_SURFACES
 
 __all__ = ["sample_scenarios", "stack_scenarios", "named_batch", "training_scenarios",
-           "heldout_scenarios", "shard_scenarios"]
+           "heldout_scenarios", "shard_scenarios", "training_devices"]
 
 
 def stack_scenarios(scenarios) -> Scenario:
@@ -105,12 +105,23 @@ def shard_scenarios(scenarios: Scenario, devices=None) -> Scenario:
     (:func:`jglocal.distributed.place`); the result is a global array."""
     from jglocal import distributed
 
-    devices = jax.devices() if devices is None else devices
-    count = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
+    devices = training_devices(jax.tree_util.tree_leaves(scenarios)[0].shape[0], devices)
     if len(devices) == 1:
         return scenarios
-    if count % len(devices):
-        where = (f" of {jax.process_count()} processes" if jax.process_count() > 1 else "")
-        raise ValueError(f"scenarios.count = {count} must be a multiple of the number of "
-                         f"devices ({len(devices)}{where}) to shard the scenario batch")
     return distributed.place(scenarios, distributed.scenario_mesh(devices))
+
+
+def training_devices(count: int, devices=None) -> list:
+    """The devices a batch of ``count`` training scenarios is sharded over: all of
+    ``devices`` (default ``jax.devices()``) when their number divides ``count``. In one
+    process, otherwise, the first ``k`` of them, ``k`` the largest divisor of ``count`` that is
+    not more than their number (33 scenarios on 2 CPU devices run on 1; 30 on 4 GPUs on 3);
+    on a cluster every process must take part, so there it is an error (D18)."""
+    devices = list(jax.devices() if devices is None else devices)
+    if count % len(devices) == 0:
+        return devices
+    if jax.process_count() > 1:
+        raise ValueError(f"scenarios.count = {count} must be a multiple of the number of "
+                         f"devices ({len(devices)} of {jax.process_count()} processes) to "
+                         "shard the scenario batch")
+    return devices[:max(k for k in range(1, len(devices) + 1) if count % k == 0)]
