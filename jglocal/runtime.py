@@ -26,16 +26,25 @@ program sharded over them (the tuner's scenario batch) then runs one part per co
 docs/design.md#D18 "One device per core" has the measurements. ``tune-gains`` does it by
 default (``--cpu-devices``); library code never does it on import, and without the argument
 :func:`configure` leaves the device count alone.
+
+``configure(compile_cache=DIR)`` keeps XLA's compiled programs in ``DIR`` (JAX's persistent
+compilation cache), so that a second run of the same computation loads them instead of
+compiling again; :func:`default_compile_cache` is where ``tune-gains`` keeps them. A cache
+directory the user set for JAX (``JAX_COMPILATION_CACHE_DIR``, ``jax_compilation_cache_dir``)
+is used as it is.
 """
 
 from __future__ import annotations
 
 import os
+import warnings
+from pathlib import Path
 
 import jax
 
 __all__ = ["configure", "plain_warnings", "CPU_SCHEDULER_FLAG", "CPU_POOL_ENV",
-           "cpu_devices_requested", "auto_cpu_devices", "parse_cpu_devices"]
+           "cpu_devices_requested", "auto_cpu_devices", "parse_cpu_devices", "COMPILE_CACHE_ENV",
+           "default_compile_cache"]
 
 CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 #: The XLA CPU client's intra-op thread pool size, read when the CPU backend starts.
@@ -107,16 +116,46 @@ def _set_cpu_devices(cpu_devices: int | str) -> None:
                 f"with {have} device(s); set it before the first JAX computation") from None
 
 
+#: Where ``tune-gains`` keeps compiled programs: a directory, or ``off``.
+COMPILE_CACHE_ENV = "JGLOCAL_COMPILE_CACHE"
+
+
+def default_compile_cache() -> Path | None:
+    """``$JGLOCAL_COMPILE_CACHE`` (``off``: none), else ``$XDG_CACHE_HOME/jglocal/xla``, else
+    ``~/.cache/jglocal/xla``."""
+    chosen = os.environ.get(COMPILE_CACHE_ENV, "").strip()
+    if chosen:
+        return None if chosen.lower() == "off" else Path(chosen).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME", "").strip()
+    return (Path(base) if base else Path.home() / ".cache") / "jglocal" / "xla"
+
+
+def _use_compile_cache(path) -> None:
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR") or jax.config.jax_compilation_cache_dir:
+        return  # the user's cache, as it is
+    path = Path(path).expanduser()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        warnings.warn(f"compile cache {path} is not usable ({err}); compiling without it",
+                      stacklevel=3)
+        return
+    jax.config.update("jax_compilation_cache_dir", str(path))
+
+
 def configure(*, x64: bool = True, cpu_scheduler_workaround: bool = True,
-              cpu_devices: int | str | None = None) -> None:
+              cpu_devices: int | str | None = None, compile_cache=None) -> None:
     """Enable float64 and (optionally) the XLA CPU workarounds for this process: the scheduler
     flag, and with several CPU devices a pool wide enough for them (module docstring).
     ``cpu_devices``: ``None`` leaves the CPU device count alone; ``"auto"`` (one per usable
     core unless the user asked for a count) or an integer sets it before the backend starts
     (``"auto"`` after that is a no-op; an integer that differs from the running backend's is a
-    ``RuntimeError``)."""
+    ``RuntimeError``). ``compile_cache``: a directory for JAX's persistent compilation cache
+    (created if need be; ``None``: no cache unless the user set one for JAX)."""
     if cpu_devices is not None:
         _set_cpu_devices(cpu_devices)
+    if compile_cache is not None:
+        _use_compile_cache(compile_cache)
     if cpu_scheduler_workaround:
         flags = os.environ.get("XLA_FLAGS", "")
         if CPU_SCHEDULER_FLAG.split("=")[0] not in flags:

@@ -662,3 +662,56 @@ def test_resume_cannot_change_the_run(tiny_run, capsys, argv, flag):
     assert flag in err and "resume" in err, err
     assert snapshot(tiny_run.out) == before
 
+
+
+def test_default_compile_cache_follows_the_environment(monkeypatch, tmp_path):
+    """tune-gains keeps compiled programs in $JGLOCAL_COMPILE_CACHE ("off": none), else under
+    $XDG_CACHE_HOME, else under ~/.cache."""
+    from jglocal import runtime
+
+    monkeypatch.delenv(runtime.COMPILE_CACHE_ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert runtime.default_compile_cache() == tmp_path / "xdg" / "jglocal" / "xla"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert runtime.default_compile_cache() == tmp_path / "home" / ".cache" / "jglocal" / "xla"
+    monkeypatch.setenv(runtime.COMPILE_CACHE_ENV, str(tmp_path / "mine"))
+    assert runtime.default_compile_cache() == tmp_path / "mine"
+    for off in ("off", "OFF", " off "):
+        monkeypatch.setenv(runtime.COMPILE_CACHE_ENV, off)
+        assert runtime.default_compile_cache() is None
+
+
+@pytest.mark.heavy
+def test_compile_cache_is_filled_once_and_changes_no_result(tmp_path):
+    """Two tune-gains processes with one --compile-cache: the first fills it, the second loads
+    every program from it (it writes no entry) and writes the same gains; with
+    --compile-cache off nothing is cached, and the gains are the same again."""
+    cfg = TunerConfig(steps=2, scenarios=ScenarioConfig(count=2, heldout=4))
+    (tmp_path / "config.toml").write_text(dumps_toml(cfg))
+    exe = shutil.which("tune-gains")
+    base = [exe] if exe else [sys.executable, "-m", "tuning.cli"]
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env.update(JAX_PLATFORMS="cpu", HOME=str(tmp_path / "home"))
+    env.pop("XDG_CACHE_HOME", None)
+    env.pop("JGLOCAL_COMPILE_CACHE", None)
+    cache = tmp_path / "cache"
+
+    def run(name, *flags):
+        proc = subprocess.run([*base, "--config", str(tmp_path / "config.toml"), "--quiet",
+                               "--out", str(tmp_path / name), *flags], env=env,
+                              capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return json.loads((tmp_path / name / "gains.json").read_text())
+
+    first = run("a", "--compile-cache", str(cache))
+    filled = sorted(p.name for p in cache.iterdir())
+    assert filled, "the first run cached nothing"
+    second = run("b", "--compile-cache", str(cache))
+    assert sorted(p.name for p in cache.iterdir()) == filled  # every program was a hit
+    off = run("c", "--compile-cache", "off")
+    assert not (tmp_path / "home" / ".cache" / "jglocal").exists()
+    for other in (second, off):
+        for key in ("tuned_weights", "heldout_summary", "controller"):
+            assert other[key] == first[key], key
+        assert other["training"]["best_loss"] == first["training"]["best_loss"]

@@ -76,6 +76,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "them (default auto: one per usable core, unless XLA_FLAGS or "
                    "jax_num_cpu_devices asks for a count; 1: one device). Only where the CPU "
                    "runs JAX: a GPU stays the default device")
+    p.add_argument("--compile-cache", metavar="DIR|off",
+                   help="keep compiled programs in DIR, so that a second run with the same "
+                   f"shapes skips most of its compilation (default ${runtime.COMPILE_CACHE_ENV}"
+                   ", else ~/.cache/jglocal/xla; off: none; JAX_COMPILATION_CACHE_DIR, if "
+                   "set, wins)")
     distributed.add_arguments(p)
     return p
 
@@ -162,9 +167,12 @@ def resolve_config(args):
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    # float64, the XLA CPU workarounds and one CPU device per core (D18), before any
-    # computation; called from a running session, the session's devices are kept
-    runtime.configure(cpu_devices=args.cpu_devices)
+    # float64, the XLA CPU workarounds, one CPU device per core (D18) and the compile cache,
+    # before any computation; called from a running session, the session's devices are kept
+    cache = args.compile_cache
+    cache = (runtime.default_compile_cache() if cache is None
+             else None if cache.strip().lower() == "off" else Path(cache))
+    runtime.configure(cpu_devices=args.cpu_devices, compile_cache=cache)
     runtime.plain_warnings()
 
     from tuning.config import ConfigError
