@@ -23,7 +23,7 @@ machine hung every time; with a pool of 4 it ran in 16.5 s).
 backend starts: ``"auto"`` one per usable core (:func:`auto_cpu_devices`; a count the user
 asked for in ``XLA_FLAGS`` or ``jax_num_cpu_devices`` is kept), an integer that many. A
 program sharded over them (the tuner's scenario batch) then runs one part per core:
-docs/design.md#D18 "One device per core" has the measurements. ``tune-gains`` does it by
+docs/design.md#D18 "One CPU device per core" has the measurements. ``tune-gains`` does it by
 default (``--cpu-devices``); library code never does it on import, and without the argument
 :func:`configure` leaves the device count alone.
 
