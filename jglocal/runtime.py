@@ -120,10 +120,11 @@ def _set_cpu_devices(cpu_devices: int | str) -> None:
 COMPILE_CACHE_ENV = "JGLOCAL_COMPILE_CACHE"
 
 
-def default_compile_cache() -> Path | None:
-    """``$JGLOCAL_COMPILE_CACHE`` (``off``: none), else ``$XDG_CACHE_HOME/jglocal/xla``, else
-    ``~/.cache/jglocal/xla``."""
-    chosen = os.environ.get(COMPILE_CACHE_ENV, "").strip()
+def default_compile_cache(choice: str | None = None) -> Path | None:
+    """The compile cache directory for ``choice`` (a directory, or ``off``: none); without
+    one, ``$JGLOCAL_COMPILE_CACHE`` (the same forms), else ``$XDG_CACHE_HOME/jglocal/xla``,
+    else ``~/.cache/jglocal/xla``."""
+    chosen = (os.environ.get(COMPILE_CACHE_ENV, "") if choice is None else choice).strip()
     if chosen:
         return None if chosen.lower() == "off" else Path(chosen).expanduser()
     base = os.environ.get("XDG_CACHE_HOME", "").strip()

@@ -680,6 +680,8 @@ def test_default_compile_cache_follows_the_environment(monkeypatch, tmp_path):
     for off in ("off", "OFF", " off "):
         monkeypatch.setenv(runtime.COMPILE_CACHE_ENV, off)
         assert runtime.default_compile_cache() is None
+        assert runtime.default_compile_cache(off) is None  # --compile-cache off
+    assert runtime.default_compile_cache(str(tmp_path / "flag")) == tmp_path / "flag"
 
 
 @pytest.mark.heavy

@@ -169,10 +169,8 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     # float64, the XLA CPU workarounds, one CPU device per core (D18) and the compile cache,
     # before any computation; called from a running session, the session's devices are kept
-    cache = args.compile_cache
-    cache = (runtime.default_compile_cache() if cache is None
-             else None if cache.strip().lower() == "off" else Path(cache))
-    runtime.configure(cpu_devices=args.cpu_devices, compile_cache=cache)
+    runtime.configure(cpu_devices=args.cpu_devices,
+                      compile_cache=runtime.default_compile_cache(args.compile_cache))
     runtime.plain_warnings()
 
     from tuning.config import ConfigError
