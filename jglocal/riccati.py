@@ -46,6 +46,7 @@ import numpy as np
 from jax import Array
 
 from jglocal import _batchminor as bm
+from jglocal import _care_siso as siso
 from jglocal import _lu
 from jglocal.params import is_concrete
 
@@ -257,7 +258,8 @@ def _still_converging(res_new, res, target):
     return res_new < gain * res
 
 
-def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
+def _care_sign(A, B, Q, R, max_iter, refine, residual_tol):
+    """The sign-function solve (module docstring, steps 1-2), one problem."""
     n = A.shape[0]
     dtype = A.dtype
     G = B @ _solve_r(R, B.T)
@@ -416,8 +418,8 @@ def _hamiltonian_bm(A, B, Q, R):
                                jnp.concatenate([-Q, -bm.tr(A)], axis=1)], axis=0)
 
 
-def _care_forward_bm(A, B, Q, R, max_iter, refine, residual_tol):
-    """:func:`_care_forward` on ``[n, n, b]`` arrays (the same steps and tests)."""
+def _care_sign_bm(A, B, Q, R, max_iter, refine, residual_tol):
+    """:func:`_care_sign` on ``[n, n, b]`` arrays (the same steps and tests)."""
     n, b = A.shape[0], A.shape[-1]
     dtype = A.dtype
     G, H = _hamiltonian_bm(A, B, Q, R)
@@ -459,10 +461,119 @@ def _care_forward_bm(A, B, Q, R, max_iter, refine, residual_tol):
                      residual_tol)
 
 
+# ---------------------------------------------------------------------------------------------
+# Single-input CAREs by the symmetric root locus (D13, "single-input path"; jglocal._care_siso):
+# the optimal poles from the return-difference equation, Ackermann's gain, then Newton-Kleinman
+# steps whose Lyapunov equations are solved directly. No sign iteration of the 2n x 2n
+# Hamiltonian, the cost of the solve above. A member that this path cannot certify (roots not
+# found, closed loop not certified Hurwitz, residual above _SISO_ACCEPT) is solved by the sign
+# function as well, and the better certified answer kept: the choice depends on the member
+# alone, never on the rest of its batch.
+
+#: A single-input answer with a relative residual at most this is kept without a sign-function
+#: solve. Below it the residual measures rounding, not the solution: on the wide benchmark batch
+#: the two paths' P agree to 2e-16 where their residuals differ 30x (5e-10 and 2e-11: D13).
+_SISO_ACCEPT = 1e-8
+
+
+def _siso_eligible(A, B, refine: int) -> bool:
+    """Static: one input, float64, at most :data:`_MINOR_MAX_N` states, refinement allowed
+    (``refine=0`` asks for the sign function's answer as it is)."""
+    return B.shape[1] == 1 and A.shape[0] <= _MINOR_MAX_N and A.dtype == jnp.float64 and (
+        refine >= 1)
+
+
+def _care_siso_bm(A, B, Q, R, max_iter, refine, residual_tol):
+    """Single-input CARE on ``[n, n, b]`` arrays; falls back per member (see above)."""
+    n, b = A.shape[0], A.shape[-1]
+    dtype = A.dtype
+    bvec, r = B[:, 0], R[0, 0]
+    eye = bm.eye(n, A)
+    valid = _validity_bm(A, B, Q, R)
+    gain, root_iters, roots_ok = siso.initial_gain(A, bvec, Q, r)
+
+    def newton_kleinman(k, C_of_k):
+        """Lyapunov solve for the closed loop of gain ``k`` with right-hand side ``C``, and
+        the certificate that the closed loop is Hurwitz (``A_k^T Y + Y A_k + I = 0``, Y > 0)."""
+        A_k = A - bvec[:, None] * k[None, :]
+        X, Y = siso.lyapunov_solve(A_k, [C_of_k, eye])
+        return X, bm.cholesky_ok(Y) & bm.all_finite(Y)
+
+    # The first step from the root-locus gain: P is that gain's cost.
+    P, hurwitz = newton_kleinman(gain, Q + r[None, None] * gain[:, None] * gain[None, :])
+    res = _relative_residual_bm(P, A, B, Q, R)
+    res = jnp.where(hurwitz & bm.all_finite(P), res, jnp.inf)
+    target = 100 * jnp.finfo(dtype).eps
+
+    def refining(k, res, go):
+        # The first step solved for P itself, so its rounding is relative to P; a step in the
+        # correction form (right-hand side F(P)) always follows while refinement is allowed.
+        # Stopping after the first step whenever it happened to reach the target let a batch
+        # member and the same problem alone stop at different steps (1e-13 apart, D13).
+        return (k < refine) & go & ((res > target) | (k == 1))
+
+    def refine_body(state):
+        P, hurwitz, k, res, go = state
+        on = refining(k, res, go)
+        dP, hurwitz_new = newton_kleinman(bm.mm(bm.tr(bvec[:, None]), P)[0] / r[None],
+                                          _care_residual_bm(P, A, B, Q, R))
+        P_new = P + dP
+        res_new = _relative_residual_bm(P_new, A, B, Q, R)
+        # Near the floor the residual is rounding: it cannot tell the first step's P from the
+        # correction's, which is the more accurate (its rounding is relative to dP), and
+        # comparing them let a member and the same problem alone keep different iterates
+        # (1.6e-12 apart on a random system whose residuals were 1e-15 and 6e-15). So the
+        # first correction is kept whenever its residual is near the floor.
+        accept = hurwitz_new & ((res_new < res) | (
+            (k == 1) & (res_new < _NEAR_FLOOR * target)))
+        # The root-locus gain starts Newton-Kleinman in its quadratic phase: a step that
+        # gains less than 10x has met the rounding floor, and so has a residual within
+        # _NEAR_FLOOR of the target (where the sign function's refinement, whose start may be
+        # far off, asks for a gain of 10x: D13).
+        go_new = hurwitz_new & (res_new < _FLOOR_GAIN * res) & (res_new > _NEAR_FLOOR * target)
+        return (jnp.where(on & accept, P_new, P), jnp.where(on, hurwitz_new, hurwitz),
+                k + on.astype(k.dtype), jnp.where(on & accept, res_new, res),
+                jnp.where(on, go_new, go))
+
+    P, hurwitz, _, res, _ = jax.lax.while_loop(
+        lambda s: jnp.any(refining(s[2], s[3], s[4])), refine_body,
+        (P, hurwitz, jnp.ones(b, jnp.int32), res, hurwitz))
+    stabilizing = hurwitz & bm.all_finite(P)
+    fast = _solution(P, root_iters, valid, roots_ok, stabilizing, res, residual_tol)
+    fast_ok = fast.status == CareStatus.OK
+    need = valid & ~(fast_ok & (res <= _SISO_ACCEPT))
+
+    def with_sign_function():
+        sign = _care_sign_bm(A, B, Q, R, max_iter, refine, residual_tol)
+        use = need & (~fast_ok | ((sign.status == CareStatus.OK) & (sign.residual < res)))
+        return jax.tree.map(lambda s, f: jnp.where(use, s, f), sign, fast)
+
+    return jax.lax.cond(jnp.any(need), with_sign_function, lambda: fast)
+
+
+def _care_forward_bm(A, B, Q, R, max_iter, refine, residual_tol):
+    """The batch-minor forward solve: the single-input path where it applies, else the sign
+    function."""
+    if _siso_eligible(A, B, refine):
+        return _care_siso_bm(A, B, Q, R, max_iter, refine, residual_tol)
+    return _care_sign_bm(A, B, Q, R, max_iter, refine, residual_tol)
+
+
+def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
+    """The one-problem forward solve. Where the single-input path applies it runs the
+    batch-minor code on a batch of one, so a member of a batch and the same problem alone take
+    the same arithmetic (D13)."""
+    if _siso_eligible(A, B, refine):
+        sol = _care_siso_bm(*(x[..., None] for x in (A, B, Q, R)), max_iter, refine,
+                            residual_tol)
+        return jax.tree.map(lambda x: x[..., 0], sol)
+    return _care_sign(A, B, Q, R, max_iter, refine, residual_tol)
+
+
 #: Batch-minor solves on CPU run in chunks of this many problems (a `lax.map` over chunks):
 #: the working set of a chunk stays in cache. At 16,384 tuner wheels in one process, one
 #: unchunked batch took 35-40 us per solve, chunks of 128 to 2,048 took 16-20 (D13).
-_CPU_CHUNK = 1024
+_CPU_CHUNK = 128
 
 
 def _in_chunks(fn, args):
@@ -555,6 +666,17 @@ def _lyapunov_batchable(max_iter: int):
                     lambda A, C: _lyapunov_bm(A, C, max_iter))
 
 
+def _lyapunov_direct_bm(A, C):
+    """``A^T X + X A + C = 0`` (symmetric ``C``) by the direct solve of jglocal._care_siso."""
+    return siso.lyapunov_solve(A, [C])[0]
+
+
+@cache
+def _lyapunov_direct_batchable():
+    return _batched(lambda A, C: _lyapunov_direct_bm(A[..., None], C[..., None])[..., 0],
+                    _lyapunov_direct_bm)
+
+
 @partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))
 def _care(A, B, Q, R, max_iter, refine, residual_tol):
     return _care_batchable(max_iter, refine, residual_tol)(A, B, Q, R)
@@ -574,7 +696,10 @@ def _care_bwd(max_iter, refine, residual_tol, saved, ct):
     G = B @ _solve_r(R, B.T)
     A_cl = A - G @ P
     # Adjoint of L(X) = A_cl^T X + X A_cl is L^T(Y) = A_cl Y + Y A_cl^T; solve L^T(Y) = P_bar.
-    Y, _ = _lyapunov_batchable(max_iter)(A_cl.T, -P_bar)
+    if A.shape[0] <= _MINOR_MAX_N:  # solved directly, batch-minor even for one problem (D13)
+        Y = _lyapunov_direct_batchable()(A_cl.T, -P_bar)
+    else:
+        Y, _ = _lyapunov_batchable(max_iter)(A_cl.T, -P_bar)
     _, pullback = jax.vjp(lambda a, b, q, r: care_residual(P, a, b, q, r), A, B, Q, R)
     return pullback(-Y)
 
