@@ -46,6 +46,17 @@ MIN_DAMPING = 1e-6
 ROOT_MAX_ITER = 40
 
 
+def materialize(x: Array) -> Array:
+    """``x``, computed once into a buffer of its own.
+
+    XLA on CPU fuses an elementwise producer into each of its consumers and recomputes it
+    there; for a long chain with many consumers that multiplies the work. An optimization
+    barrier does not stop it (it is removed before fusion); a conditional's result is a buffer
+    (the predicate, ``x[0, 0]`` is NaN, is unknown to the compiler, and both branches return
+    ``x``; the first only so that the branches differ)."""
+    return jax.lax.cond(jnp.isnan(x.ravel()[0]), lambda y: y * 1.0, lambda y: y, x)
+
+
 def _upper_pairs(n: int) -> list[tuple[int, int]]:
     return [(i, j) for i in range(n) for j in range(i, n)]
 
@@ -270,4 +281,8 @@ def initial_gain(A: Array, b: Array, Q: Array, r: Array) -> tuple[Array, Array, 
     # z < 0 splits by ~sqrt(eps) under rounding): the sign function decides those.
     damping = jnp.min(jnp.stack([jnp.real(x) / jnp.abs(x) for x in root]), axis=0)
     alpha = _poly_from_roots([-x for x in root])
-    return ackermann(A, b, alpha), iters, converged & (damping > MIN_DAMPING)
+    # Materialized: the gain feeds every entry of the closed loop's Lyapunov operator, and fused
+    # into them XLA recomputed the whole root-to-gain chain for each (gain + one Lyapunov solve
+    # 5.0 us per problem, 2.6 with the gain materialized; batch 1,024, one process).
+    gain = materialize(ackermann(A, b, alpha))
+    return gain, iters, converged & (damping > MIN_DAMPING)
