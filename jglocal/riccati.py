@@ -20,6 +20,12 @@ Forward solve (never differentiated through):
 Only LU factorizations and matrix products are used: no Schur form and no non-symmetric
 eigendecomposition, so it runs natively on GPU and batches with ``vmap``.
 
+Single-input problems (``m = 1``, ``n <= 5``, float64) skip step 1: the optimal poles come from
+the symmetric root locus, Ackermann's formula gives their gain, and Newton-Kleinman steps with
+directly solved Lyapunov equations refine it (:mod:`jglocal._care_siso`, D13 "single-input
+path"); a member this path cannot certify is solved by steps 1-2 as well, and the better
+certified answer kept.
+
 Lyapunov equations ``A^T X + X A + C = 0`` (A Hurwitz) are solved by the sign function of
 ``[[A^T, C], [0, -A]]`` (Roberts 1980), whose (1,2) block converges to ``2 X``: O(n^3) per
 iteration, so the 16-state network is cheap (a Kronecker solve would be O(n^6)).
@@ -761,8 +767,9 @@ def solve_care(
     Args:
       A: ``[n, n]``; B: ``[n, m]``; Q: ``[n, n]`` symmetric PSD; R: ``[m, m]`` positive definite.
       max_iter: cap on sign iterations (static). ~10 are typical at the paper's weights.
-      refine: most Newton-Kleinman refinement steps after the sign iteration (static); they
-        stop early once the relative residual reaches ~100 eps.
+      refine: most Newton-Kleinman steps (static): after the sign iteration, or on the
+        single-input path counting the first solve from the root-locus gain (D13); they stop
+        early at the rounding floor. ``refine=0`` returns the sign iteration's answer as is.
       residual_tol: largest accepted :func:`relative_residual` (default ``1e-6`` in float64,
         ``1e-3`` in float32).
       check: validate inputs in Python (shapes always; values when not traced) and, when the
