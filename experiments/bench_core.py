@@ -13,7 +13,8 @@ Prints, each against baselines measured in the same run (machines are noisy):
 2. achieved GFLOP/s next to the float64 matmul peak of this machine, measured in the run
    (flops as executed, every loop counted as often as it ran: ``flopcount.count_flops``);
 3. batch-1 latency, as a user calls it, against python-control; Q up to 1e7;
-4. where jglocal's solve spends its time (sign iteration, refinement);
+4. where jglocal's solve spends its time (the single-input path's root-locus gain and
+   Newton-Kleinman steps; the sign-function path it falls back on);
 5. value-and-gradient of the Section V loss (14 log-weights of :mod:`tuning.parametrize`, paper
    sharing) against the forward pass alone; finite differences would cost 2 x 14 = 28 forward
    passes (central) for the same gradient.
@@ -185,7 +186,7 @@ def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
                                "value_and_grad_us": t_vg / batch * 1e6,
                                "value_and_grad_over_forward": t_vg / t,
                                "fraction_ok": float(np.mean(np.asarray(sol.status) == 0)),
-                               "mean_sign_iterations": iters,
+                               "mean_iterations": iters,
                                **_accuracy(sol.P, A, B, Q, R, X[:min(n, batch)],
                                            trusted[:min(n, batch)]),
                                "flops_by_kind": flops,
@@ -206,7 +207,7 @@ def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
             print(f"  {'  ' + format(j['gflops'], '.2f') + ' GFLOP/s':34s} {'':6s} "
                   f"{'':9s} = {j['fraction_of_peak']:.2%} of the matmul peak "
                   f"({flops['total'] / batch / 1e3:.0f} kflop per solve as executed, "
-                  f"{j['mean_sign_iterations']:.1f} sign iterations, ok {j['fraction_ok']:.0%})")
+                  f"{j['mean_iterations']:.1f} root-finder iterations, ok {j['fraction_ok']:.0%})")
             if cx is not None:
                 c = line["contrax"]
                 print(f"  {'contrax vmap care':34s} {batch:6d} {c['us_per_solve']:9.1f} "
@@ -274,34 +275,40 @@ def bench_large_q(contrax):
 
 
 def bench_breakdown(batch: int, repeats: int):
-    """Where jglocal's batched solve spends its time (tuner workload): the Hamiltonian sign
-    iteration alone, the forward pass without refinement (its one Lyapunov solve is then the
-    Hurwitz check), with at most 1 and 2 refinement steps, and the default (at most 4,
-    stopping at 100 eps or where a step stops converging: D13). All in the
-    batch-minor layout that ``vmap(solve_care)`` runs, beside ``vmap`` of the one-problem
-    code (the batch-major layout plain ``vmap`` would give; D13, "batch-minor")."""
+    """Where jglocal's batched solve spends its time (tuner workload). The single-input path
+    that ``vmap(solve_care)`` takes for these wheels (D13, "single-input path"): the root-locus
+    gain alone (characteristic polynomials, Aberth roots, Ackermann), the path with its first
+    Newton-Kleinman step only, and the default (refinement to the rounding floor). Beside it,
+    the sign-function path that the solver falls back on (and that multi-input problems
+    take): the Hamiltonian's sign iteration alone and that path's whole solve. All in the
+    batch-minor layout and CPU chunks that ``vmap(solve_care)`` runs; and ``vmap`` of the
+    one-problem code (the batch-major layout plain ``vmap`` would give; D13, "batch-minor")."""
     from jglocal import _batchminor as bm
+    from jglocal import _care_siso as siso
     from jglocal import riccati
 
     args = tuple(jnp.asarray(M) for M in tuner_batch(batch))
 
-    def sign_only(A, B, Q, R):  # batch-minor arrays
+    def chunked(fn):  # batch-minor, in the solver's CPU chunks, as the forward pass runs it
+        return lambda *a: riccati._in_chunks(fn, [bm.to_minor(x) for x in a])
+
+    def sign_only(A, B, Q, R):
         H = riccati._hamiltonian_bm(A, B, Q, R)[1]
         return riccati._sign_iteration_bm(H, 100, riccati._tol(A.dtype))[0]
 
-    def sign_chunked(*a):  # in the solver's CPU chunks, as the forward pass runs it
-        return riccati._in_chunks(sign_only, [bm.to_minor(x) for x in a])
-
-    def forward(refine):
-        return jax.vmap(riccati._care_batchable(100, refine, 1e-6))
-
-    parts = {"sign iteration only": sign_chunked,
-             "forward, no refinement": forward(0),
-             "forward, <= 1 refinement step": forward(1),
-             "forward, <= 2 refinement steps": forward(2),
-             "forward, default (<= 4 steps)": forward(4),
-             "vmap of one-problem code": jax.vmap(
-                 lambda A, B, Q, R: riccati._care_forward(A, B, Q, R, 100, 4, 1e-6))}
+    parts = {
+        "root-locus gain only": chunked(
+            lambda A, B, Q, R: siso.initial_gain(A, B[:, 0], Q, R[0, 0])[0]),
+        "single-input, 1 Newton-Kleinman step": chunked(
+            lambda *a: riccati._care_siso_bm(*a, 100, 1, 1e-6)),
+        "single-input, default (vmap solve_care)": chunked(
+            lambda *a: riccati._care_siso_bm(*a, 100, 4, 1e-6)),
+        "sign iteration only": chunked(sign_only),
+        "sign-function path, default": chunked(
+            lambda *a: riccati._care_sign_bm(*a, 100, 4, 1e-6)),
+        "vmap of one-problem code": jax.vmap(
+            lambda A, B, Q, R: riccati._care_forward(A, B, Q, R, 100, 4, 1e-6)),
+    }
     print(f"\n[where the time goes] jglocal, tuner workload, batch {batch} (interleaved calls)")
     calls = {}
     for name, fn in parts.items():
@@ -310,7 +317,7 @@ def bench_breakdown(batch: int, repeats: int):
         calls[name] = lambda f=f: f(*args)
     out = {name: t / batch * 1e6 for name, t in common.median_times(calls, repeats).items()}
     for name, us in out.items():
-        print(f"  {name:32s} {us:8.1f} us per solve")
+        print(f"  {name:40s} {us:8.1f} us per solve")
     return out
 
 

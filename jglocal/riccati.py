@@ -343,7 +343,8 @@ def _solution(P, iters, valid, converged, stabilizing, residual, residual_tol) -
 # (jglocal._batchminor): each step a handful of fused vector loops over the batch instead of
 # one small XLA kernel per matrix. The while loops mask members that have stopped, exactly as
 # `vmap` of a while loop does, so a member takes the same steps either way; only the order of
-# summation inside the products differs (rounding). Unbatched calls keep the code above.
+# summation inside the products differs (rounding). Unbatched multi-input calls keep the code
+# above (single-input ones run the batch-minor code below on a batch of one).
 
 
 def _solve_r_bm(R: Array, X: Array) -> Array:
@@ -577,8 +578,9 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
 
 
 #: Batch-minor solves on CPU run in chunks of this many problems (a `lax.map` over chunks):
-#: the working set of a chunk stays in cache. At 16,384 tuner wheels in one process, one
-#: unchunked batch took 35-40 us per solve, chunks of 128 to 2,048 took 16-20 (D13).
+#: the working set of a chunk stays in cache. At 4,096 tuner wheels in one process, chunks of
+#: 128 / 1,024: the single-input path 4.2 / 4.9 us per solve, the sign function 10.1 / 13.9
+#: (D13, "CPU chunks of 128"; unchunked, the sign function once took 35-40).
 _CPU_CHUNK = 128
 
 
