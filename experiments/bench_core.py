@@ -140,10 +140,14 @@ def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
                        "contrax not installed (python3 -m pip install -e '.[bench]')")
           + f"; python-control {control.__version__} "
           + ("on SLICOT (slycot)" if slycot else "without slycot, on scipy's solver"))
-    jg = jax.jit(jax.vmap(lambda a, b, q, r: solve_care(a, b, q, r, check=False)))
+    # method="root_locus": the single-input path (D13); the default method="sign" beside it
+    jg = jax.jit(jax.vmap(lambda a, b, q, r: solve_care(a, b, q, r, check=False,
+                                                        method="root_locus")))
+    jg_sign = jax.jit(jax.vmap(lambda a, b, q, r: solve_care(a, b, q, r, check=False)))
     # value and gradient of a scalar of P (a weighted sum, as a tuning loss would use P)
     jg_vg = jax.jit(jax.vmap(jax.value_and_grad(
-        lambda a, b, q, r: jnp.sum(jnp.tril(solve_care(a, b, q, r, check=False).P)),
+        lambda a, b, q, r: jnp.sum(jnp.tril(solve_care(a, b, q, r, check=False,
+                                                        method="root_locus").P)),
         argnums=(0, 1, 2, 3))))
     cx = None if contrax is None else jax.jit(
         jax.vmap(lambda a, b, q, r: contrax.care(a, b, q, r).S))
@@ -172,8 +176,10 @@ def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
             line = {}
             sol = jax.block_until_ready(jg(*args))
             jax.block_until_ready(jg_vg(*args))
+            sol_sign = jax.block_until_ready(jg_sign(*args))
             calls = {"jglocal": lambda args=args: jg(*args),
-                     "jglocal_vg": lambda args=args: jg_vg(*args)}
+                     "jglocal_vg": lambda args=args: jg_vg(*args),
+                     "jglocal_sign": lambda args=args: jg_sign(*args)}
             if cx is not None:
                 S = jax.block_until_ready(cx(*args))
                 calls["contrax"] = lambda args=args: cx(*args)
@@ -191,16 +197,23 @@ def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
                                            trusted[:min(n, batch)]),
                                "flops_by_kind": flops,
                                **common.distance_to_peak(flops["total"], t, peak)}
+            line["jglocal_sign"] = {"us_per_solve": times["jglocal_sign"] / batch * 1e6,
+                                    "fraction_ok": float(np.mean(
+                                        np.asarray(sol_sign.status) == 0)),
+                                    **_accuracy(sol_sign.P, A, B, Q, R, X[:min(n, batch)],
+                                                trusted[:min(n, batch)])}
             if cx is not None:
                 t_cx = times["contrax"]
                 line["contrax"] = {"us_per_solve": t_cx / batch * 1e6,
                                    **_accuracy(S, A, B, Q, R, X[:min(n, batch)],
                                                trusted[:min(n, batch)])}
                 line["jglocal"]["speedup_vs_contrax"] = t_cx / t
+                line["jglocal_sign"]["speedup_vs_contrax"] = t_cx / times["jglocal_sign"]
             rows[f"batch_{batch}"] = line
             j = line["jglocal"]
             vs = f"{j['speedup_vs_contrax']:9.2f}x" if cx is not None else "       n/a"
-            print(f"  {'jglocal vmap solve_care':34s} {batch:6d} {j['us_per_solve']:9.1f} "
+            print(f"  {'jglocal vmap solve_care root_locus':34s} {batch:6d} "
+                  f"{j['us_per_solve']:9.1f} "
                   f"{j['max_rel_error_vs_scipy']:12.1e} {j['max_rel_residual']:10.1e} {vs}")
             print(f"  {'  value and gradient':34s} {batch:6d} {j['value_and_grad_us']:9.1f} "
                   f"{'':12s} {'':10s} ({j['value_and_grad_over_forward']:.2f} x forward)")
@@ -208,6 +221,10 @@ def bench_care(batches, scipy_samples: int, repeats: int, peak: dict):
                   f"{'':9s} = {j['fraction_of_peak']:.2%} of the matmul peak "
                   f"({flops['total'] / batch / 1e3:.0f} kflop per solve as executed, "
                   f"{j['mean_iterations']:.1f} root-finder iterations, ok {j['fraction_ok']:.0%})")
+            g = line["jglocal_sign"]
+            vs_g = (f"{g['speedup_vs_contrax']:9.2f}x" if cx is not None else "       n/a")
+            print(f"  {'jglocal vmap solve_care (sign)':34s} {batch:6d} {g['us_per_solve']:9.1f} "
+                  f"{g['max_rel_error_vs_scipy']:12.1e} {g['max_rel_residual']:10.1e} {vs_g}")
             if cx is not None:
                 c = line["contrax"]
                 print(f"  {'contrax vmap care':34s} {batch:6d} {c['us_per_solve']:9.1f} "
@@ -225,6 +242,8 @@ def bench_latency(contrax, control, repeats: int):
     A, B, Q, R = (M[0] for M in tuner_batch(1))
     calls = {"jglocal solve_care (eager checks)": lambda: solve_care(A, B, Q, R).P,
              "jglocal solve_care (check=False)": lambda: solve_care(A, B, Q, R, check=False).P,
+             "jglocal root_locus (check=False)": lambda: solve_care(
+                 A, B, Q, R, check=False, method="root_locus").P,
              "python-control care": lambda: control.care(A, B, Q, R)[0]}
     if contrax is not None:
         calls["contrax care (eager)"] = lambda: contrax.care(A, B, Q, R).S
@@ -276,7 +295,7 @@ def bench_large_q(contrax):
 
 def bench_breakdown(batch: int, repeats: int):
     """Where jglocal's batched solve spends its time (tuner workload). The single-input path
-    that ``vmap(solve_care)`` takes for these wheels (D13, "single-input path"): the root-locus
+    of ``vmap(solve_care(..., method="root_locus"))`` (D13, "single-input path"): the root-locus
     gain alone (characteristic polynomials, Aberth roots, Ackermann), the path with its first
     Newton-Kleinman step only, and the default (refinement to the rounding floor). Beside it,
     the sign-function path that the solver falls back on (and that multi-input problems
@@ -301,13 +320,13 @@ def bench_breakdown(batch: int, repeats: int):
             lambda A, B, Q, R: siso.initial_gain(A, B[:, 0], Q, R[0, 0])[0]),
         "single-input, 1 Newton-Kleinman step": chunked(
             lambda *a: riccati._care_siso_bm(*a, 100, 1, 1e-6)),
-        "single-input, default (vmap solve_care)": chunked(
+        "single-input, default (root_locus)": chunked(
             lambda *a: riccati._care_siso_bm(*a, 100, 4, 1e-6)),
         "sign iteration only": chunked(sign_only),
-        "sign-function path, default": chunked(
+        "sign-function path (method=\"sign\")": chunked(
             lambda *a: riccati._care_sign_bm(*a, 100, 4, 1e-6)),
         "vmap of one-problem code": jax.vmap(
-            lambda A, B, Q, R: riccati._care_forward(A, B, Q, R, 100, 4, 1e-6)),
+            lambda A, B, Q, R: riccati._care_forward(A, B, Q, R, 100, 4, 1e-6, "root_locus")),
     }
     print(f"\n[where the time goes] jglocal, tuner workload, batch {batch} (interleaved calls)")
     calls = {}

@@ -14,6 +14,7 @@ so these are for small matrices only (n up to ~16).
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -178,3 +179,32 @@ def cholesky_ok(M: Array) -> Array:
                 s = s - L[i][k] * L[j][k]
             L[i][j] = s / L[j][j]
     return ok
+
+
+def solve_rolled(M: Array, rhs: Array) -> Array:
+    """:func:`solve` with the elimination as a loop over pivot columns instead of unrolled.
+
+    The same pivots and arithmetic, compiled once per column instead of once for each: for the
+    10 x 10 Lyapunov systems of the single-input CARE path that is the difference between
+    ~0.8 and ~0.1 s of compile time per use (D13), at the cost of a loop trip per column.
+    """
+    n, b = M.shape[0], M.shape[-1]
+    rows = jnp.arange(n)[:, None]
+
+    def body(k, state):
+        A, used, order = state
+        col = jax.lax.dynamic_index_in_dim(A, k, axis=1, keepdims=False)  # [n, b]
+        p = jnp.argmax(jnp.where(used, -1.0, jnp.abs(col)), axis=0)
+        onehot = rows == p[None, :]
+        pivot_row = jnp.take_along_axis(A, p[None, None, :], axis=0)[0]
+        pivot_row = pivot_row / jax.lax.dynamic_index_in_dim(pivot_row, k, axis=0,
+                                                            keepdims=False)[None, :]
+        mask = onehot[:, None, :].astype(A.dtype)
+        A = (A - col[:, None, :] * pivot_row[None]) * (1 - mask) + mask * pivot_row[None]
+        return A, used | onehot, jax.lax.dynamic_update_index_in_dim(
+            order, p.astype(order.dtype), k, axis=0)
+
+    A, _, order = jax.lax.fori_loop(
+        0, n, body, (jnp.concatenate([M, rhs], axis=1), jnp.zeros((n, b), bool),
+                     jnp.zeros((n, b), jnp.int32)))
+    return jnp.take_along_axis(A[:, n:, :], order[:, None, :], axis=0)

@@ -57,6 +57,14 @@ def materialize(x: Array) -> Array:
     return jax.lax.cond(jnp.isnan(x.ravel()[0]), lambda y: y * 1.0, lambda y: y, x)
 
 
+def _solve(M: Array, rhs: Array) -> Array:
+    """``M^{-1} rhs`` by Gauss-Jordan: unrolled over a batch, as a loop over the pivot columns
+    for a batch of one, where each unrolled step is a few kernels of their own (the 10 x 10
+    Lyapunov system 76 -> 36 us; over a batch of 1,024 the loop costs 2x). The two give the
+    same pivots and the same arithmetic, bit for bit (D13)."""
+    return bm.solve_rolled(M, rhs) if M.shape[-1] == 1 else bm.solve(M, rhs)
+
+
 def _upper_pairs(n: int) -> list[tuple[int, int]]:
     return [(i, j) for i in range(n) for j in range(i, n)]
 
@@ -133,7 +141,7 @@ def lyapunov_solve(A: Array, Cs: list[Array]) -> list[Array]:
     """
     n = A.shape[0]
     rhs = -vech(jnp.stack(Cs, axis=2))  # [m, c, b]
-    X = bm.solve(lyapunov_operator(A), rhs)
+    X = _solve(lyapunov_operator(A), rhs)
     full = unvech(X, n)  # [n, n, c, b]
     return [full[:, :, c] for c in range(len(Cs))]
 
@@ -262,7 +270,7 @@ def ackermann(A: Array, b: Array, alpha: list[Array]) -> Array:
         cols.append(bm.mm(A, cols[-1][:, None])[:, 0])
     C = jnp.stack(cols, axis=1)
     e_n = jnp.zeros_like(b).at[n - 1].set(1.0)
-    y = bm.solve(bm.tr(C), e_n[:, None])[:, 0]
+    y = _solve(bm.tr(C), e_n[:, None])[:, 0]
     row, k = y, alpha[0][None] * y
     for i in range(1, n + 1):
         row = bm.mm(row[None], A)[0]  # y^T A^i

@@ -20,11 +20,11 @@ Forward solve (never differentiated through):
 Only LU factorizations and matrix products are used: no Schur form and no non-symmetric
 eigendecomposition, so it runs natively on GPU and batches with ``vmap``.
 
-Single-input problems (``m = 1``, ``n <= 5``, float64) skip step 1: the optimal poles come from
-the symmetric root locus, Ackermann's formula gives their gain, and Newton-Kleinman steps with
-directly solved Lyapunov equations refine it (:mod:`jglocal._care_siso`, D13 "single-input
-path"); a member this path cannot certify is solved by steps 1-2 as well, and the better
-certified answer kept.
+With ``method="root_locus"``, single-input problems (``m = 1``, ``n <= 5``, float64) skip step
+1: the optimal poles come from the symmetric root locus, Ackermann's formula gives their gain,
+and Newton-Kleinman steps with directly solved Lyapunov equations refine it
+(:mod:`jglocal._care_siso`, D13 "single-input path"); a member this path cannot certify is
+solved by steps 1-2 as well, and the better certified answer kept.
 
 Lyapunov equations ``A^T X + X A + C = 0`` (A Hurwitz) are solved by the sign function of
 ``[[A^T, C], [0, -A]]`` (Roberts 1980), whose (1,2) block converges to ``2 X``: O(n^3) per
@@ -343,8 +343,8 @@ def _solution(P, iters, valid, converged, stabilizing, residual, residual_tol) -
 # (jglocal._batchminor): each step a handful of fused vector loops over the batch instead of
 # one small XLA kernel per matrix. The while loops mask members that have stopped, exactly as
 # `vmap` of a while loop does, so a member takes the same steps either way; only the order of
-# summation inside the products differs (rounding). Unbatched multi-input calls keep the code
-# above (single-input ones run the batch-minor code below on a batch of one).
+# summation inside the products differs (rounding). Unbatched calls keep the code above (with
+# method="root_locus" they run the batch-minor code below on a batch of one).
 
 
 def _solve_r_bm(R: Array, X: Array) -> Array:
@@ -558,19 +558,19 @@ def _care_siso_bm(A, B, Q, R, max_iter, refine, residual_tol):
     return jax.lax.cond(jnp.any(need), with_sign_function, lambda: fast)
 
 
-def _care_forward_bm(A, B, Q, R, max_iter, refine, residual_tol):
-    """The batch-minor forward solve: the single-input path where it applies, else the sign
+def _care_forward_bm(A, B, Q, R, max_iter, refine, residual_tol, method="sign"):
+    """The batch-minor forward solve: the single-input path where asked for, else the sign
     function."""
-    if _siso_eligible(A, B, refine):
+    if method == "root_locus" and _siso_eligible(A, B, refine):
         return _care_siso_bm(A, B, Q, R, max_iter, refine, residual_tol)
     return _care_sign_bm(A, B, Q, R, max_iter, refine, residual_tol)
 
 
-def _care_forward(A, B, Q, R, max_iter, refine, residual_tol):
-    """The one-problem forward solve. Where the single-input path applies it runs the
-    batch-minor code on a batch of one, so a member of a batch and the same problem alone take
-    the same arithmetic (D13)."""
-    if _siso_eligible(A, B, refine):
+def _care_forward(A, B, Q, R, max_iter, refine, residual_tol, method="sign"):
+    """The one-problem forward solve. On the single-input path it runs the batch-minor code
+    on a batch of one, so a member of a batch and the same problem alone take the same
+    arithmetic (D13)."""
+    if method == "root_locus" and _siso_eligible(A, B, refine):
         sol = _care_siso_bm(*(x[..., None] for x in (A, B, Q, R)), max_iter, refine,
                             residual_tol)
         return jax.tree.map(lambda x: x[..., 0], sol)
@@ -661,10 +661,11 @@ def _batched(major_fn, minor_fn):
 
 
 @cache
-def _care_batchable(max_iter: int, refine: int, residual_tol: float):
+def _care_batchable(max_iter: int, refine: int, residual_tol: float, method: str = "sign"):
     return _batched(
-        lambda A, B, Q, R: _care_forward(A, B, Q, R, max_iter, refine, residual_tol),
-        lambda A, B, Q, R: _care_forward_bm(A, B, Q, R, max_iter, refine, residual_tol)
+        lambda A, B, Q, R: _care_forward(A, B, Q, R, max_iter, refine, residual_tol, method),
+        lambda A, B, Q, R: _care_forward_bm(A, B, Q, R, max_iter, refine, residual_tol,
+                                            method)
     )
 
 
@@ -685,17 +686,17 @@ def _lyapunov_direct_batchable():
                     _lyapunov_direct_bm)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))
-def _care(A, B, Q, R, max_iter, refine, residual_tol):
-    return _care_batchable(max_iter, refine, residual_tol)(A, B, Q, R)
+@partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6, 7))
+def _care(A, B, Q, R, max_iter, refine, residual_tol, method):
+    return _care_batchable(max_iter, refine, residual_tol, method)(A, B, Q, R)
 
 
-def _care_fwd(A, B, Q, R, max_iter, refine, residual_tol):
-    sol = _care_batchable(max_iter, refine, residual_tol)(A, B, Q, R)
+def _care_fwd(A, B, Q, R, max_iter, refine, residual_tol, method):
+    sol = _care_batchable(max_iter, refine, residual_tol, method)(A, B, Q, R)
     return sol, (sol.P, A, B, Q, R)
 
 
-def _care_bwd(max_iter, refine, residual_tol, saved, ct):
+def _care_bwd(max_iter, refine, residual_tol, method, saved, ct):
     P, A, B, Q, R = saved
     # The forward pass returns sym(P), so only the symmetric part of the cotangent is seen;
     # symmetrizing keeps dL/dQ symmetric. (residual/status/iterations are diagnostics with no
@@ -704,7 +705,7 @@ def _care_bwd(max_iter, refine, residual_tol, saved, ct):
     G = B @ _solve_r(R, B.T)
     A_cl = A - G @ P
     # Adjoint of L(X) = A_cl^T X + X A_cl is L^T(Y) = A_cl Y + Y A_cl^T; solve L^T(Y) = P_bar.
-    if A.shape[0] <= _MINOR_MAX_N:  # solved directly, batch-minor even for one problem (D13)
+    if method == "root_locus":  # solved directly, batch-minor even for one problem (D13)
         Y = _lyapunov_direct_batchable()(A_cl.T, -P_bar)
     else:
         Y, _ = _lyapunov_batchable(max_iter)(A_cl.T, -P_bar)
@@ -714,7 +715,7 @@ def _care_bwd(max_iter, refine, residual_tol, saved, ct):
 
 _care.defvjp(_care_fwd, _care_bwd)
 # Compiled once per shape/dtype/options for eager callers; inlined inside a caller's jit.
-_care_jit = jax.jit(_care, static_argnums=(4, 5, 6))
+_care_jit = jax.jit(_care, static_argnums=(4, 5, 6, 7))
 
 
 def _check_inputs(A, B, Q, R) -> None:
@@ -753,6 +754,21 @@ def _check_inputs(A, B, Q, R) -> None:
         raise ValueError("solve_care: R must be positive definite")
 
 
+METHODS = ("sign", "root_locus")
+
+
+def _check_method(method, A, B, dtype, refine) -> None:
+    if method not in METHODS:
+        raise ValueError(f"solve_care: method must be one of {METHODS}, got {method!r}")
+    if method == "root_locus" and not (
+            B.shape[1] == 1 and A.shape[0] <= _MINOR_MAX_N and dtype == jnp.float64
+            and int(refine) >= 1):
+        raise ValueError(
+            "solve_care: method='root_locus' needs one input (B is n x 1), at most "
+            f"{_MINOR_MAX_N} states, float64 and refine >= 1; got B {tuple(B.shape)}, "
+            f"{jnp.dtype(dtype).name}, refine={refine}. Use method='sign'.")
+
+
 def solve_care(
     A,
     B,
@@ -763,6 +779,7 @@ def solve_care(
     refine: int = 4,
     residual_tol: float | None = None,
     check: bool = True,
+    method: str = "sign",
 ) -> CareSolution:
     """Stabilizing solution of ``A^T P + P A - P B R^{-1} B^T P + Q = 0``.
 
@@ -776,6 +793,11 @@ def solve_care(
         ``1e-3`` in float32).
       check: validate inputs in Python (shapes always; values when not traced) and, when the
         call is eager, raise :class:`CareError` instead of returning a failed status.
+      method: ``"sign"`` (default): the sign function of the Hamiltonian, then
+        Newton-Kleinman. ``"root_locus"``: for one input, at most 5 states and float64 only,
+        the single-input path (D13): about 3x faster on large batches of varied problems,
+        the sign function kept as its fallback, but about 2.7x the compile time, so it is
+        not the default (inside the tuner's designs it is no faster).
 
     Returns:
       :class:`CareSolution`. Jittable and vmappable; differentiable in ``(A, B, Q, R)`` by
@@ -800,9 +822,10 @@ def solve_care(
         A, B, Q, R = (M.astype(dtype) for M in (A, B, Q, R))
     if check:
         _check_inputs(A, B, Q, R)
+    _check_method(method, A, B, dtype, refine)
     if residual_tol is None:
         residual_tol = 1e-6 if dtype == jnp.float64 else 1e-3
-    sol = _care_jit(A, B, Q, R, int(max_iter), int(refine), float(residual_tol))
+    sol = _care_jit(A, B, Q, R, int(max_iter), int(refine), float(residual_tol), method)
     if check and is_concrete(sol):
         status = int(sol.status)
         if status != CareStatus.OK:

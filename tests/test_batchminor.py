@@ -73,6 +73,23 @@ def test_exchange_inverse_matches_numpy_and_elimination(n):
     np.testing.assert_allclose(np.asarray(logdet), np.asarray(ld), rtol=0, atol=1e-13)
 
 
+@pytest.mark.parametrize("n", [4, 10])
+def test_rolled_elimination_is_the_unrolled_one_bit_for_bit(n):
+    """solve_rolled (a loop over pivot columns, for batches of one) takes the pivots and the
+    arithmetic of the unrolled solve, so a looped and a vmapped single-input CARE agree: on a
+    batch and on each member alone, the same bits."""
+    rng = np.random.default_rng(20 + n)
+    M = hard_matrices(rng, n, 32)
+    rhs = rng.standard_normal((32, n, 2))
+    unrolled = np.asarray(jax.jit(bm.solve)(minor(M), minor(rhs)))
+    np.testing.assert_array_equal(np.asarray(jax.jit(bm.solve_rolled)(minor(M), minor(rhs))),
+                                  unrolled)
+    one = jax.jit(bm.solve_rolled)
+    for j in range(0, 32, 7):
+        np.testing.assert_array_equal(np.asarray(one(minor(M[j:j + 1]), minor(rhs[j:j + 1]))),
+                                      unrolled[..., j:j + 1])
+
+
 def test_gauss_jordan_singular_or_nan_is_not_finite():
     M = np.stack([np.ones((4, 4)), np.full((4, 4), np.nan), np.eye(4)])
     X, _ = jax.jit(bm.inverse_and_logdet)(minor(M))

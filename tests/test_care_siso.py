@@ -171,7 +171,7 @@ def test_single_input_path_answers_without_the_sign_function(monkeypatch):
 
     def solve(tol):  # a residual_tol of its own per variant: a trace of its own
         return jax.jit(jax.vmap(lambda a, b, q, r: solve_care(
-            a, b, q, r, check=False, residual_tol=tol)))(A, B, Q, R)
+            a, b, q, r, check=False, residual_tol=tol, method="root_locus")))(A, B, Q, R)
 
     real = solve(1.01e-6)
     monkeypatch.setattr(riccati, "_care_sign_bm", failing_sign)
@@ -200,6 +200,52 @@ def test_lightly_damped_poles_are_left_to_the_sign_function():
     k, _, ok = siso.initial_gain(minor(A[None]), minor(B[None, :, 0]), minor(np.zeros((1, 2, 2))),
                                  jnp.ones(1))
     assert not bool(ok[0])
-    sol = solve_care(A, B, np.zeros((2, 2)), np.eye(1))
+    sol = solve_care(A, B, np.zeros((2, 2)), np.eye(1), method="root_locus")
     assert int(sol.status) == CareStatus.OK
     assert np.abs(np.asarray(sol.P)).max() < 1e-8
+
+
+def test_root_locus_batched_equals_looped_member_by_member():
+    """A vmapped and a looped root-locus solve take the same steps: same status and
+    iterations, P to rounding; the not stabilizable member and R < 0 fail alike."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_batchminor import wheel_problems
+
+    A, B, Q, R = wheel_problems(16, seed=5)
+
+    def solve(a, b, q, r):
+        return solve_care(a, b, q, r, check=False, method="root_locus")
+
+    batched = jax.jit(jax.vmap(solve))(A, B, Q, R)
+    one = jax.jit(solve)
+    status = np.asarray(batched.status)
+    assert status[1] == CareStatus.INVALID_INPUT and status[0] != CareStatus.OK
+    assert np.all(status[2:] == CareStatus.OK)
+    for k in range(16):
+        sol = one(A[k], B[k], Q[k], R[k])
+        assert int(sol.status) == status[k]
+        if status[k] == CareStatus.OK:
+            assert int(sol.iterations) == int(batched.iterations[k])
+            P = np.asarray(sol.P)
+            assert np.abs(np.asarray(batched.P[k]) - P).max() <= 1e-13 * np.abs(P).max(), k
+
+
+def test_method_is_checked():
+    A, B, Q, R = siso_batch(1, 4, seed=7)
+    A, B, Q, R = A[0], B[0], Q[0], R[0]
+    with pytest.raises(ValueError, match="method must be one of"):
+        solve_care(A, B, Q, R, method="schur")
+    two = np.concatenate([B, B[::-1]], axis=1)
+    with pytest.raises(ValueError, match="root_locus.*one input"):
+        solve_care(A, two, Q, np.eye(2), method="root_locus")
+    with pytest.raises(ValueError, match="root_locus.*float64"):
+        solve_care(*(x.astype(np.float32) for x in (A, B, Q, R)), method="root_locus")
+    with pytest.raises(ValueError, match="refine >= 1"):
+        solve_care(A, B, Q, R, method="root_locus", refine=0)
+    # both methods give the stabilizing solution
+    P1 = np.asarray(solve_care(A, B, Q, R).P)
+    P2 = np.asarray(solve_care(A, B, Q, R, method="root_locus").P)
+    assert np.abs(P1 - P2).max() <= 1e-10 * np.abs(P1).max()
