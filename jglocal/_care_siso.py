@@ -23,7 +23,8 @@ right-hand side ``I`` certifies that ``A`` is Hurwitz (Lyapunov's theorem: ``A^T
 summing to zero, gives a non-finite ``Y``).
 
 Everything is elementwise over the batch (the last axis) except the gathers of the pivoting;
-no while loop but the root finder's, which stops per member.
+no loop but the root finder's, which stops per member (and, on a batch of one, the
+eliminations', :func:`_solve`). Used by ``solve_care(..., method="root_locus")``.
 """
 
 from __future__ import annotations
