@@ -184,9 +184,10 @@ def cholesky_ok(M: Array) -> Array:
 def solve_rolled(M: Array, rhs: Array) -> Array:
     """:func:`solve` with the elimination as a loop over pivot columns instead of unrolled.
 
-    The same pivots and arithmetic, compiled once per column instead of once for each: for the
-    10 x 10 Lyapunov systems of the single-input CARE path that is the difference between
-    ~0.8 and ~0.1 s of compile time per use (D13), at the cost of a loop trip per column.
+    The same pivots and arithmetic (bit for bit), one loop trip per column. For a batch of
+    one, where each unrolled step is a few kernel dispatches, it is the faster form (the
+    single-input CARE path's 10 x 10 Lyapunov system: 76 -> 36 us; compile 0.47 -> 0.18 s);
+    over a batch of 1,024 it is 2x slower than :func:`solve` (D13).
     """
     n, b = M.shape[0], M.shape[-1]
     rows = jnp.arange(n)[:, None]

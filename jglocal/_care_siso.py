@@ -71,43 +71,26 @@ def _upper_pairs(n: int) -> list[tuple[int, int]]:
 
 
 @functools.cache
-def _constants(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """0/1 matrices for ``n``: the selection ``E [m, n*n]`` of ``vech`` and the duplication
-    ``Dup [n*n, m]`` of its inverse (``m = n(n+1)/2``; row-major ``vec``). Products with them
-    copy entries exactly (one nonzero per row)."""
+def _vech_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row-major ``vec`` positions of the upper triangle (``vech``), and for each ``vec``
+    position the ``vech`` entry it takes (its inverse, symmetric)."""
     pairs = _upper_pairs(n)
-    m = len(pairs)
-    E = np.zeros((m, n * n))
-    Dup = np.zeros((n * n, m))
-    for r, (i, j) in enumerate(pairs):
-        E[r, i * n + j] = 1.0
-        Dup[i * n + j, r] = Dup[j * n + i, r] = 1.0
-    return E, Dup
-
-
-def _flat_dot(M: np.ndarray, X: Array, rows: tuple[int, ...]) -> Array:
-    """``M @ X.reshape(M.shape[1], -1)``, reshaped to ``rows + X``'s trailing axes: one
-    matrix product over the batch for the gathers and sums that build the operator."""
-    lead = int(np.prod(X.shape[:2]))
-    out = jnp.dot(jnp.asarray(M, X.dtype), X.reshape(lead, -1),
-                  precision=jax.lax.Precision.HIGHEST)
-    return out.reshape(rows + X.shape[2:])
+    index = {p: e for e, p in enumerate(pairs)}
+    upper = np.array([i * n + j for i, j in pairs])
+    full = np.array([index[(min(i, j), max(i, j))] for i in range(n) for j in range(n)])
+    return upper, full
 
 
 def vech(C: Array) -> Array:
-    """``[n, n, ...]`` symmetric -> ``[n(n+1)/2, ...]`` upper-triangle entries (row order)."""
+    """``[n, n, ...]`` symmetric -> ``[n(n+1)/2, ...]`` upper-triangle entries (row order):
+    one gather with constant indices."""
     n = C.shape[0]
-    E, _ = _constants(n)
-    return _flat_dot(E, C, (E.shape[0],))
+    return C.reshape((n * n,) + C.shape[2:])[_vech_indices(n)[0]]
 
 
 def unvech(x: Array, n: int) -> Array:
     """Inverse of :func:`vech`: a symmetric ``[n, n, ...]`` matrix."""
-    _, Dup = _constants(n)
-    lead = x.shape[0]
-    out = jnp.dot(jnp.asarray(Dup, x.dtype), x.reshape(lead, -1),
-                  precision=jax.lax.Precision.HIGHEST)
-    return out.reshape((n, n) + x.shape[1:])
+    return x[_vech_indices(n)[1]].reshape((n, n) + x.shape[1:])
 
 
 def lyapunov_operator(A: Array) -> Array:

@@ -561,7 +561,7 @@ def _care_siso_bm(A, B, Q, R, max_iter, refine, residual_tol):
 def _care_forward_bm(A, B, Q, R, max_iter, refine, residual_tol, method="sign"):
     """The batch-minor forward solve: the single-input path where asked for, else the sign
     function."""
-    if method == "root_locus" and _siso_eligible(A, B, refine):
+    if method == "root_locus":  # eligibility checked by solve_care (_check_method)
         return _care_siso_bm(A, B, Q, R, max_iter, refine, residual_tol)
     return _care_sign_bm(A, B, Q, R, max_iter, refine, residual_tol)
 
@@ -570,7 +570,7 @@ def _care_forward(A, B, Q, R, max_iter, refine, residual_tol, method="sign"):
     """The one-problem forward solve. On the single-input path it runs the batch-minor code
     on a batch of one, so a member of a batch and the same problem alone take the same
     arithmetic (D13)."""
-    if method == "root_locus" and _siso_eligible(A, B, refine):
+    if method == "root_locus":  # eligibility checked by solve_care (_check_method)
         sol = _care_siso_bm(*(x[..., None] for x in (A, B, Q, R)), max_iter, refine,
                             residual_tol)
         return jax.tree.map(lambda x: x[..., 0], sol)
@@ -758,11 +758,11 @@ METHODS = ("sign", "root_locus")
 
 
 def _check_method(method, A, B, dtype, refine) -> None:
+    """``method`` is known, and ``"root_locus"`` only where the single-input path applies
+    (``A`` already cast to ``dtype``)."""
     if method not in METHODS:
         raise ValueError(f"solve_care: method must be one of {METHODS}, got {method!r}")
-    if method == "root_locus" and not (
-            B.shape[1] == 1 and A.shape[0] <= _MINOR_MAX_N and dtype == jnp.float64
-            and int(refine) >= 1):
+    if method == "root_locus" and not _siso_eligible(A, B, int(refine)):
         raise ValueError(
             "solve_care: method='root_locus' needs one input (B is n x 1), at most "
             f"{_MINOR_MAX_N} states, float64 and refine >= 1; got B {tuple(B.shape)}, "

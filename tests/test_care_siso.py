@@ -208,10 +208,6 @@ def test_lightly_damped_poles_are_left_to_the_sign_function():
 def test_root_locus_batched_equals_looped_member_by_member():
     """A vmapped and a looped root-locus solve take the same steps: same status and
     iterations, P to rounding; the not stabilizable member and R < 0 fail alike."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).parent))
     from test_batchminor import wheel_problems
 
     A, B, Q, R = wheel_problems(16, seed=5)
