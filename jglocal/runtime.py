@@ -142,6 +142,7 @@ def _use_compile_cache(path) -> None:
                       stacklevel=3)
         return
     jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def configure(*, x64: bool = True, cpu_scheduler_workaround: bool = True,
