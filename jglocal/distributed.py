@@ -42,7 +42,8 @@ import jax
 import numpy as np
 
 __all__ = ["ClusterSettings", "ClusterError", "resolve", "join", "add_arguments",
-           "join_from_args", "is_main", "process_prefix", "scenario_mesh", "place", "to_host",
+           "join_from_args", "is_main", "process_prefix", "scenario_mesh", "place", "replicate",
+           "to_host",
            "shard_batched", "compile_sharded", "map_sharded"]
 
 AXIS = "scenarios"
@@ -202,6 +203,20 @@ def place(tree, mesh: jax.sharding.Mesh):
     ``mesh`` (its size must divide it), each process filling only its own devices' shards.
     Unlike ``jax.device_put``, this never moves data between processes."""
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(AXIS))
+
+    def one(leaf):
+        host = np.asarray(leaf)
+        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+    return jax.tree_util.tree_map(one, tree)
+
+
+def replicate(tree, mesh: jax.sharding.Mesh):
+    """Global arrays of a host pytree that every process holds whole, replicated on every
+    device of ``mesh``: the placement a jitted step gives the values it returns unsharded (the
+    tuner's parameters and optimizer state), so that its first call compiles the same program
+    as every later one."""
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
 
     def one(leaf):
         host = np.asarray(leaf)

@@ -523,10 +523,16 @@ SHARDED_RUN = textwrap.dedent("""
 
     cfg = TunerConfig(steps=3, scenarios=ScenarioConfig(count=8, heldout=8))
     scen = shard_scenarios(training_scenarios(cfg.scenarios, cfg.seed, 50.0 * 9.81 / 4))
+    steps = []  # the jitted steps fit makes: how many programs each compiled
+    make_step = train.make_step
+    train.make_step = lambda *a: steps.append(make_step(*a)) or steps[-1]
     result = train.fit(cfg, progress=False)
     print(json.dumps({
         "devices": len(jax.devices()),
         "scenario_devices": len(scen.lam0.sharding.device_set),
+        "step_programs": [s._cache_size() for s in steps],
+        "result_devices": sorted({len(x.sharding.device_set) for x in jax.tree_util.tree_leaves(
+            (result.params, result.best_params, [p for _, p in result.candidates]))}),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "params": [np.asarray(x).ravel().tolist() for x in jax.tree_util.tree_leaves(
             result.params)],
@@ -590,6 +596,11 @@ def test_sharded_fit_equals_single_device_fit(sharded_runs):
         assert runtime.CPU_SCHEDULER_FLAG in out[n]["xla_flags"]
         assert out[n]["devices"] == n and out[n]["scenario_devices"] == n
         assert out[n]["steps_done"] == 3
+        # the probe and the three steps are one program (the state starts where the step puts
+        # it), and what fit returns lives on one device: the evaluation after it runs once,
+        # not on every device of the mesh (docs/design.md#D18-one-program)
+        assert out[n]["step_programs"] == [1]
+        assert out[n]["result_devices"] == [1]
     # The same run, up to the summation order of the sharded reductions (seen: ~1e-13).
     np.testing.assert_allclose(out[4]["losses"], out[1]["losses"], rtol=1e-9)
     for a, b in zip(out[4]["params"], out[1]["params"], strict=True):

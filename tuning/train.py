@@ -276,7 +276,8 @@ def training_bounds(problem, step_fn, optimizer) -> tuple[np.ndarray, bool]:
     reqs = problem.requirements
     if not problem.no_regret:
         return np.array([r.bound for r in reqs], dtype=float), False
-    probe = init_state(problem.initial_params, optimizer, np.full(len(reqs), np.inf))
+    probe = _beside(init_state(problem.initial_params, optimizer, np.full(len(reqs), np.inf)),
+                    problem.training)
     _, metrics = step_fn(probe, problem.training)
     values = np.asarray(distributed.to_host(metrics.values), dtype=float)
     torque_limit = float(problem.config.robot.torque_limit)
@@ -304,7 +305,7 @@ def _fit_one(cfg, objective, step_fn, optimizer, params0, bounds, out, *, resume
              callback) -> FitResult:
     """One start of :func:`fit` (the loop; checkpoints in ``out``)."""
     spec, scenarios = objective.problem.spec, objective.problem.training
-    state = init_state(params0, optimizer, bounds)
+    state = _beside(init_state(params0, optimizer, bounds), scenarios)
     best_params, best_loss, since_best, history = params0, math.inf, 0, []
     fields = ("step", "loss", "best_loss", *objective.aux_fields, "grad_norm", "finite",
               "elapsed_s")
@@ -312,6 +313,7 @@ def _fit_one(cfg, objective, step_fn, optimizer, params0, bounds, out, *, resume
     stopped_before = False
     if resume:
         state, best_params, meta = load_checkpoint(out, state, params0)
+        state = _beside(state, scenarios)
         best_loss, since_best, history = meta["best_loss"], meta["since_best"], meta["history"]
         stopped_before = bool(meta.get("stopped_early"))
         treedef = jax.tree_util.tree_structure(params0)
@@ -421,13 +423,26 @@ def _deferred_sigint():
         signal.signal(signal.SIGINT, previous)
 
 
+def _beside(state, scenarios):
+    """``state`` replicated on the mesh the training ``scenarios`` are sharded over (where they
+    are): placed as the step returns it, so that the first step compiles the program every
+    later step runs. A state from the host would compile a second one at the second step (10 s
+    of the default vehicle tune on 2 CPU devices, docs/design.md#D18 "One program")."""
+    sharding = getattr(jax.tree_util.tree_leaves(scenarios)[0], "sharding", None)
+    if not isinstance(sharding, jax.sharding.NamedSharding) or sharding.mesh.devices.size == 1:
+        return state
+    return distributed.replicate(distributed.to_host(state), sharding.mesh)
+
+
 def _local(tree):
-    """``tree`` with every global array that spans other processes' devices (the replicated
-    parameters of a cluster run) as a local array, so that what comes after the fit (the
-    held-out evaluation, the verdict, the report) runs on each process alone; unchanged on one
-    process."""
+    """``tree`` with every array placed on several devices (the replicated parameters of a
+    multi-device or cluster run) as a plain array on this process's default device, so that
+    what comes after the fit (the held-out evaluation, the verdict, the report) runs on each
+    process alone, once: a replicated input would make each of those programs run on every
+    device of the mesh (the same work on each) and compile apart from the one the initial
+    weights use; unchanged where nothing is placed so."""
     leaves = jax.tree_util.tree_leaves(tree)
-    if all(not isinstance(x, jax.Array) or x.is_fully_addressable for x in leaves):
+    if all(not isinstance(x, jax.Array) or len(x.sharding.device_set) == 1 for x in leaves):
         return tree
     return jax.tree_util.tree_map(jnp.asarray, distributed.to_host(tree))
 
