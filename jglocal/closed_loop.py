@@ -271,7 +271,16 @@ def simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks: int, block_len:
     vmappable; differentiable (reverse mode, D14) in every float leaf of ``ctrl``, ``road``
     and ``vehicle``."""
     N = road.F_N.shape[0]
-    z0 = jnp.concatenate([jnp.asarray(x0, dtype=dt.dtype), jnp.zeros((1,), dt.dtype)])
+    x0 = jnp.asarray(x0, dtype=dt.dtype)
+    num_steps = num_blocks * block_len
+    # The step times and the references do not depend on the state: they are computed before
+    # the time-step scan, all at once, and read by each step (D14 "References outside the
+    # loop"). The times are the running sum t_{k+1} = t_k + dt the loop used to carry.
+    t_end, ts = jax.lax.scan(lambda t, _: (t + dt, t), jnp.zeros((), dt.dtype), None,
+                             length=num_steps)
+    refs = jax.vmap(partial(reference_at, traj))(ts)
+    per_block = jax.tree_util.tree_map(
+        lambda a: a.reshape((num_blocks, block_len) + a.shape[1:]), (ts, refs))
 
     def gains_at(x):
         if not scheduled:
@@ -280,9 +289,7 @@ def simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks: int, block_len:
         gain, status = design_gain(ctrl.design_plant._replace(op=op), ctrl.weights)
         return gain, op.phi, status
 
-    def sample(z, gain, phi_s):
-        x, t = z[:-1], z[-1]
-        ref = reference_at(traj, t)
+    def sample(x, t, ref, gain, phi_s):
         cmd = upper_layer(x, ref, ctrl.tracking, vehicle, local_road(ctrl.belief, x, vehicle))
         T = lower_layer_torque(x, cmd, vehicle, road, ctrl, gain, phi_s)
         slip = outputs(x, vehicle, road).slip
@@ -291,8 +298,8 @@ def simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks: int, block_len:
     # Status flags are recorded per step and reduced after the scans, not carried: an integer
     # bit set in the scan carry made XLA's CPU compiler crash (segfault) under reverse-mode
     # differentiation (jax 0.10.2).
-    def step(z, _, gain, phi_s):
-        cmd, rec = sample(z, gain, phi_s)
+    def step(x, t_ref, gain, phi_s):
+        cmd, rec = sample(x, *t_ref, gain, phi_s)
         field = partial(closed_loop_field, cmd=cmd, vehicle=vehicle, road=road, ctrl=ctrl,
                         gain=gain, phi_s=phi_s)
         # W uses the Jacobian of the loop without the torque limit: where the limit is active
@@ -301,28 +308,25 @@ def simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks: int, block_len:
         # W-method).
         unlimited = partial(closed_loop_field, cmd=cmd, vehicle=vehicle, road=road,
                             ctrl=ctrl._replace(torque_limit=jnp.inf), gain=gain, phi_s=phi_s)
-        x_next = rosenbrock2_step(field, z[:-1], dt, jacobian_of=unlimited)
+        x_next = rosenbrock2_step(field, x, dt, jacobian_of=unlimited)
         ok = jnp.all(jnp.isfinite(x_next))
-        z_next = jnp.concatenate([jnp.where(ok, x_next, z[:-1]), z[-1:] + dt])
-        return z_next, (rec, ok)
+        return jnp.where(ok, x_next, x), (rec, ok)
 
-    def block(carry, _):
-        z, gain_prev, phi_prev = carry
-        gain, phi_s, dstatus = gains_at(z[:-1])
+    def block(carry, t_ref):
+        x, gain_prev, phi_prev = carry
+        gain, phi_s, dstatus = gains_at(x)
         failed = (dstatus != 0) | ~jnp.all(jnp.isfinite(gain))
         gain = jnp.where(failed, gain_prev, gain)
         phi_s = jnp.where(failed, phi_prev, phi_s)
-        z, (recs, ok) = jax.lax.scan(partial(step, gain=gain, phi_s=phi_s), z, None,
-                                     length=block_len)
-        return (z, gain, phi_s), (recs, ok, failed)
+        x, (recs, ok) = jax.lax.scan(partial(step, gain=gain, phi_s=phi_s), x, t_ref)
+        return (x, gain, phi_s), (recs, ok, failed)
 
-    init = (z0, jnp.asarray(ctrl.gain, dt.dtype), jnp.zeros((), dt.dtype))
-    (z_end, gain_end, phi_end), (recs, ok, failed) = jax.lax.scan(block, init, None,
-                                                                  length=num_blocks)
+    init = (x0, jnp.asarray(ctrl.gain, dt.dtype), jnp.zeros((), dt.dtype))
+    (x_end, gain_end, phi_end), (recs, ok, failed) = jax.lax.scan(block, init, per_block)
     status = (jnp.where(jnp.all(ok), 0, int(RunStatus.NONFINITE))
               + jnp.where(jnp.any(failed), int(RunStatus.DESIGN_FAILED), 0)).astype(jnp.int32)
     recs = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), recs)
-    _, last = sample(z_end, gain_end, phi_end)
+    _, last = sample(x_end, t_end, reference_at(traj, t_end), gain_end, phi_end)
     x, t, ref, T, slip, F_ref, slip_ref = (
         jnp.concatenate([a, b[None]], axis=0) for a, b in zip(recs, last, strict=True)
     )
