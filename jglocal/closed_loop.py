@@ -70,9 +70,17 @@ __all__ = [
     "TorqueStats",
     "torque_stats",
     "step_convergence",
+    "COMPILER_OPTIONS",
 ]
 
 DEFAULT_DT = 2e-3  # s; see the module docstring and tests/test_vehicle.py (step halving)
+
+#: XLA options the vehicle simulations (here, and the vehicle tuner's step) are compiled with:
+#: on CPU, no YNNPACK fusions. XLA CPU hands each tiny product of the step (the 14-state
+#: Jacobian's solves, the controller's gains) to YNNPACK as a kernel of its own; its own
+#: emitters fuse them with their neighbours (docs/design.md#D14 "Compiled without YNNPACK").
+#: Other backends ignore the option.
+COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
 
@@ -259,7 +267,7 @@ def simulate(x0: Array, traj: Trajectory, vehicle: Vehicle, road: Road, ctrl: Co
     return run._replace(status=_flag_step(run.status, ctrl, dt))
 
 
-@partial(jax.jit, static_argnums=(6, 7, 8, 9))
+@partial(jax.jit, static_argnums=(6, 7, 8, 9), compiler_options=COMPILER_OPTIONS)
 def _simulate(x0, traj, vehicle, road, ctrl, dt, num_blocks, block_len, scheduled, limits):
     return simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks, block_len, scheduled,
                          limits)
@@ -477,7 +485,7 @@ def make_controller(weights: Weights, belief: Road, *, design_plant: Plant | Non
                    torque_limit=jnp.asarray(torque_limit, dtype=float), belief=belief))
 
 
-@partial(jax.jit, static_argnums=(7, 8, 9, 10))
+@partial(jax.jit, static_argnums=(7, 8, 9, 10), compiler_options=COMPILER_OPTIONS)
 def _many(x0, traj, vehicle, roads, beliefs, ctrl, dt, num_blocks, block_len, scheduled, limits):
     """``(RunMetrics [B], status [B])`` over roads ``[B, N]``; with ``beliefs`` (also
     ``[B, N]``) scenario b's controller believes in ``beliefs[b]``, else in ``ctrl.belief``."""

@@ -99,6 +99,33 @@ def counted_step(problem, section5_objective):
     yield train.make_step(section5_objective._replace(loss=counting_loss), optimizer), traces
 
 
+def test_make_step_compiles_with_the_objectives_options(problem, section5_objective):
+    """``train.make_step`` compiles the step with ``Objective.compiler_options`` (the vehicle
+    objective's: no YNNPACK fusions on CPU, docs/design.md#D14-no-ynn). A loss with a batched
+    product, which XLA CPU gives to YNNPACK by default, shows whether the options arrived."""
+    from jglocal import closed_loop
+
+    optimizer, scenarios = problem[-1], problem[3]
+    a = jnp.asarray(np.random.default_rng(0).standard_normal((16, 14, 14)))
+
+    def loss(params, scen, bounds=None):
+        w = jnp.exp(params.log_r[0])
+        value = jnp.sum(jnp.tanh(jnp.einsum("bij,bjk->bik", w * a, a)))
+        return value, (jnp.zeros(()), jnp.zeros((1,)))
+
+    state = train.init_state(problem[2], optimizer, np.full(1, np.inf))
+
+    def fusions(options):
+        step = train.make_step(section5_objective._replace(loss=loss, compiler_options=options),
+                               optimizer)
+        return step.lower(state, scenarios).compile().as_text().count("__ynn_fusion")
+
+    if jax.default_backend() == "cpu":
+        assert fusions(None) > 0
+        assert fusions(closed_loop.COMPILER_OPTIONS) == 0
+    assert section5_objective.compiler_options is None  # Section V keeps XLA's defaults
+
+
 # ------------------------------------------------------------------------------ parametrization
 SPECS = [WeightSpec(sharing, q_form) for sharing in ("paper", "per_wheel")
          for q_form in ("diag", "cholesky")]

@@ -385,7 +385,11 @@ def test_estimated_belief_starts_from_the_default_estimator_rates(estimated):
     off = objectives.build(make_cfg(vehicle={"belief": "estimated", "tune_estimator": False}))
     assert off.problem.initial_params.est is None
     # the other beliefs carry none either
-    assert objectives.build(make_cfg()).problem.initial_params.est is None
+    plain = objectives.build(make_cfg())
+    assert plain.problem.initial_params.est is None
+    # every vehicle objective's step compiles with the vehicle simulations' options (D14)
+    for objective in (off, plain):
+        assert objective.compiler_options == closed_loop.COMPILER_OPTIONS
 
 
 @pytest.mark.heavy

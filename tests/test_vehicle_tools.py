@@ -131,6 +131,25 @@ def test_make_controller_has_no_weakly_typed_leaves(setup, monkeypatch):
     assert _signature(controllers[0]) == _signature(controllers[1]) == _signature(ctrl)
 
 
+def _has_ynn(compiled) -> bool:
+    return "__ynn_fusion" in compiled.as_text()
+
+
+def test_vehicle_programs_compile_without_ynnpack_fusions(setup):
+    """closed_loop's simulations are compiled with ``COMPILER_OPTIONS`` (no YNNPACK fusions on
+    CPU, docs/design.md#D14-no-ynn); the same function compiled with XLA's defaults has them,
+    so the check can tell. Two steps of the one-road simulation: the step's program, cheaply."""
+    chassis, roads, _, ctrl, traj = setup
+    args = (vh.rest_state(), traj, chassis, roads[0], ctrl, jnp.asarray(DT), 1, 2, False,
+            cl.DEFAULT_LIMITS)
+    assert cl.COMPILER_OPTIONS == {"xla_cpu_experimental_ynn_fusion_type": ""}
+    if jax.default_backend() != "cpu":
+        pytest.skip("YNNPACK fusions are XLA CPU's")
+    assert not _has_ynn(cl._simulate.lower(*args).compile())
+    plain = jax.jit(cl.simulate_core, static_argnums=(6, 7, 8, 9))
+    assert _has_ynn(plain.lower(*args).compile())
+
+
 def test_strong_floats_keeps_the_trees_precision():
     tree = {"a": 0.5, "b": jnp.full((2,), 3.0), "c": jnp.ones(2, jnp.float32), "n": 3}
     out = params.strong_floats(tree)

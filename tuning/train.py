@@ -118,8 +118,8 @@ def init_state(params: TunableParams, optimizer: optax.GradientTransformation,
 
 
 def make_step(objective: Objective, optimizer: optax.GradientTransformation):
-    """The jitted ``step(state, scenarios) -> (state, StepMetrics)`` of ``objective``. It
-    compiles once per scenario-batch shape."""
+    """The jitted ``step(state, scenarios) -> (state, StepMetrics)`` of ``objective`` (with
+    its ``compiler_options``). It compiles once per scenario-batch shape."""
     loss_fn = objective.loss
 
     def step(state: TrainState, scenarios: Scenario):
@@ -138,7 +138,7 @@ def make_step(objective: Objective, optimizer: optax.GradientTransformation):
                               grad_norm=optax.tree.norm(grads), finite=finite)
         return new_state, metrics
 
-    return jax.jit(step)
+    return jax.jit(step, compiler_options=objective.compiler_options)
 
 
 class FitResult(NamedTuple):

@@ -101,6 +101,8 @@ class Objective(NamedTuple):
     evaluate: Callable[..., Evaluation]
     exact: Callable[[TunableParams], tuple[dict, dict]]
     report: Callable[..., tuple[str, ...]]
+    #: XLA options for the tuner's compiled step (None: XLA's defaults).
+    compiler_options: dict | None = None
 
 
 def build_problem(cfg: TunerConfig, nominal: Plant | None = None, *,

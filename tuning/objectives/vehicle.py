@@ -561,5 +561,6 @@ def build(problem: Problem) -> Objective:
         evaluate=lambda result, say=print: _evaluate(problem, setup, result, say),
         exact=lambda params: exact_values(problem, setup, params),
         report=lambda out, result, ev: _report(problem, setup, obj, Path(out), result, ev),
+        compiler_options=closed_loop.COMPILER_OPTIONS,
     )
     return obj
