@@ -66,7 +66,7 @@ compile of 5 to 10 s.
 With more than one JAX device (a GPU node with several GPUs, forced CPU devices, or a cluster
 joined with ``--coordinator HOST:PORT --num-processes N --process-id K`` or the environment
 of :mod:`jglocal.distributed`, docs/design.md#D18) each chunk is sharded over every device of
-every process (:func:`jglocal.distributed.map_sharded`, ``--chunk`` rounded up to a multiple
+every process (``simulate_many(..., mesh=...)``, ``--chunk`` rounded up to a multiple
 of the devices) and the metrics gathered back; only process 0 prints and writes ``--out``.
 Every scenario's metrics are those of the one-device run (the same per-scenario simulation)
 to rounding; except for the estimated belief's chaotic runs (a wheel spinning on ice), which
@@ -233,50 +233,9 @@ def controllers(gains: Path | None, belief) -> dict:
     return {name: closed_loop.make_controller(w, belief) for name, w in weights.items()}
 
 
-class ShardedSimulation:
-    """:func:`jglocal.closed_loop.simulate_many` (the maneuver bound) with every chunk sharded
-    over every device of every process (D18): the same per-scenario simulation (closed_loop's
-    own vmapped ``_many``, run per device by :func:`jglocal.distributed.shard_batched`), the
-    same validation and ``STEP_TOO_LONG`` flag, the metrics gathered on every process.
-    (closed_loop's private helpers are used because simulate_many does not take a mesh yet.)"""
-
-    def __init__(self, x0, traj, chassis, *, dt, num_steps, chunk_size, scheduled=False,
-                 schedule_every=SCHEDULE_EVERY):
-        self.x0, self.traj, self.chassis = jnp.asarray(x0, dtype=float), traj, chassis
-        self.dt, self.num_steps, self.chunk = dt, num_steps, chunk_size
-        self.scheduled, self.schedule_every = scheduled, schedule_every
-        self.mapped = {}
-
-    def _prepared(self, roads, ctrl, beliefs):
-        batch = closed_loop._prepare(self.x0, self.traj, self.chassis, roads, ctrl, beliefs,
-                                     self.dt, self.num_steps, self.scheduled,
-                                     self.schedule_every, closed_loop.DEFAULT_LIMITS,
-                                     self.chunk, False)
-        if batch.static not in self.mapped:
-            x0, traj, chassis, dt = self.x0, self.traj, self.chassis, self.dt
-
-            def many(roads, beliefs, ctrl, static=batch.static):
-                return closed_loop._many(x0, traj, chassis, roads, beliefs, ctrl,
-                                         jnp.asarray(dt, dtype=float), *static)
-
-            self.mapped[batch.static] = distributed.shard_batched(many, 2, 1)
-        return batch, self.mapped[batch.static]
-
-    def compile(self, roads, ctrl, beliefs) -> float:
-        batch, mapped = self._prepared(roads, ctrl, beliefs)
-        return distributed.compile_sharded(mapped, (roads, batch.beliefs), (ctrl,),
-                                           chunk=batch.chunk)
-
-    def __call__(self, roads, ctrl, *, beliefs, progress=None):
-        batch, mapped = self._prepared(roads, ctrl, beliefs)
-        metrics, status = distributed.map_sharded(mapped, (roads, batch.beliefs), (ctrl,),
-                                                  chunk=batch.chunk, progress=progress)
-        return metrics, closed_loop._flag_step(status, ctrl, self.dt)
-
-
 def run_batch(simulate, roads, beliefs, ctrl, label: str) -> dict:
     """Metrics of every road (``simulate``: :func:`jglocal.closed_loop.simulate_many` with the
-    maneuver bound, or a :class:`ShardedSimulation`), scenario b believing ``beliefs[b]``:
+    maneuver and the mesh bound), scenario b believing ``beliefs[b]``:
     numpy ``[B]`` arrays per metric and ``status``, and the wall time."""
     start = time.perf_counter()
 
@@ -556,14 +515,13 @@ def main(argv=None) -> int:
     bound = {"dt": dt, "num_steps": num_steps, "chunk_size": args.chunk,
              "scheduled": args.lower_layer == "scheduled", "schedule_every": SCHEDULE_EVERY}
     devices = jax.device_count()
-    if devices > 1:  # every chunk over every device of every process (D18)
-        simulate = ShardedSimulation(vehicle.rest_state(), traj, chassis, **bound)
-        compile_s = simulate.compile(roads, next(iter(ctrls.values())), roads)
-    else:
-        simulate = partial(closed_loop.simulate_many, vehicle.rest_state(), traj, chassis,
-                           **bound)
-        compile_s = closed_loop.compile_many(vehicle.rest_state(), traj, chassis, roads,
-                                             next(iter(ctrls.values())), beliefs=roads, **bound)
+    # with several devices, every chunk over every device of every process (D18)
+    mesh = distributed.scenario_mesh() if devices > 1 else None
+    simulate = partial(closed_loop.simulate_many, vehicle.rest_state(), traj, chassis,
+                       mesh=mesh, **bound)
+    compile_s = closed_loop.compile_many(vehicle.rest_state(), traj, chassis, roads,
+                                         next(iter(ctrls.values())), beliefs=roads, mesh=mesh,
+                                         **bound)
     where = (f", sharded over {devices} devices of {jax.process_count()} process(es)"
              if devices > 1 else "")
     say(f"  compiled the vmapped simulation of {min(args.chunk, B)} scenarios{where} in "

@@ -485,8 +485,8 @@ def make_controller(weights: Weights, belief: Road, *, design_plant: Plant | Non
                    torque_limit=jnp.asarray(torque_limit, dtype=float), belief=belief))
 
 
-@partial(jax.jit, static_argnums=(7, 8, 9, 10), compiler_options=COMPILER_OPTIONS)
-def _many(x0, traj, vehicle, roads, beliefs, ctrl, dt, num_blocks, block_len, scheduled, limits):
+def _many_batch(x0, traj, vehicle, roads, beliefs, ctrl, dt, num_blocks, block_len, scheduled,
+                limits):
     """``(RunMetrics [B], status [B])`` over roads ``[B, N]``; with ``beliefs`` (also
     ``[B, N]``) scenario b's controller believes in ``beliefs[b]``, else in ``ctrl.belief``."""
     def one(road, belief=None):
@@ -498,6 +498,27 @@ def _many(x0, traj, vehicle, roads, beliefs, ctrl, dt, num_blocks, block_len, sc
     if beliefs is None:
         return jax.vmap(one)(roads)
     return jax.vmap(one)(roads, beliefs)
+
+
+_many = jax.jit(_many_batch, static_argnums=(7, 8, 9, 10), compiler_options=COMPILER_OPTIONS)
+
+#: One sharded program per mesh, static configuration and belief kind (built on first use).
+_SHARDED: dict = {}
+
+
+def _sharded_many(mesh, static: tuple, with_beliefs: bool):
+    """``jit(shard_map(...))`` of :func:`_many_batch` on ``mesh``: roads and beliefs split over
+    its devices, the rest replicated (:func:`jglocal.distributed.shard_batched`)."""
+    from jglocal import distributed
+
+    key = (mesh, static, with_beliefs)
+    if key not in _SHARDED:
+        def batch(roads, beliefs, x0, traj, vehicle, ctrl, dt):
+            return _many_batch(x0, traj, vehicle, roads, beliefs, ctrl, dt, *static)
+
+        _SHARDED[key] = distributed.shard_batched(batch, 2, 5, mesh,
+                                                  compiler_options=COMPILER_OPTIONS)
+    return _SHARDED[key]
 
 
 def _batch_size(roads: Road, name: str) -> int:
@@ -569,6 +590,7 @@ def simulate_many(x0: Array, traj: Trajectory, vehicle: Vehicle, roads: Road, ct
                   num_steps: int | None = None, scheduled: bool = False,
                   schedule_every: int = 20, limits: ScheduleLimits = DEFAULT_LIMITS,
                   chunk_size: int = 1024, belief_is_road: bool = False,
+                  mesh: jax.sharding.Mesh | None = None,
                   progress=None) -> tuple[RunMetrics, np.ndarray]:
     """Metrics of one maneuver on a batch of roads (every leaf of ``roads`` is ``[B, N]``).
 
@@ -581,12 +603,26 @@ def simulate_many(x0: Array, traj: Trajectory, vehicle: Vehicle, roads: Road, ct
     One vmapped, jitted simulation per chunk of ``chunk_size`` roads (the last chunk is padded,
     so one compilation serves all; :func:`compile_many` compiles it ahead of time); only
     :class:`RunMetrics` and the status come back, so 10,000 scenarios fit in memory.
+    With a ``mesh`` of several devices (:func:`jglocal.distributed.scenario_mesh`: every device
+    of every process, D18, or this process's own) each chunk, rounded up to a multiple of its
+    devices, is split over them (each device simulates its own scenarios; per scenario the
+    same simulation, equal to the unsharded one up to rounding), and every process gets every
+    scenario's metrics (every process must call it with the same inputs).
     ``progress(done, total)`` is called after each chunk. Returns ``(RunMetrics with [B]
     leaves, status [B])`` as numpy arrays.
     """
     batch = _prepare(x0, traj, vehicle, roads, ctrl, beliefs, dt, num_steps, scheduled,
                      schedule_every, limits, chunk_size, belief_is_road)
     B, chunk = batch.size, batch.chunk
+    if mesh is not None and mesh.devices.size > 1:
+        from jglocal import distributed
+
+        metrics, status = distributed.map_sharded(
+            _sharded_many(mesh, batch.static, batch.beliefs is not None),
+            (roads, batch.beliefs),
+            (jnp.asarray(x0, dtype=float), traj, vehicle, ctrl, jnp.asarray(dt, dtype=float)),
+            chunk=chunk, mesh=mesh, progress=progress)
+        return metrics, _flag_step(status, ctrl, dt)
     metrics, status = [], []
     for start in range(0, B, chunk):
         n = min(chunk, B - start)
@@ -605,20 +641,31 @@ def compile_many(x0: Array, traj: Trajectory, vehicle: Vehicle, roads: Road, ctr
                  *, beliefs: Road | None = None, dt: float = DEFAULT_DT,
                  num_steps: int | None = None, scheduled: bool = False,
                  schedule_every: int = 20, limits: ScheduleLimits = DEFAULT_LIMITS,
-                 chunk_size: int = 1024, belief_is_road: bool = False) -> float:
+                 chunk_size: int = 1024, belief_is_road: bool = False,
+                 mesh: jax.sharding.Mesh | None = None) -> float:
     """Compile, ahead of time, what :func:`simulate_many` runs for the same arguments (the
-    chunk simulation and the eager step-ratio check) and return the seconds it took; nothing
-    is simulated. A later :func:`simulate_many` call whose arguments have the same shapes and
-    dtypes (any roads, beliefs and controller values) and the same options reuses the
-    executable: compile time can be reported apart from run time."""
+    chunk simulation, sharded over ``mesh`` where it has several devices, and the eager
+    step-ratio check) and return the seconds it took; nothing is simulated. A later
+    :func:`simulate_many` call whose arguments have the same shapes and dtypes (any roads,
+    beliefs and controller values) and the same options reuses the executable: compile time
+    can be reported apart from run time."""
     import time
 
     batch = _prepare(x0, traj, vehicle, roads, ctrl, beliefs, dt, num_steps, scheduled,
                      schedule_every, limits, chunk_size, belief_is_road)
     start = time.perf_counter()
-    _many.lower(jnp.asarray(x0, dtype=float), traj, vehicle, _chunk(roads, 0, batch.chunk),
-                _chunk(batch.beliefs, 0, batch.chunk), ctrl, jnp.asarray(dt, dtype=float),
-                *batch.static).compile()
+    if mesh is not None and mesh.devices.size > 1:
+        from jglocal import distributed
+
+        distributed.compile_sharded(
+            _sharded_many(mesh, batch.static, batch.beliefs is not None),
+            (roads, batch.beliefs),
+            (jnp.asarray(x0, dtype=float), traj, vehicle, ctrl, jnp.asarray(dt, dtype=float)),
+            chunk=batch.chunk, mesh=mesh)
+    else:
+        _many.lower(jnp.asarray(x0, dtype=float), traj, vehicle, _chunk(roads, 0, batch.chunk),
+                    _chunk(batch.beliefs, 0, batch.chunk), ctrl, jnp.asarray(dt, dtype=float),
+                    *batch.static).compile()
     if is_concrete(ctrl, dt):
         step_ratio(ctrl, dt)  # its first (eager) call compiles the design linearization
     return time.perf_counter() - start

@@ -241,21 +241,23 @@ def to_host(tree):
 
 
 def shard_batched(fn: Callable, num_batched: int, num_shared: int = 0,
-                  mesh: jax.sharding.Mesh | None = None):
+                  mesh: jax.sharding.Mesh | None = None, compiler_options: dict | None = None):
     """``jit(shard_map(fn))`` on ``mesh`` (default :func:`scenario_mesh`): ``fn``'s first
     ``num_batched`` arguments (pytrees, batched along their leading axis) are split over the
     mesh, the ``num_shared`` after them replicated, and its outputs split again. Each device
     runs ``fn`` on its own block of the batch (a vmapped function: only its own scenarios, no
     communication); what :func:`map_sharded` runs. The replication checker is off
     (``check_vma=False``): a ``lax.scan`` that starts from a shared initial state and carries a
-    per-scenario one would fail it, and ``fn`` is per-scenario by contract."""
+    per-scenario one would fail it, and ``fn`` is per-scenario by contract.
+    ``compiler_options``: XLA options the program is compiled with."""
     from jax.sharding import PartitionSpec
 
     mesh = scenario_mesh() if mesh is None else mesh
     split = PartitionSpec(AXIS)
     return jax.jit(jax.shard_map(fn, mesh=mesh,
                                  in_specs=(split,) * num_batched + (PartitionSpec(),) * num_shared,
-                                 out_specs=split, check_vma=False))
+                                 out_specs=split, check_vma=False),
+                   compiler_options=compiler_options)
 
 
 def _chunk_size(total: int, chunk: int, mesh) -> int:

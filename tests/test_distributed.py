@@ -505,6 +505,64 @@ def test_training_scenarios_use_the_largest_device_count_that_divides_them():
     assert training_devices(5, devices[:1]) == devices[:1]
 
 
+MESH_RUN = """
+import json
+from jglocal import runtime
+runtime.configure()
+import jax
+import numpy as np
+from jglocal import closed_loop as cl, distributed, params, trajectory as tr, vehicle as vh
+
+chassis = params.default_vehicle()
+roads = [vh.uniform_road(s, chassis) for s in
+         ("dry_concrete", "ice", ("dry_concrete", "ice", "ice", "dry_concrete"))]
+batch = jax.tree_util.tree_map(lambda *a: np.stack([np.asarray(x) for x in a]), *roads)
+ctrl = cl.make_controller(params.vehicle_weights(), vh.uniform_road("dry_concrete", chassis))
+traj = tr.time_scaled(tr.maneuver("diagonal"), 0.1)
+mesh = distributed.scenario_mesh()
+out = {"devices": len(jax.devices())}
+for belief in ("road", "ctrl"):  # beliefs batched like the roads, or none (ctrl.belief)
+    kw = {"belief_is_road": belief == "road", "chunk_size": 2}  # 3 roads: padded chunks
+    one, s1 = cl.simulate_many(vh.rest_state(), traj, chassis, batch, ctrl, **kw)
+    seconds = cl.compile_many(vh.rest_state(), traj, chassis, batch, ctrl, mesh=mesh, **kw)
+    done = []
+    split, s2 = cl.simulate_many(vh.rest_state(), traj, chassis, batch, ctrl, mesh=mesh,
+                                 progress=lambda d, t: done.append((d, t)), **kw)
+    out[belief] = {"one": [np.asarray(x).tolist() for x in one], "split": [
+        np.asarray(x).tolist() for x in split], "status": [s1.tolist(), s2.tolist()],
+        "compile_s": seconds, "progress": done}
+out["programs"] = len(cl._SHARDED)
+print(json.dumps(out))
+"""
+
+
+def test_simulate_many_on_a_mesh_equals_one_device():
+    """``closed_loop.simulate_many(..., mesh=...)`` (the Monte Carlo's and the vehicle tuner's
+    held-out evaluation's sharded path) on 2 forced CPU devices of a fresh process: each
+    scenario's metrics are the unsharded run's up to rounding, with batched beliefs and
+    without, for a batch that does not divide into the devices' chunks (3 roads, chunks of 2
+    rounded up to the mesh); one sharded program per belief kind, progress per chunk."""
+    env = {k: v for k, v in os.environ.items() if k not in ("PJRT_NPROC", "JAX_NUM_CPU_DEVICES")}
+    flags = " ".join(f for f in env.get("XLA_FLAGS", "").split()
+                     if not f.startswith("--xla_force_host_platform_device_count"))
+    env.update(JAX_PLATFORMS="cpu",
+               XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count=2".strip())
+    proc = subprocess.run([sys.executable, "-c", MESH_RUN], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["devices"] == 2 and out["programs"] == 2
+    for belief in ("road", "ctrl"):
+        run = out[belief]
+        assert run["status"][0] == run["status"][1] == [0, 0, 0]
+        assert run["compile_s"] > 0 and run["progress"] == [[2, 3], [3, 3]]
+        for a, b in zip(run["split"], run["one"], strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-15)
+    # the batched belief (each road's own) and ctrl's dry belief differ on ice: the check
+    # compares runs that are not all the same
+    assert not np.allclose(out["road"]["one"], out["ctrl"]["one"], rtol=1e-6)
+
+
 @pytest.mark.heavy
 def test_two_cpu_devices_finish_a_large_sharded_batch(tmp_path):
     """The hang D18 records: a Monte Carlo of 512 scenarios sharded over 2 CPU devices of one

@@ -329,20 +329,31 @@ def evaluate_weights(weights: Weights, scenarios: Scenario, cfg: TunerConfig,
     estimated belief the loop runs with the rates ``estimator`` (``TunableParams.est``; none:
     the defaults) and one noise key per scenario (:func:`_heldout_keys`)."""
     roads = jax.vmap(lambda sc: road_from_scenario(sc, setup.tau))(scenarios)
+    mesh = _local_mesh()
     if cfg.vehicle.belief == "estimated":
         count = int(np.shape(scenarios.lam0)[0])
         metrics, status = el.estimated_metrics(
             setup.x0, setup.traj, setup.vehicle, roads,
             _eval_controller(weights, cfg, setup, nominal), _heldout_keys(cfg, count),
             est=estimation_of(estimator, setup), dt=cfg.vehicle.dt,
-            num_steps=setup.num_steps, progress=progress)
+            num_steps=setup.num_steps, mesh=mesh, progress=progress)
         return {**metrics._asdict(), "status": status}
     metrics, status = closed_loop.simulate_many(
         setup.x0, setup.traj, setup.vehicle, roads,
         _eval_controller(weights, cfg, setup, nominal), dt=cfg.vehicle.dt,
         num_steps=setup.num_steps, belief_is_road=cfg.vehicle.belief == "true",
-        progress=progress)
+        mesh=mesh, progress=progress)
     return {**metrics._asdict(), "status": status}
+
+
+def _local_mesh():
+    """The scenario mesh of this process's own devices where it has several (the CPU split per
+    core of ``tune-gains``, the GPUs of a node), else None: the held-out evaluation runs on
+    each process alone (D18), its batch split over that process's devices."""
+    from jglocal import distributed
+
+    devices = jax.local_devices()
+    return distributed.scenario_mesh(devices) if len(devices) > 1 else None
 
 
 def vehicle_summary(results: dict[str, dict], tolerance_m: float = 0.05) -> list[dict]:
