@@ -447,6 +447,11 @@ def _evaluate(problem: Problem, setup: VehicleSetup, result, say=print) -> Evalu
 
 
 # ------------------------------------------------------------------------------------ figures
+#: One compiled program for the figure's metrics (eagerly, each of their operations is a
+#: dispatch of its own, for every run).
+_run_metrics = jax.jit(closed_loop.run_metrics)
+
+
 def plot_vehicle_paths(weights: dict[str, Weights], cfg: TunerConfig, setup: VehicleSetup,
                        nominal: Plant, path: Path, rates: dict | None = None) -> dict:
     """Path (X, Y) with the reference, and per-wheel |slip| over time, of the maneuver on
@@ -482,7 +487,7 @@ def plot_vehicle_paths(weights: dict[str, Weights], cfg: TunerConfig, setup: Veh
             ax_s.plot(t, np.max(np.abs(np.asarray(run.slip)), axis=1), color=f"C{k}",
                       label=label)
             summary[f"{road_name}/{name}"] = {
-                **{k2: float(v) for k2, v in closed_loop.run_metrics(run)._asdict().items()},
+                **{k2: float(v) for k2, v in _run_metrics(run)._asdict().items()},
                 "status": status}
         ax_p.set_title(f"{cfg.vehicle.maneuver} on {road_name} ({cfg.vehicle.belief} belief)")
         ax_p.set_xlabel("X (m)")
