@@ -261,9 +261,9 @@ def chunk_flops(x0, traj, chassis, roads, ctrl, dt: float, num_steps: int, b: in
     batch = closed_loop._prepare(x0, traj, chassis, head, ctrl, None, dt, num_steps, False, 20,
                                  closed_loop.DEFAULT_LIMITS, b, False)
 
-    def run(r):
-        return closed_loop._many(jnp.asarray(x0, dtype=float), traj, chassis, r, None, ctrl,
-                                 jnp.asarray(dt, dtype=float), *batch.static)
+    def run(r):  # the function _many compiles (a jit with compiler options does not nest)
+        return closed_loop._many_batch(jnp.asarray(x0, dtype=float), traj, chassis, r, None,
+                                       ctrl, jnp.asarray(dt, dtype=float), *batch.static)
 
     return flopcount.count_flops(run, head)
 
@@ -484,8 +484,12 @@ def print_table(result: dict) -> None:
           f"({result['duration_s']:g} vehicle-s); load average "
           f"{result['load_average_start'][0]:.1f} -> {result['load_average_end'][0]:.1f}")
     at = {row["batch"]: row["ratio_vs_baseline"] for row in result["jglocal"]}
-    if 1024 in at:
-        print(f"ratio at B = 1024: {at[1024]:.0f} x baseline (target >= 100 x)")
+    targets = {1: 100, 1024: 1000}  # issue 11's
+    for batch, target in targets.items():
+        if batch in at:
+            verdict = "met" if at[batch] >= target else "not met"
+            print(f"ratio at B = {batch}: {at[batch]:.0f} x baseline (target >= {target} x: "
+                  f"{verdict})")
 
 
 def main(argv=None) -> int:

@@ -79,7 +79,9 @@ DEFAULT_DT = 2e-3  # s; see the module docstring and tests/test_vehicle.py (step
 #: on CPU, no YNNPACK fusions. XLA CPU hands each tiny product of the step (the 14-state
 #: Jacobian's solves, the controller's gains) to YNNPACK as a kernel of its own; its own
 #: emitters fuse them with their neighbours (docs/design.md#D14 "Compiled without YNNPACK").
-#: Other backends ignore the option.
+#: Other backends ignore the option. JAX takes compiler options on a top-level jit only: the
+#: jitted simulations here are entry points (their inputs are validated on the host); inside
+#: another trace use :func:`simulate_core`.
 COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
