@@ -85,7 +85,6 @@ DEFAULT_DT = 2e-3  # s; see the module docstring and tests/test_vehicle.py (step
 COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
-
 class RunStatus(StatusFlags):
     """Bit flags of ``VehicleRun.status`` (0 = OK; :meth:`describe` names them)."""
 
