@@ -116,6 +116,7 @@ from jglocal import (  # noqa: E402
 )
 from jglocal.closed_loop import RunMetrics  # noqa: E402
 from tuning.config import ScenarioConfig  # noqa: E402
+from tuning.report import log_x  # noqa: E402
 from tuning.scenarios import named_batch, sample_scenarios  # noqa: E402
 
 plt = common.pyplot()
@@ -443,10 +444,10 @@ def plot_distributions(runs: list[dict], tol: float, path: Path) -> None:
             axes[1, col].plot(x, np.arange(1, x.size + 1) / x.size, lw=1.5, label=r["label"])
         for row in (0, 1):
             ax = axes[row, col]
-            if log:
-                ax.set_xscale("log")
             if key == "max_path_error":
                 ax.axvline(tol, color="k", ls=":", lw=1.2, label=f"tol {tol:g} m")
+            if log:
+                log_x(ax)  # legible over a narrow range too
             ax.set_xlabel(label)
             ax.grid(alpha=0.3)
         axes[0, col].set_yscale("log")

@@ -717,3 +717,31 @@ def test_compile_cache_is_filled_once_and_changes_no_result(tmp_path):
         for key in ("tuned_weights", "heldout_summary", "controller"):
             assert other[key] == first[key], key
         assert other["training"]["best_loss"] == first["training"]["best_loss"]
+
+
+def test_log_axes_label_a_narrow_range_legibly():
+    """``report.log_x``: over less than three decades, labelled ticks at 1, 2 and 5 per decade
+    in plain numbers and no minor labels (matplotlib alone labels every minor tick there, and
+    over 0.3-6 N m of the held-out torque CDF they overlapped); over more, matplotlib's powers
+    of ten, with no label between them."""
+    from tuning import report
+
+    plt = report.pyplot()
+    fig, (narrow, wide) = plt.subplots(1, 2)
+    narrow.plot([0.31, 6.0], [0, 1])
+    wide.plot([1.6e-4, 1.6], [0, 1])
+    for ax in (narrow, wide):
+        report.log_x(ax)
+    fig.canvas.draw()
+
+    def labels(ax, minor=False):
+        lo, hi = ax.get_xlim()
+        return [t.get_text() for t, x in zip(ax.get_xticklabels(minor=minor),
+                                             ax.get_xticks(minor=minor), strict=True)
+                if lo <= x <= hi and t.get_text()]
+
+    assert labels(narrow) == ["0.5", "1", "2", "5"]
+    assert labels(narrow, minor=True) == []
+    assert len(labels(wide)) == 4 and all("10^{" in t for t in labels(wide))
+    assert labels(wide, minor=True) == []
+    plt.close(fig)

@@ -203,6 +203,23 @@ def pyplot():
     return plt
 
 
+def log_x(ax) -> None:
+    """A logarithmic x axis (call it after plotting) whose labels stay legible over a narrow
+    range: below three decades, labelled ticks at 1, 2 and 5 times the powers of ten in plain
+    numbers, the minor ticks unlabelled; above, matplotlib's own powers of ten. (Left to itself,
+    matplotlib labels every minor tick when an axis spans less than about a decade, and the
+    labels overlap.)"""
+    from matplotlib import ticker
+
+    ax.set_xscale("log")
+    lo, hi = ax.get_xlim()
+    if hi > 1e3 * lo:  # over three decades matplotlib labels the powers of ten: legible
+        return
+    ax.xaxis.set_major_locator(ticker.LogLocator(base=10.0, subs=(1.0, 2.0, 5.0), numticks=30))
+    ax.xaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.xaxis.set_minor_formatter(ticker.NullFormatter())
+
+
 def write_figure(fig, path: Path) -> None:
     """Save a figure atomically as PNG and close it."""
     buf = io.BytesIO()

@@ -512,7 +512,7 @@ def plot_vehicle_distributions(results: dict[str, dict], path: Path) -> None:
             v = np.sort(np.asarray(res[field], dtype=float))
             ax.step(v, np.arange(1, v.size + 1) / v.size, where="post", color=f"C{k}",
                     label=name)
-        ax.set_xscale("log")
+        report.log_x(ax)
         ax.set_xlabel(label)
         ax.set_ylabel("fraction of held-out scenarios")
         ax.legend(fontsize=8)
