@@ -56,7 +56,8 @@ machine is shared and noisy):
    (docs/design.md#D14) and with JAX's autodiff of the same step (``J`` passed as a matrix),
    compiled side by side and timed alternately in this process (with the loss alone, the
    forward pass); their ratio, XLA's temporaries for each, and the largest relative
-   difference of their gradients (over the largest gradient entry).
+   difference of their gradients (over the largest gradient entry). All three are compiled
+   with the options the tuner's step uses (``closed_loop.COMPILER_OPTIONS``).
 
 Writes the figures (every one printed, and the settings) to ``--out`` as
 ``bench_vehicle.json`` too.
@@ -373,13 +374,14 @@ def bench_gradient(count: int, traj, repeats: int) -> dict:
     for name in ("hand_written", "autodiff"):
         t0 = time.perf_counter()
         with _AutodiffRosenbrock() if name == "autodiff" else contextlib.nullcontext():
-            c = jax.jit(jax.value_and_grad(loss)).lower(params0).compile()
+            c = jax.jit(jax.value_and_grad(loss)).lower(params0).compile(
+                compiler_options=closed_loop.COMPILER_OPTIONS)
         _, g = jax.block_until_ready(c(params0))
         compiled[name], grads[name] = c, g
         out[name] = {"compile_s": time.perf_counter() - t0,
                      "temp_GiB": c.memory_analysis().temp_size_in_bytes / 2 ** 30}
     t0 = time.perf_counter()
-    forward = jax.jit(loss).lower(params0).compile()
+    forward = jax.jit(loss).lower(params0).compile(compiler_options=closed_loop.COMPILER_OPTIONS)
     jax.block_until_ready(forward(params0))
     out["forward"] = {"compile_s": time.perf_counter() - t0,
                       "temp_GiB": forward.memory_analysis().temp_size_in_bytes / 2 ** 30}
