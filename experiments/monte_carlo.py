@@ -116,7 +116,7 @@ from jglocal import (  # noqa: E402
 )
 from jglocal.closed_loop import RunMetrics  # noqa: E402
 from tuning.config import ScenarioConfig  # noqa: E402
-from tuning.report import log_x  # noqa: E402
+from tuning.report import log_x, log_y  # noqa: E402
 from tuning.scenarios import named_batch, sample_scenarios  # noqa: E402
 
 plt = common.pyplot()
@@ -450,7 +450,7 @@ def plot_distributions(runs: list[dict], tol: float, path: Path) -> None:
                 log_x(ax)  # legible over a narrow range too
             ax.set_xlabel(label)
             ax.grid(alpha=0.3)
-        axes[0, col].set_yscale("log")
+        log_y(axes[0, col])
         axes[0, col].set_ylabel("scenarios")
         axes[1, col].set_ylabel("fraction of scenarios (CDF)")
     axes[0, 0].legend(fontsize=8)

@@ -745,3 +745,11 @@ def test_log_axes_label_a_narrow_range_legibly():
     assert len(labels(wide)) == 4 and all("10^{" in t for t in labels(wide))
     assert labels(wide, minor=True) == []
     plt.close(fig)
+    fig, ax = plt.subplots()  # log_y: the same on the other axis
+    ax.plot([0, 1], [13.0, 200.0])
+    report.log_y(ax)
+    fig.canvas.draw()
+    lo, hi = ax.get_ylim()
+    assert [t.get_text() for t, y in zip(ax.get_yticklabels(), ax.get_yticks(), strict=True)
+            if lo <= y <= hi and t.get_text()] == ["20", "50", "100", "200"]
+    plt.close(fig)

@@ -209,15 +209,25 @@ def log_x(ax) -> None:
     numbers, the minor ticks unlabelled; above, matplotlib's own powers of ten. (Left to itself,
     matplotlib labels every minor tick when an axis spans less than about a decade, and the
     labels overlap.)"""
+    _log_axis(ax, "x")
+
+
+def log_y(ax) -> None:
+    """:func:`log_x` for the y axis."""
+    _log_axis(ax, "y")
+
+
+def _log_axis(ax, which: str) -> None:
     from matplotlib import ticker
 
-    ax.set_xscale("log")
-    lo, hi = ax.get_xlim()
+    getattr(ax, f"set_{which}scale")("log")
+    lo, hi = getattr(ax, f"get_{which}lim")()
     if hi > 1e3 * lo:  # over three decades matplotlib labels the powers of ten: legible
         return
-    ax.xaxis.set_major_locator(ticker.LogLocator(base=10.0, subs=(1.0, 2.0, 5.0), numticks=30))
-    ax.xaxis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
-    ax.xaxis.set_minor_formatter(ticker.NullFormatter())
+    axis = getattr(ax, f"{which}axis")
+    axis.set_major_locator(ticker.LogLocator(base=10.0, subs=(1.0, 2.0, 5.0), numticks=30))
+    axis.set_major_formatter(ticker.FuncFormatter(lambda v, _: f"{v:g}"))
+    axis.set_minor_formatter(ticker.NullFormatter())
 
 
 def write_figure(fig, path: Path) -> None:

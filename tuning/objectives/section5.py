@@ -561,7 +561,8 @@ def plot_distributions(results: dict[str, ScenarioMetrics], path: Path, *,
         ax.boxplot(data, tick_labels=names, showfliers=True)
         ax.set_title(metric.replace("_", " "))
         ax.set_ylabel(units[metric])
-        ax.set_yscale("log" if metric != "overshoot_pct" else "linear")
+        if metric != "overshoot_pct":
+            report.log_y(ax)
         ax.grid(alpha=0.3)
     fig.suptitle("Held-out friction scenarios (all wheels, F_x and F_y): exact metrics; "
                  f"{label}", fontsize=10)
