@@ -522,6 +522,13 @@ def _sharded_many(mesh, static: tuple, with_beliefs: bool):
     return _SHARDED[key]
 
 
+def _sharded_call(mesh, batch, roads, x0, traj, vehicle, ctrl, dt) -> tuple:
+    """``(mapped, batched, shared)``: what :func:`simulate_many` and :func:`compile_many` hand
+    to :func:`jglocal.distributed.map_sharded` and ``compile_sharded`` on ``mesh``."""
+    return (_sharded_many(mesh, batch.static, batch.beliefs is not None), (roads, batch.beliefs),
+            (jnp.asarray(x0, dtype=float), traj, vehicle, ctrl, jnp.asarray(dt, dtype=float)))
+
+
 def _batch_size(roads: Road, name: str) -> int:
     B = int(np.shape(roads.F_N)[0]) if np.ndim(roads.F_N) == 2 else -1
     if B < 1:
@@ -619,10 +626,8 @@ def simulate_many(x0: Array, traj: Trajectory, vehicle: Vehicle, roads: Road, ct
         from jglocal import distributed
 
         metrics, status = distributed.map_sharded(
-            _sharded_many(mesh, batch.static, batch.beliefs is not None),
-            (roads, batch.beliefs),
-            (jnp.asarray(x0, dtype=float), traj, vehicle, ctrl, jnp.asarray(dt, dtype=float)),
-            chunk=chunk, mesh=mesh, progress=progress)
+            *_sharded_call(mesh, batch, roads, x0, traj, vehicle, ctrl, dt), chunk=chunk,
+            mesh=mesh, progress=progress)
         return metrics, _flag_step(status, ctrl, dt)
     metrics, status = [], []
     for start in range(0, B, chunk):
@@ -659,10 +664,8 @@ def compile_many(x0: Array, traj: Trajectory, vehicle: Vehicle, roads: Road, ctr
         from jglocal import distributed
 
         distributed.compile_sharded(
-            _sharded_many(mesh, batch.static, batch.beliefs is not None),
-            (roads, batch.beliefs),
-            (jnp.asarray(x0, dtype=float), traj, vehicle, ctrl, jnp.asarray(dt, dtype=float)),
-            chunk=batch.chunk, mesh=mesh)
+            *_sharded_call(mesh, batch, roads, x0, traj, vehicle, ctrl, dt), chunk=batch.chunk,
+            mesh=mesh)
     else:
         _many.lower(jnp.asarray(x0, dtype=float), traj, vehicle, _chunk(roads, 0, batch.chunk),
                     _chunk(batch.beliefs, 0, batch.chunk), ctrl, jnp.asarray(dt, dtype=float),

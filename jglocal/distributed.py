@@ -202,13 +202,7 @@ def place(tree, mesh: jax.sharding.Mesh):
     """Global arrays of a host pytree that every process holds whole: leading axis sharded over
     ``mesh`` (its size must divide it), each process filling only its own devices' shards.
     Unlike ``jax.device_put``, this never moves data between processes."""
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(AXIS))
-
-    def one(leaf):
-        host = np.asarray(leaf)
-        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
-
-    return jax.tree_util.tree_map(one, tree)
+    return _global(tree, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec(AXIS)))
 
 
 def replicate(tree, mesh: jax.sharding.Mesh):
@@ -216,8 +210,12 @@ def replicate(tree, mesh: jax.sharding.Mesh):
     device of ``mesh``: the placement a jitted step gives the values it returns unsharded (the
     tuner's parameters and optimizer state), so that its first call compiles the same program
     as every later one."""
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    return _global(tree, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
 
+
+def _global(tree, sharding):
+    """Each leaf of a host pytree as a global array with ``sharding``, every process filling
+    its own devices' parts from its own copy."""
     def one(leaf):
         host = np.asarray(leaf)
         return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
