@@ -117,6 +117,27 @@ def lyapunov_operator(A: Array) -> Array:
     return jnp.stack(rows)
 
 
+@functools.cache
+def _operator_map(n: int) -> np.ndarray:
+    """The constant ``[m m, n n]`` matrix taking ``vec(A)`` (row-major) to the row-major
+    entries of :func:`lyapunov_operator` of ``A``: each entry is a sum of entries of ``A``."""
+    pairs = _upper_pairs(n)
+    index = {p: e for e, p in enumerate(pairs)}
+    m = len(pairs)
+    L = np.zeros((m, m, n * n))
+    for row, (i, j) in enumerate(pairs):
+        for k in range(n):  # the terms of lyapunov_operator's row (i, j)
+            L[row, index[(min(k, j), max(k, j))], k * n + i] += 1.0
+            L[row, index[(min(i, k), max(i, k))], k * n + j] += 1.0
+    return L.reshape(m * m, n * n)
+
+
+def lyapunov_operator_map(n: int, dtype) -> Array:
+    """:func:`_operator_map` as an array of ``dtype``: for one problem, the operator is then
+    one matrix-vector product (one kernel) instead of ``m^2`` small ones."""
+    return jnp.asarray(_operator_map(n), dtype=dtype)
+
+
 def lyapunov_solve(A: Array, Cs: list[Array]) -> list[Array]:
     """``X`` with ``A^T X + X A + C = 0`` for each symmetric ``C`` in ``Cs`` (``[n, n, b]``).
 

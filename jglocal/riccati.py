@@ -15,7 +15,9 @@ Forward solve (never differentiated through):
    ``span [I; P]``: ``[W12; W22 + I] P = -[W11 + I; W21]``, solved by normal equations (no QR:
    D13 notes QR + triangular solves can deadlock under vmap(grad) on CPU);
 2. Newton-Kleinman refinement steps ``A_cl^T dP + dP A_cl = -F(P)``, which restore full
-   accuracy (quadratic convergence) even where step 1 lost digits to conditioning.
+   accuracy (quadratic convergence) even where step 1 lost digits to conditioning. Up to 5
+   states in float64 their Lyapunov equations are solved directly, with a Lyapunov
+   certificate that ``A_cl`` is Hurwitz (D13 "Direct refinement"); otherwise as below.
 
 Only LU factorizations and matrix products are used: no Schur form and no non-symmetric
 eigendecomposition, so it runs natively on GPU and batches with ``vmap``.
@@ -264,6 +266,42 @@ def _still_converging(res_new, res, target):
     return res_new < gain * res
 
 
+def _direct_refinement(A) -> bool:
+    """Static: the sign path's Newton-Kleinman steps solve their Lyapunov equations directly
+    (float64, at most :data:`_MINOR_MAX_N` states; D13 "Direct refinement")."""
+    return A.shape[0] <= _MINOR_MAX_N and A.dtype == jnp.float64
+
+
+def _refinement_lyapunov(A_cl, C, max_iter):
+    """One problem: ``A_cl^T dP + dP A_cl + C = 0`` and the certificate that ``A_cl`` is
+    Hurwitz. Directly (:func:`_direct_refinement`): the ``n(n+1)/2`` unknowns by LAPACK's LU,
+    with a second right-hand side ``I`` whose solution must be positive definite (Lyapunov's
+    theorem); else by the sign function."""
+    if not _direct_refinement(A_cl):
+        return _lyapunov(A_cl, C, max_iter, extra_step=False)
+    n = A_cl.shape[0]
+    K = siso.lyapunov_operator_map(n, A_cl.dtype) @ A_cl.reshape(-1)  # one product
+    K = K.reshape(n * (n + 1) // 2, -1)
+    rhs = -siso.vech(jnp.stack([C, jnp.eye(n, dtype=C.dtype)], axis=2))
+    X = siso.unvech(_lu.lu_solve(_lu.lu_factor(K), rhs), n)
+    Y = X[:, :, 1:]
+    return X[:, :, 0], (bm.cholesky_ok(Y) & bm.all_finite(Y))[0]
+
+
+def _refinement_lyapunov_bm(A_cl, C, max_iter):
+    """:func:`_refinement_lyapunov` on ``[n, n, b]`` arrays: the direct solve by Gauss-Jordan
+    elimination with partial pivoting, as a loop over the pivot columns
+    (:func:`jglocal._batchminor.solve_rolled`: unrolled, 5 % faster per solve but 0.6 s more
+    compile for every program that designs; D13 "Direct refinement")."""
+    if not _direct_refinement(A_cl):
+        return _lyapunov_bm(A_cl, C, max_iter, extra_step=False)
+    n = A_cl.shape[0]
+    rhs = -siso.vech(jnp.stack([C, bm.eye(n, A_cl)], axis=2))
+    full = siso.unvech(bm.solve_rolled(siso.lyapunov_operator(A_cl), rhs), n)
+    X, Y = full[:, :, 0], full[:, :, 1]
+    return X, bm.cholesky_ok(Y) & bm.all_finite(Y)
+
+
 def _care_sign(A, B, Q, R, max_iter, refine, residual_tol):
     """The sign-function solve (module docstring, steps 1-2), one problem."""
     n = A.shape[0]
@@ -297,8 +335,8 @@ def _care_sign(A, B, Q, R, max_iter, refine, residual_tol):
         P, _, k, res, _ = state
         # dP is a correction ~1e-8 of P: the sign iteration's stopping test already leaves it
         # ~1e-14 accurate, so its extra squaring step is skipped here.
-        dP, hurwitz = _lyapunov(A - G @ P, care_residual(P, A, B, Q, R), max_iter,
-                                extra_step=False)
+        dP, hurwitz = _refinement_lyapunov(A - G @ P, care_residual(P, A, B, Q, R),
+                                           max_iter)
         P_new = P + 0.5 * (dP + dP.T)
         res_new = relative_residual(P_new, A, B, Q, R)
         accept = hurwitz & (res_new < res)  # False for a NaN residual
@@ -445,8 +483,8 @@ def _care_sign_bm(A, B, Q, R, max_iter, refine, residual_tol):
     def refine_body(state):
         P, hurwitz, k, res, go = state
         on = refining(k, res, go)
-        dP, hurwitz_new = _lyapunov_bm(A - bm.mm(G, P), _care_residual_bm(P, A, B, Q, R),
-                                       max_iter, extra_step=False)
+        dP, hurwitz_new = _refinement_lyapunov_bm(A - bm.mm(G, P),
+                                                  _care_residual_bm(P, A, B, Q, R), max_iter)
         P_new = P + 0.5 * (dP + bm.tr(dP))
         res_new = _relative_residual_bm(P_new, A, B, Q, R)
         accept = hurwitz_new & (res_new < res)

@@ -648,6 +648,56 @@ def test_lyapunov_non_hurwitz_returns_nan(A):
     assert np.all(np.isnan(X))
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 5])
+def test_lyapunov_operator_map_is_the_operator(n):
+    """For one problem the vech operator of ``X -> A^T X + X A`` is one product of a constant
+    map with ``vec(A)`` (D13 "Direct refinement"); it must be the batch-minor operator."""
+    from jglocal import _care_siso as siso
+
+    A = np.random.default_rng(n).standard_normal((n, n))
+    m = n * (n + 1) // 2
+    by_map = np.asarray(siso.lyapunov_operator_map(n, jnp.float64) @ A.reshape(-1))
+    direct = np.asarray(siso.lyapunov_operator(jnp.asarray(A)[..., None]))[..., 0]
+    np.testing.assert_array_equal(by_map.reshape(m, m), direct)
+
+
+def test_refinement_lyapunov_solves_directly_and_certifies_hurwitz():
+    """The default method's Newton-Kleinman steps (D13 "Direct refinement"): for up to 5
+    states in float64, ``A^T X + X A + C = 0`` solved directly (one problem: LAPACK's LU;
+    batch-minor: Gauss-Jordan), equal to scipy, with the Lyapunov certificate: True exactly
+    for the Hurwitz ``A``. Both layouts agree member by member."""
+    from jglocal import _batchminor as bm
+    from jglocal import riccati
+
+    rng = np.random.default_rng(7)
+    stable = [random_hurwitz(rng, 4) for _ in range(3)]
+    unstable = [np.diag([0.5, -1.0, -2.0, -3.0]),
+                np.block([[OSCILLATOR, np.zeros((2, 2))], [np.zeros((2, 2)), -np.eye(2)]]),
+                np.full((4, 4), np.nan)]
+    As = np.stack(stable + unstable)
+    Ch = rng.standard_normal((len(As), 4, 4))
+    Cs = Ch @ np.swapaxes(Ch, 1, 2)
+    one = jax.jit(lambda A, C: riccati._refinement_lyapunov(A, C, 100))
+    X_bm, ok_bm = jax.jit(lambda A, C: riccati._refinement_lyapunov_bm(A, C, 100))(
+        bm.to_minor(jnp.asarray(As)), bm.to_minor(jnp.asarray(Cs)))
+    X_bm = np.asarray(bm.to_major(X_bm))
+    assert np.asarray(ok_bm).tolist() == [True] * 3 + [False] * 3
+    for k, (A, C) in enumerate(zip(As, Cs, strict=True)):
+        X, ok = one(A, C)
+        assert bool(ok) == (k < 3), k
+        if k < 3:
+            X_ref = sl.solve_continuous_lyapunov(A.T, -C)
+            assert rel(np.asarray(X), X_ref) < 1e-11, (k, rel(np.asarray(X), X_ref))
+            assert rel(X_bm[k], X_ref) < 1e-11, (k, rel(X_bm[k], X_ref))
+    # Outside its reach (more states, float32) the step keeps the sign-function solve.
+    assert riccati._direct_refinement(jnp.zeros((5, 5)))
+    assert not riccati._direct_refinement(jnp.zeros((6, 6)))
+    assert not riccati._direct_refinement(jnp.zeros((4, 4), jnp.float32))
+    A6 = random_hurwitz(rng, 6)
+    X6, ok6 = one(A6, np.eye(6))
+    assert bool(ok6) and rel(np.asarray(X6), sl.solve_continuous_lyapunov(A6.T, -np.eye(6))) < 1e-8
+
+
 def test_lyapunov_rejects_bad_shapes():
     with pytest.raises(ValueError, match="square"):
         solve_lyapunov(np.ones((2, 3)), np.ones((2, 3)))
