@@ -756,7 +756,7 @@ _care.defvjp(_care_fwd, _care_bwd)
 _care_jit = jax.jit(_care, static_argnums=(4, 5, 6, 7))
 
 
-def _check_inputs(A, B, Q, R) -> None:
+def _check_shapes(A, B, Q, R) -> None:
     for name, M in (("A", A), ("B", B), ("Q", Q), ("R", R)):
         if M.ndim != 2:
             raise ValueError(f"solve_care: {name} must be a 2-D matrix, got shape {M.shape}")
@@ -768,10 +768,12 @@ def _check_inputs(A, B, Q, R) -> None:
         raise ValueError(f"solve_care: Q must have shape {(n, n)}, got {Q.shape}")
     if R.shape != (m, m):
         raise ValueError(f"solve_care: R must have shape {(m, m)}, got {R.shape}")
-    if not is_concrete(A, B, Q, R):
-        return
-    # Value checks on the host, in as few numpy calls as they need: on 4 x 4 matrices each call
-    # costs microseconds, several times its arithmetic, and they add up in a batch-1 call (D13).
+
+
+def _check_values(A, B, Q, R) -> None:
+    """The host's value checks, which name the offending matrix. An eager call runs them only
+    when the solve's own in-jit check (:func:`_validity`, the same tests and tolerances) has
+    flagged its input: valid input then costs no host check at all (D13 "Eager checks")."""
     for name, M in (("A", A), ("B", B), ("Q", Q), ("R", R)):
         if not np.isfinite(M).all():
             raise ValueError(f"solve_care: {name} contains non-finite values")
@@ -829,8 +831,10 @@ def solve_care(
         early at the rounding floor. ``refine=0`` returns the sign iteration's answer as is.
       residual_tol: largest accepted :func:`relative_residual` (default ``1e-6`` in float64,
         ``1e-3`` in float32).
-      check: validate inputs in Python (shapes always; values when not traced) and, when the
-        call is eager, raise :class:`CareError` instead of returning a failed status.
+      check: validate shapes in Python before the solve and, when the call is eager, raise
+        instead of returning a failed status: a ``ValueError`` that names the matrix for an
+        invalid value (found by the solve's own in-jit check, then named by the host's),
+        :class:`CareError` for a problem without a stabilizing solution.
       method: ``"sign"`` (default): the sign function of the Hamiltonian, then
         Newton-Kleinman. ``"root_locus"``: for one input, at most 5 states and float64 only,
         the single-input path (D13): about 3x faster on large batches of varied problems,
@@ -859,13 +863,15 @@ def solve_care(
         dtype = jnp.result_type(A, B, Q, R, jnp.float32)
         A, B, Q, R = (M.astype(dtype) for M in (A, B, Q, R))
     if check:
-        _check_inputs(A, B, Q, R)
+        _check_shapes(A, B, Q, R)
     _check_method(method, A, B, dtype, refine)
     if residual_tol is None:
         residual_tol = 1e-6 if dtype == jnp.float64 else 1e-3
     sol = _care_jit(A, B, Q, R, int(max_iter), int(refine), float(residual_tol), method)
     if check and is_concrete(sol):
-        status = int(sol.status)
+        status = int(np.asarray(sol.status))  # int(array) alone costs 8 us more
+        if status == CareStatus.INVALID_INPUT:
+            _check_values(A, B, Q, R)  # raises the ValueError that names the matrix
         if status != CareStatus.OK:
             residual = float(sol.residual)
             detail = f"; relative residual {residual:.3g}" if np.isfinite(residual) else ""

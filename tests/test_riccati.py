@@ -572,6 +572,23 @@ def test_bad_shapes_and_values_name_the_matrix(A, B, Q, R, pattern):
         solve_care(A, B, Q, R)
 
 
+def test_eager_value_checks_run_only_when_the_solve_flags_its_input(monkeypatch):
+    """An eager call does not repeat the solve's in-jit input check on the host (D13 "Eager
+    checks"): valid input runs no host value check; invalid input runs it once, and it names
+    the matrix (here Q, indefinite)."""
+    from jglocal import riccati
+
+    calls = []
+    host = riccati._check_values
+    monkeypatch.setattr(riccati, "_check_values", lambda *a: (calls.append(1), host(*a)))
+    A, B = np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [1.0]])  # a double integrator
+    P = solve_care(A, B, I2, R1).P
+    assert calls == [] and np.all(np.isfinite(np.asarray(P)))
+    with pytest.raises(ValueError, match="Q must be positive semidefinite"):
+        solve_care(A, B, np.diag([1.0, -1.0]), R1)
+    assert calls == [1]
+
+
 @pytest.mark.parametrize("B", [np.zeros((2, 1)), 1e-12 * np.ones((2, 1)), B_UNSTAB])
 def test_imaginary_axis_hamiltonian_eigenvalues(B):
     """Undamped oscillator with Q = 0: its +-i modes are unobservable, so the Hamiltonian has
