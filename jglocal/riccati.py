@@ -333,8 +333,9 @@ def _care_sign(A, B, Q, R, max_iter, refine, residual_tol):
 
     def refine_body(state):
         P, _, k, res, _ = state
-        # dP is a correction ~1e-8 of P: the sign iteration's stopping test already leaves it
-        # ~1e-14 accurate, so its extra squaring step is skipped here.
+        # dP is a correction ~1e-8 of P, so it needs few digits: solved directly up to 5
+        # states (D13 "Direct refinement"); by the sign function above that, without its
+        # extra squaring step (its stopping test already leaves dP ~1e-14 accurate).
         dP, hurwitz = _refinement_lyapunov(A - G @ P, care_residual(P, A, B, Q, R),
                                            max_iter)
         P_new = P + 0.5 * (dP + dP.T)
