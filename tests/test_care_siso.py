@@ -216,12 +216,13 @@ def test_root_locus_batched_equals_looped_member_by_member():
         return solve_care(a, b, q, r, check=False, method="root_locus")
 
     batched = jax.jit(jax.vmap(solve))(A, B, Q, R)
-    one = jax.jit(solve)
     status = np.asarray(batched.status)
     assert status[1] == CareStatus.INVALID_INPUT and status[0] != CareStatus.OK
     assert np.all(status[2:] == CareStatus.OK)
     for k in range(16):
-        sol = one(A[k], B[k], Q[k], R[k])
+        # eager calls: solve_care's own compiled one-problem program, which
+        # test_method_is_checked compiles too (one compile for the file, not two)
+        sol = solve(A[k], B[k], Q[k], R[k])
         assert int(sol.status) == status[k]
         if status[k] == CareStatus.OK:
             assert int(sol.iterations) == int(batched.iterations[k])
