@@ -138,15 +138,18 @@ def lyapunov_operator_map(n: int, dtype) -> Array:
     return jnp.asarray(_operator_map(n), dtype=dtype)
 
 
-def lyapunov_solve(A: Array, Cs: list[Array]) -> list[Array]:
+def lyapunov_solve(A: Array, Cs: list[Array], *, rolled: bool = False) -> list[Array]:
     """``X`` with ``A^T X + X A + C = 0`` for each symmetric ``C`` in ``Cs`` (``[n, n, b]``).
 
     One Gauss-Jordan elimination of the ``n(n+1)/2`` unknowns for all right-hand sides; the
     operator is singular, and the output non-finite, when two eigenvalues of ``A`` sum to 0.
+    ``rolled``: the elimination as a loop over the pivot columns at any batch size (the same
+    bits; less to compile, a little slower over a batch: D13 "Direct refinement").
     """
     n = A.shape[0]
     rhs = -vech(jnp.stack(Cs, axis=2))  # [m, c, b]
-    X = _solve(lyapunov_operator(A), rhs)
+    M = lyapunov_operator(A)
+    X = bm.solve_rolled(M, rhs) if rolled else _solve(M, rhs)
     full = unvech(X, n)  # [n, n, c, b]
     return [full[:, :, c] for c in range(len(Cs))]
 

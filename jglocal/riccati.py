@@ -295,10 +295,14 @@ def _refinement_lyapunov_bm(A_cl, C, max_iter):
     compile for every program that designs; D13 "Direct refinement")."""
     if not _direct_refinement(A_cl):
         return _lyapunov_bm(A_cl, C, max_iter, extra_step=False)
-    n = A_cl.shape[0]
-    rhs = -siso.vech(jnp.stack([C, bm.eye(n, A_cl)], axis=2))
-    full = siso.unvech(bm.solve_rolled(siso.lyapunov_operator(A_cl), rhs), n)
-    X, Y = full[:, :, 0], full[:, :, 1]
+    return _lyapunov_certified_bm(A_cl, C, rolled=True)
+
+
+def _lyapunov_certified_bm(A, C, *, rolled: bool = False):
+    """``A^T X + X A + C = 0`` solved directly (:func:`jglocal._care_siso.lyapunov_solve`),
+    with a second right-hand side ``I`` whose solution ``Y`` must be positive definite: by
+    Lyapunov's theorem, the certificate that ``A`` is Hurwitz. ``[n, n, b]`` arrays."""
+    X, Y = siso.lyapunov_solve(A, [C, bm.eye(A.shape[0], A)], rolled=rolled)
     return X, bm.cholesky_ok(Y) & bm.all_finite(Y)
 
 
@@ -531,19 +535,16 @@ def _siso_eligible(A, B, refine: int) -> bool:
 
 def _care_siso_bm(A, B, Q, R, max_iter, refine, residual_tol):
     """Single-input CARE on ``[n, n, b]`` arrays; falls back per member (see above)."""
-    n, b = A.shape[0], A.shape[-1]
+    b = A.shape[-1]
     dtype = A.dtype
     bvec, r = B[:, 0], R[0, 0]
-    eye = bm.eye(n, A)
     valid = _validity_bm(A, B, Q, R)
     gain, root_iters, roots_ok = siso.initial_gain(A, bvec, Q, r)
 
     def newton_kleinman(k, C_of_k):
         """Lyapunov solve for the closed loop of gain ``k`` with right-hand side ``C``, and
         the certificate that the closed loop is Hurwitz (``A_k^T Y + Y A_k + I = 0``, Y > 0)."""
-        A_k = A - bvec[:, None] * k[None, :]
-        X, Y = siso.lyapunov_solve(A_k, [C_of_k, eye])
-        return X, bm.cholesky_ok(Y) & bm.all_finite(Y)
+        return _lyapunov_certified_bm(A - bvec[:, None] * k[None, :], C_of_k)
 
     # The first step from the root-locus gain: P is that gain's cost.
     P, hurwitz = newton_kleinman(gain, Q + r[None, None] * gain[:, None] * gain[None, :])
