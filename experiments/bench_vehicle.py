@@ -337,10 +337,10 @@ class _AutodiffRosenbrock:
         self._modules = (closed_loop, estimated_loop)
         self._step = rollout.rosenbrock2_step
 
-        def autodiff_step(field, x, dt, J=None, *, jacobian_of=None):
+        def autodiff_step(field, x, dt, J=None, *, jacobian_of=None, kinematic=0):
             if J is None:
                 J = jax.jacfwd(field if jacobian_of is None else jacobian_of)(x)
-            return self._step(field, x, dt, J=J)
+            return self._step(field, x, dt, J=J, kinematic=kinematic)
 
         for module in self._modules:
             module.rosenbrock2_step = autodiff_step

@@ -47,7 +47,15 @@ from jglocal.rollout import rosenbrock2_step
 from jglocal.status import StatusFlags
 from jglocal.trajectory import Trajectory, check_trajectory, reference_at
 from jglocal.upper import TrackingGains, UpperCommand, upper_layer
-from jglocal.vehicle import Road, check_road, check_vehicle, local_road, outputs, vehicle_field
+from jglocal.vehicle import (
+    KINEMATIC,
+    Road,
+    check_road,
+    check_vehicle,
+    local_road,
+    outputs,
+    vehicle_field,
+)
 
 __all__ = [
     "Controller",
@@ -317,7 +325,8 @@ def simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks: int, block_len:
         # W-method).
         unlimited = partial(closed_loop_field, cmd=cmd, vehicle=vehicle, road=road,
                             ctrl=ctrl._replace(torque_limit=jnp.inf), gain=gain, phi_s=phi_s)
-        x_next = rosenbrock2_step(field, x, dt, jacobian_of=unlimited)
+        x_next = rosenbrock2_step(field, x, dt, jacobian_of=unlimited,
+                                  kinematic=KINEMATIC)
         ok = jnp.all(jnp.isfinite(x_next))
         return jnp.where(ok, x_next, x), (rec, ok)
 

@@ -276,7 +276,7 @@ def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Esti
 
         f = partial(field, T_fn=torque, omega_noise=om_noise)
         unlimited = partial(field, T_fn=partial(torque, limit=jnp.inf), omega_noise=om_noise)
-        z_next = rosenbrock2_step(f, z, dt, jacobian_of=unlimited)
+        z_next = rosenbrock2_step(f, z, dt, jacobian_of=unlimited, kinematic=vh.KINEMATIC)
         ok = jnp.all(jnp.isfinite(z_next))
         # a finite step can still be garbage: the wheels' spin cannot change faster than the
         # torque limit and the largest tire force allow (DIVERGED, D20)

@@ -180,7 +180,8 @@ ROSENBROCK_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)  # a Python float: exact in float6
 
 def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
                      J: Array | None = None, *,
-                     jacobian_of: Callable[[Array], Array] | None = None) -> Array:
+                     jacobian_of: Callable[[Array], Array] | None = None,
+                     kinematic: int = 0) -> Array:
     """One step of the two-stage Rosenbrock method (known as ROS2 in the numerical literature;
     nothing to do with the Robot Operating System) for ``dx/dt = field(x)``.
 
@@ -202,12 +203,24 @@ def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
     Jacobian-vector products, not one per state), and the transposed solves reuse the
     forward's LU factors. That path is reverse mode only (a ``custom_vjp``); for forward mode
     (``jvp``, ``jacfwd``) through the step, pass ``J`` as a matrix.
+
+    ``kinematic = m > 0`` is the caller's promise that the field's first ``m`` components are
+    the next ``m`` states, ``dx[:m]/dt = x[m:2m]`` (positions whose rates are states: the
+    vehicle's pose and world twist). ``W`` is then solved by eliminating those ``m`` unknowns,
+    which enter ``W`` only through an identity block (D14 "The pose block"): one LU of the
+    ``(n - m) x (n - m)`` Schur complement instead of the ``n x n`` matrix, the same step to
+    rounding. The promise is not checked (``J``'s first ``m`` rows are not read).
     """
     dt = jnp.asarray(dt, x.dtype)
+    n = x.shape[0]
+    if (isinstance(kinematic, bool) or not isinstance(kinematic, int)
+            or not 0 <= 2 * kinematic <= n):
+        raise ValueError(f"rosenbrock2_step: kinematic must be an int with 0 <= 2 kinematic <= "
+                         f"n = {n}, got {kinematic!r}")
     if J is not None:
         if jacobian_of is not None:
             raise ValueError("rosenbrock2_step: give J or jacobian_of, not both")
-        return _ros2(field, x, dt, J)[0]
+        return _ros2(field, x, dt, J, kinematic)[0]
     f_conv, f_consts = _hoisted(field, x)
     g_conv, g_consts = (f_conv, f_consts) if jacobian_of is None else _hoisted(jacobian_of, x)
     # One argument per distinct closed-over value: the two fields share most of theirs (the
@@ -219,7 +232,7 @@ def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
             consts.append(c)
     f_idx = tuple(index[id(c)] for c in f_consts)
     g_idx = tuple(index[id(c)] for c in g_consts)
-    return _ros2_structured(f_conv, g_conv, f_idx, g_idx, x, dt, *consts)
+    return _ros2_structured(f_conv, g_conv, f_idx, g_idx, kinematic, x, dt, *consts)
 
 
 def _hoisted(fn: Callable[[Array], Array], x: Array):
@@ -236,35 +249,64 @@ def _hoisted(fn: Callable[[Array], Array], x: Array):
     return fn_c, list(closed.consts)
 
 
-def _ros2(field, x, dt, J):
+def _factor(J: Array, dt: Array, m: int):
+    """The factors of ``W = I - gamma dt J``. With ``m`` kinematic states (``J[:m]`` is
+    ``[0, I, 0]``: the first ``m`` rates are states ``m .. 2m-1``), ``W`` is
+    ``[[I, -h E], [-h J_rp, I - h J_rr]]`` with ``h = gamma dt``, ``E = [I_m, 0]`` and ``J``'s
+    other rows split at column ``m``; eliminating the first block leaves the Schur complement
+    ``S = I - h J_rr - h^2 J_rp E`` (``J_rp`` added into ``S``'s first ``m`` columns)."""
+    h = ROSENBROCK_GAMMA * dt
+    n = J.shape[0]
+    if m == 0:
+        return _lu.lu_factor(jnp.eye(n, dtype=J.dtype) - h * J), None
+    J_rp, J_rr = J[m:, :m], J[m:, m:]
+    S = jnp.eye(n - m, dtype=J.dtype) - h * J_rr
+    S = S.at[:, :m].add(-(h * h) * J_rp)
+    return _lu.lu_factor(S), J_rp
+
+
+def _solve(factors, b: Array, dt: Array, m: int, trans: int = 0) -> Array:
+    """``W^{-1} b`` (``trans=0``) or ``W^{-T} b`` (``trans=1``) from :func:`_factor`."""
+    lu, J_rp = factors
+    if m == 0:
+        return _lu.lu_solve(lu, b, trans=trans)
+    h = ROSENBROCK_GAMMA * dt
+    b_p, b_r = b[:m], b[m:]
+    if trans == 0:  # k_r = S^{-1} (b_r + h J_rp b_p), k_p = b_p + h k_r[:m]
+        k_r = _lu.lu_solve(lu, b_r + h * (J_rp @ b_p))
+        return jnp.concatenate([b_p + h * k_r[:m], k_r])
+    # u_r = S^{-T} (b_r + h E^T b_p), u_p = b_p + h J_rp^T u_r
+    u_r = _lu.lu_solve(lu, b_r.at[:m].add(h * b_p), trans=1)
+    return jnp.concatenate([b_p + h * (J_rp.T @ u_r), u_r])
+
+
+def _ros2(field, x, dt, J, m=0):
     """The step with a given ``J``; also returns what the structured backward reuses."""
-    n = x.shape[0]
-    W = jnp.eye(n, dtype=x.dtype) - (ROSENBROCK_GAMMA * dt) * J
-    lu = _lu.lu_factor(W)
-    k1 = _lu.lu_solve(lu, field(x))
-    k2 = _lu.lu_solve(lu, field(x + dt * k1) - 2.0 * k1)
-    return x + dt * (1.5 * k1 + 0.5 * k2), (lu, k1, k2)
+    factors = _factor(J, dt, m)
+    k1 = _solve(factors, field(x), dt, m)
+    k2 = _solve(factors, field(x + dt * k1) - 2.0 * k1, dt, m)
+    return x + dt * (1.5 * k1 + 0.5 * k2), (factors, k1, k2)
 
 
 def _pick(consts, idx):
     return tuple(consts[i] for i in idx)
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2, 3))
-def _ros2_structured(f, g, f_idx, g_idx, x, dt, *consts):
-    return _ros2_structured_fwd(f, g, f_idx, g_idx, x, dt, *consts)[0]  # residuals unused
+@partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2, 3, 4))
+def _ros2_structured(f, g, f_idx, g_idx, m, x, dt, *consts):
+    return _ros2_structured_fwd(f, g, f_idx, g_idx, m, x, dt, *consts)[0]  # residuals unused
 
 
-def _ros2_structured_fwd(f, g, f_idx, g_idx, x, dt, *consts):
+def _ros2_structured_fwd(f, g, f_idx, g_idx, m, x, dt, *consts):
     fc, gc = _pick(consts, f_idx), _pick(consts, g_idx)
     J = jax.jacfwd(lambda z: g(z, *gc))(x)
-    out, (lu, k1, k2) = _ros2(lambda z: f(z, *fc), x, dt, J)
+    out, (factors, k1, k2) = _ros2(lambda z: f(z, *fc), x, dt, J, m)
     # J itself is not kept: the backward pass needs it only as J k1 and J k2 (for dt).
-    return out, (x, dt, consts, lu, k1, k2, J @ k1, J @ k2)
+    return out, (x, dt, consts, factors, k1, k2, J @ k1, J @ k2)
 
 
-def _ros2_structured_bwd(f, g, f_idx, g_idx, res, c):
-    x, dt, consts, lu, k1, k2, Jk1, Jk2 = res
+def _ros2_structured_bwd(f, g, f_idx, g_idx, m, res, c):
+    x, dt, consts, factors, k1, k2, Jk1, Jk2 = res
     fc, gc = _pick(consts, f_idx), _pick(consts, g_idx)
     gamma = ROSENBROCK_GAMMA
     # x+ = x + dt (1.5 k1 + 0.5 k2)
@@ -272,7 +314,7 @@ def _ros2_structured_bwd(f, g, f_idx, g_idx, res, c):
     dt_bar = jnp.dot(c, 1.5 * k1 + 0.5 * k2)
     k1_bar = (1.5 * dt) * c
     # k2 = W^{-1} (f(y) - 2 k1), y = x + dt k1; W^T u2 = k2_bar
-    u2 = _lu.lu_solve(lu, (0.5 * dt) * c, trans=1)
+    u2 = _solve(factors, (0.5 * dt) * c, dt, m, trans=1)
     y = x + dt * k1
     _, pull_y = jax.vjp(f, y, *fc)
     y_bar, *fc_bar = pull_y(u2)
@@ -280,7 +322,7 @@ def _ros2_structured_bwd(f, g, f_idx, g_idx, res, c):
     k1_bar = k1_bar + dt * y_bar - 2.0 * u2
     dt_bar = dt_bar + jnp.dot(y_bar, k1)
     # k1 = W^{-1} f(x)
-    u1 = _lu.lu_solve(lu, k1_bar, trans=1)
+    u1 = _solve(factors, k1_bar, dt, m, trans=1)
     _, pull_x = jax.vjp(f, x, *fc)
     x_bar_f, *fc_bar_x = pull_x(u1)
     x_bar = x_bar + x_bar_f

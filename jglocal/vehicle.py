@@ -232,6 +232,12 @@ def check_patch(patch: Patch, num_wheels: int = 4, name: str = "road.patch") -> 
 # State packing
 
 
+#: The state's first ``KINEMATIC`` components (the pose) have the next ``KINEMATIC`` (the world
+#: twist) as their rates, ``d pose/dt = twist`` exactly: :func:`vehicle_field` says so, and the
+#: Rosenbrock step eliminates them (``rosenbrock2_step(..., kinematic=KINEMATIC)``, D14).
+KINEMATIC = 3
+
+
 def pack(state: VehicleState) -> Array:
     """``VehicleState -> [6 + 2N]``."""
     return jnp.concatenate([jnp.asarray(state.pose), jnp.asarray(state.twist),

@@ -249,3 +249,98 @@ def test_rosenbrock_step_takes_j_or_jacobian_of_not_both():
 
     with pytest.raises(ValueError, match="J or jacobian_of"):
         rosenbrock2_step(lambda z: -z, jnp.ones(2), 0.1, J=-jnp.eye(2), jacobian_of=lambda z: -z)
+
+
+def _kinematic_fields(theta):
+    """A stiff field on ``x = [p (2), v (2), w]`` with ``dp/dt = v`` (the promise of
+    ``kinematic=2``) whose other rows depend on ``p``, and a second one for ``W``'s Jacobian
+    that keeps the promise too."""
+    def field(x):
+        p, v, w = x[:2], x[2:4], x[4]
+        a = -theta[0] * jnp.sin(p) - 400.0 * v + theta[1] * w * p[::-1]
+        return jnp.concatenate([v, a, (theta[2] * p[0] * v[1] - 60.0 * w)[None]])
+
+    def for_jacobian(x):
+        f = field(x)
+        return f.at[2:].add(theta[0] * x[2:] ** 2)
+
+    return field, for_jacobian
+
+
+@pytest.mark.parametrize("dt", [1e-3, 5e-2])
+def test_kinematic_rosenbrock_step_is_the_plain_step(dt):
+    """``kinematic=m`` solves ``W`` by the Schur complement of its identity block (D14 "The
+    pose block"): the same step as the full LU, to rounding, given ``J`` or through the
+    structured path, on a stiff field where the step moves the state by O(1)."""
+    from jglocal.rollout import rosenbrock2_step
+
+    field, for_jacobian = _kinematic_fields(jnp.array([3.0, 0.5, 2.0]))
+    x = jnp.array([0.4, -0.3, 0.8, -1.1, 0.6])
+    J = jax.jacfwd(for_jacobian)(x)
+    plain = rosenbrock2_step(field, x, dt, J=J)
+    assert float(jnp.max(jnp.abs(plain - x))) > 1e-3
+    for got in (rosenbrock2_step(field, x, dt, J=J, kinematic=2),
+                rosenbrock2_step(field, x, dt, jacobian_of=for_jacobian, kinematic=2)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(plain), rtol=1e-13, atol=1e-14)
+    # kinematic=1 keeps a weaker promise (dp0/dt = x[1]) that this field does not: the step is
+    # then a different, wrong one, so the check above is not vacuous
+    wrong = rosenbrock2_step(field, x, dt, J=J, kinematic=1)
+    assert float(jnp.max(jnp.abs(wrong - plain))) > 1e-6
+
+
+def test_kinematic_rosenbrock_gradient_matches_autodiff_of_the_plain_step():
+    """The hand-written reverse rule with the pose block eliminated (its transposed solves go
+    through the Schur complement too) against JAX's autodiff of the full-LU step, in the
+    state, the step and the parameters, over 20 scanned steps."""
+    from jglocal.rollout import rosenbrock2_step
+
+    def roll(theta, x0, dt, structured):
+        field, for_jacobian = _kinematic_fields(theta)
+
+        def step(x, _):
+            if structured:
+                return rosenbrock2_step(field, x, dt, jacobian_of=for_jacobian,
+                                        kinematic=2), None
+            return rosenbrock2_step(field, x, dt, J=jax.jacfwd(for_jacobian)(x)), None
+
+        x, _ = jax.lax.scan(step, x0, None, length=20)
+        return jnp.sum(x * jnp.array([1.0, -2.0, 0.5, 3.0, -1.0]))
+
+    args = (jnp.array([3.0, 0.5, 2.0]), jnp.array([0.4, -0.3, 0.8, -1.1, 0.6]),
+            jnp.asarray(0.01))
+    v_ref, g_ref = jax.value_and_grad(roll, argnums=(0, 1, 2))(*args, False)
+    v, g = jax.jit(jax.value_and_grad(roll, argnums=(0, 1, 2)), static_argnums=3)(*args, True)
+    assert float(v) == pytest.approx(float(v_ref), rel=1e-13)
+    for a, b in zip(g, g_ref, strict=True):
+        assert np.all(np.abs(np.asarray(b)) > 0)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-14)
+
+
+def test_vehicle_field_keeps_the_kinematic_promise():
+    """The closed loops step the plant with ``kinematic=vehicle.KINEMATIC``, which is the
+    promise that the state's first rows are ``d pose/dt = twist``: the field's Jacobian rows
+    are exactly ``[0, I, 0]`` at a moving, slipping state on a road with a patch."""
+    from jglocal import friction, vehicle
+
+    chassis = vehicle.default_vehicle()
+    road = vehicle.uniform_road("dry_concrete", chassis)
+    ice = friction.SURFACES["ice"]
+    road = road._replace(patch=vehicle.Patch(x_start=0.0, x_end=1.0, coeffs=friction.Burckhardt(
+        *(jnp.full(4, c) for c in ice))))
+    x = vehicle.rolling_state(chassis, (0.2, 0.1, 0.4), (0.6, -0.3, 0.5))
+    x = x + 0.05 * jnp.sin(jnp.arange(x.shape[0], dtype=float))
+    J = np.asarray(jax.jacfwd(lambda z: vehicle.vehicle_field(
+        z, jnp.array([1.0, -2.0, 3.0, 0.5]), chassis, road))(x))
+    m = vehicle.KINEMATIC
+    want = np.zeros((m, x.shape[0]))
+    want[:, m:2 * m] = np.eye(m)
+    np.testing.assert_array_equal(J[:m], want)
+    assert np.max(np.abs(J[m:, :m])) > 0  # the other rows do depend on the pose
+
+
+@pytest.mark.parametrize("kinematic", [-1, 3, 1.0, True])
+def test_rosenbrock_step_rejects_a_bad_kinematic_count(kinematic):
+    from jglocal.rollout import rosenbrock2_step
+
+    with pytest.raises(ValueError, match="kinematic"):
+        rosenbrock2_step(lambda z: -z, jnp.ones(5), 0.1, kinematic=kinematic)
