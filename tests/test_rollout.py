@@ -276,15 +276,21 @@ def test_kinematic_rosenbrock_step_is_the_plain_step(dt):
 
     field, for_jacobian = _kinematic_fields(jnp.array([3.0, 0.5, 2.0]))
     x = jnp.array([0.4, -0.3, 0.8, -1.1, 0.6])
-    J = jax.jacfwd(for_jacobian)(x)
-    plain = rosenbrock2_step(field, x, dt, J=J)
+
+    @jax.jit  # one program, not op-by-op dispatch of four steps
+    def steps(x):
+        J = jax.jacfwd(for_jacobian)(x)
+        return (rosenbrock2_step(field, x, dt, J=J),
+                (rosenbrock2_step(field, x, dt, J=J, kinematic=2),
+                 rosenbrock2_step(field, x, dt, jacobian_of=for_jacobian, kinematic=2)),
+                rosenbrock2_step(field, x, dt, J=J, kinematic=1))
+
+    plain, kinematic, wrong = steps(x)
     assert float(jnp.max(jnp.abs(plain - x))) > 1e-3
-    for got in (rosenbrock2_step(field, x, dt, J=J, kinematic=2),
-                rosenbrock2_step(field, x, dt, jacobian_of=for_jacobian, kinematic=2)):
+    for got in kinematic:
         np.testing.assert_allclose(np.asarray(got), np.asarray(plain), rtol=1e-13, atol=1e-14)
     # kinematic=1 keeps a weaker promise (dp0/dt = x[1]) that this field does not: the step is
     # then a different, wrong one, so the check above is not vacuous
-    wrong = rosenbrock2_step(field, x, dt, J=J, kinematic=1)
     assert float(jnp.max(jnp.abs(wrong - plain))) > 1e-6
 
 
@@ -329,8 +335,8 @@ def test_vehicle_field_keeps_the_kinematic_promise():
         *(jnp.full(4, c) for c in ice))))
     x = vehicle.rolling_state(chassis, (0.2, 0.1, 0.4), (0.6, -0.3, 0.5))
     x = x + 0.05 * jnp.sin(jnp.arange(x.shape[0], dtype=float))
-    J = np.asarray(jax.jacfwd(lambda z: vehicle.vehicle_field(
-        z, jnp.array([1.0, -2.0, 3.0, 0.5]), chassis, road))(x))
+    J = np.asarray(jax.jit(jax.jacfwd(lambda z: vehicle.vehicle_field(
+        z, jnp.array([1.0, -2.0, 3.0, 0.5]), chassis, road)))(x))
     m = vehicle.KINEMATIC
     want = np.zeros((m, x.shape[0]))
     want[:, m:2 * m] = np.eye(m)
