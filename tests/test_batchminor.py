@@ -168,38 +168,40 @@ def test_batched_solve_equals_unbatched_solve_member_by_member():
 
 def test_nested_vmap_and_unbatched_arguments_fold_into_one_batch():
     """Scenarios x wheels (the tuner's nesting), with Q shared by all (in_axes None): the
-    inner rule broadcasts it, the outer rule folds the scenario axis into the batch."""
-    A, B, _, R = wheel_problems(12, seed=1)
-    A, B, R = (x[2:].reshape((5, 2) + x.shape[1:]) for x in (A, B, R))
+    inner rule broadcasts it, the outer rule folds the scenario axis into the batch. (24
+    problems, as every ``_flat`` call in this file: one compiled program for all.)"""
+    A, B, _, R = wheel_problems(26, seed=1)
+    A, B, R = (x[2:].reshape((12, 2) + x.shape[1:]) for x in (A, B, R))
     Q = np.diag([1e5, 1e5, 10.0, 10.0])
     inner = jax.vmap(lambda a, b, q, r: solve_care(a, b, q, r, check=False),
                      in_axes=(0, 0, None, 0))
     nested = jax.jit(jax.vmap(inner, in_axes=(0, 0, None, 0)))(A, B, Q, R)
-    assert nested.P.shape == (5, 2, 4, 4) and nested.status.shape == (5, 2)
-    flat = _flat(*(x.reshape((10,) + x.shape[2:]) for x in (A, B)),
-                 np.broadcast_to(Q, (10, 4, 4)), R.reshape(10, 1, 1))
+    assert nested.P.shape == (12, 2, 4, 4) and nested.status.shape == (12, 2)
+    assert np.all(np.asarray(nested.status) == CareStatus.OK)
+    flat = _flat(*(x.reshape((24,) + x.shape[2:]) for x in (A, B)),
+                 np.broadcast_to(Q, (24, 4, 4)), R.reshape(24, 1, 1))
     np.testing.assert_array_equal(np.asarray(nested.status).ravel(), np.asarray(flat.status))
-    np.testing.assert_allclose(np.asarray(nested.P).reshape(10, 4, 4), np.asarray(flat.P),
+    np.testing.assert_allclose(np.asarray(nested.P).reshape(24, 4, 4), np.asarray(flat.P),
                                rtol=1e-13, atol=0)
 
 
 def test_chunked_batch_equals_one_batch(monkeypatch):
-    """Chunks of at most 5 over 29 problems (6 chunks of 5, the last padded) give each
-    problem its own answer: the first 23 as in one batch of 23, the 6 repeated ones alike."""
-    A, B, Q, R = wheel_problems(23, seed=2)
+    """Chunks of at most 8 over 30 problems (4 chunks of 8, the last padded by 2) give each
+    problem its own answer: the first 24 as in one batch of 24, the 6 repeated ones alike."""
+    A, B, Q, R = wheel_problems(24, seed=2)
     whole = _flat(A, B, Q, R)
     more = [jnp.concatenate([x, x[:6]]) for x in (A, B, Q, R)]
-    monkeypatch.setattr(riccati, "_CPU_CHUNK", 5)
+    monkeypatch.setattr(riccati, "_CPU_CHUNK", 8)
 
     def solve(a, b, q, r):
         return solve_care(a, b, q, r, check=False)
 
     # The chunk size is read when the batching rule is traced, and JAX caches batched traces
-    # by batch size: a batch of 29 is traced here with chunks of 5 unless some earlier trace
+    # by batch size: a batch of 30 is traced here with chunks of 8 unless some earlier trace
     # of that size is reused, which this assertion would catch (a lax.map is a scan).
     assert "scan[" in str(jax.make_jaxpr(jax.vmap(solve))(*more))
     chunked = jax.jit(jax.vmap(solve))(*more)
-    for part, ref in ((slice(0, 23), slice(0, 23)), (slice(23, 29), slice(0, 6))):
+    for part, ref in ((slice(0, 24), slice(0, 24)), (slice(24, 30), slice(0, 6))):
         np.testing.assert_array_equal(np.asarray(chunked.status[part]),
                                       np.asarray(whole.status[ref]))
         np.testing.assert_array_equal(np.asarray(chunked.iterations[part]),

@@ -150,6 +150,12 @@ def tuner_wheels(count, seed=0):
     return A, B, Q, R
 
 
+#: The batched root-locus solve the tests below share, always called on 48 problems: one
+#: compiled program for the file.
+_root_locus_batch = jax.jit(jax.vmap(lambda a, b, q, r: solve_care(
+    a, b, q, r, check=False, method="root_locus")))
+
+
 def test_single_input_path_answers_without_the_sign_function(monkeypatch):
     """With the sign-function solve replaced by one that fails every member, the tuner's
     wheels and random single-input problems are still solved to scipy's answer: the
@@ -169,13 +175,12 @@ def test_single_input_path_answers_without_the_sign_function(monkeypatch):
     A[-1] = np.diag([1.0, -1.0, -1.0, -1.0])  # unstable mode reached; a stable one is not
     B[-1] = np.array([[1.0], [0.0], [1.0], [1.0]])
 
-    def solve(tol):  # a residual_tol of its own per variant: a trace of its own
-        return jax.jit(jax.vmap(lambda a, b, q, r: solve_care(
-            a, b, q, r, check=False, residual_tol=tol, method="root_locus")))(A, B, Q, R)
-
-    real = solve(1.01e-6)
+    real = _root_locus_batch(A, B, Q, R)
     monkeypatch.setattr(riccati, "_care_sign_bm", failing_sign)
-    fast = solve(1.02e-6)
+    # a residual_tol of its own: a trace of its own (the batching rule's traces are cached by
+    # shape and options), which sees the failing sign function
+    fast = jax.jit(jax.vmap(lambda a, b, q, r: solve_care(
+        a, b, q, r, check=False, residual_tol=1.02e-6, method="root_locus")))(A, B, Q, R)
     assert np.all(np.asarray(real.status) == CareStatus.OK)
     status = np.asarray(fast.status)
     assert status[-1] == CareStatus.NOT_CONVERGED
@@ -210,16 +215,16 @@ def test_root_locus_batched_equals_looped_member_by_member():
     iterations, P to rounding; the not stabilizable member and R < 0 fail alike."""
     from test_batchminor import wheel_problems
 
-    A, B, Q, R = wheel_problems(16, seed=5)
+    A, B, Q, R = wheel_problems(48, seed=5)
 
     def solve(a, b, q, r):
         return solve_care(a, b, q, r, check=False, method="root_locus")
 
-    batched = jax.jit(jax.vmap(solve))(A, B, Q, R)
+    batched = _root_locus_batch(A, B, Q, R)
     status = np.asarray(batched.status)
     assert status[1] == CareStatus.INVALID_INPUT and status[0] != CareStatus.OK
     assert np.all(status[2:] == CareStatus.OK)
-    for k in range(16):
+    for k in range(len(A)):
         # eager calls: solve_care's own compiled one-problem program, which
         # test_method_is_checked compiles too (one compile for the file, not two)
         sol = solve(A[k], B[k], Q[k], R[k])
