@@ -16,6 +16,7 @@ Batch with ``jax.vmap`` over scenarios; jit at the caller's boundary.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable
 from functools import partial
 
@@ -204,19 +205,19 @@ def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
     forward's LU factors. That path is reverse mode only (a ``custom_vjp``); for forward mode
     (``jvp``, ``jacfwd``) through the step, pass ``J`` as a matrix.
 
-    ``kinematic = m > 0`` is the caller's promise that the field's first ``m`` components are
-    the next ``m`` states, ``dx[:m]/dt = x[m:2m]`` (positions whose rates are states: the
-    vehicle's pose and world twist). ``W`` is then solved by eliminating those ``m`` unknowns,
-    which enter ``W`` only through an identity block (D14 "The pose block"): one LU of the
+    ``kinematic = m > 0`` is the caller's promise that the first ``m`` rows of ``J`` (given,
+    or the Jacobian of ``jacobian_of``) are ``[0, I, 0]``: the first ``m`` rates are the next
+    ``m`` states, ``dx[:m]/dt = x[m:2m]`` (positions whose rates are states: the vehicle's pose
+    and world twist). ``W`` is then solved by eliminating those ``m`` unknowns, which enter
+    ``W`` only through an identity block (D14 "The pose block"): one LU of the
     ``(n - m) x (n - m)`` Schur complement instead of the ``n x n`` matrix, the same step to
-    rounding. The promise is not checked (``J``'s first ``m`` rows are not read).
+    rounding. The promise is not checked: ``J``'s first ``m`` rows are never read, so the step
+    and its reverse rule are those of the W-method whose ``J`` has ``[0, I, 0]`` there (still
+    second order, as for any ``J``).
     """
     dt = jnp.asarray(dt, x.dtype)
     n = x.shape[0]
-    if (isinstance(kinematic, bool) or not isinstance(kinematic, int)
-            or not 0 <= 2 * kinematic <= n):
-        raise ValueError(f"rosenbrock2_step: kinematic must be an int with 0 <= 2 kinematic <= "
-                         f"n = {n}, got {kinematic!r}")
+    kinematic = _kinematic_count(kinematic, n)
     if J is not None:
         if jacobian_of is not None:
             raise ValueError("rosenbrock2_step: give J or jacobian_of, not both")
@@ -233,6 +234,18 @@ def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
     f_idx = tuple(index[id(c)] for c in f_consts)
     g_idx = tuple(index[id(c)] for c in g_consts)
     return _ros2_structured(f_conv, g_conv, f_idx, g_idx, kinematic, x, dt, *consts)
+
+
+def _kinematic_count(kinematic, n: int) -> int:
+    """``kinematic`` as a Python int (a static argument), or a ``ValueError`` naming it."""
+    try:
+        m = None if isinstance(kinematic, bool) else operator.index(kinematic)
+    except TypeError:
+        m = None
+    if m is None or not 0 <= 2 * m <= n:
+        raise ValueError(f"rosenbrock2_step: kinematic must be an integer with "
+                         f"0 <= 2 kinematic <= n = {n}, got {kinematic!r}")
+    return m
 
 
 def _hoisted(fn: Callable[[Array], Array], x: Array):
@@ -301,8 +314,16 @@ def _ros2_structured_fwd(f, g, f_idx, g_idx, m, x, dt, *consts):
     fc, gc = _pick(consts, f_idx), _pick(consts, g_idx)
     J = jax.jacfwd(lambda z: g(z, *gc))(x)
     out, (factors, k1, k2) = _ros2(lambda z: f(z, *fc), x, dt, J, m)
-    # J itself is not kept: the backward pass needs it only as J k1 and J k2 (for dt).
-    return out, (x, dt, consts, factors, k1, k2, J @ k1, J @ k2)
+    # J itself is not kept: the backward pass needs it only as J k1 and J k2 (for dt), of the
+    # J the solves used: with m kinematic states, J's first m rows taken as [0, I, 0].
+    return out, (x, dt, consts, factors, k1, k2, _used_jk(J, k1, m), _used_jk(J, k2, m))
+
+
+def _used_jk(J, k, m):
+    """``J k`` for the ``J`` that :func:`_factor` uses: its first ``m`` rows ``[0, I, 0]``."""
+    if m == 0:
+        return J @ k
+    return jnp.concatenate([k[m:2 * m], J[m:] @ k])
 
 
 def _ros2_structured_bwd(f, g, f_idx, g_idx, m, res, c):
@@ -334,6 +355,8 @@ def _ros2_structured_bwd(f, g, f_idx, g_idx, m, res, c):
     # Both directions in one vmapped JVP: one trace of g and half as many (twice as wide)
     # operations as two JVPs, which on small batches is what XLA's CPU time goes by (D14).
     directions, weights = jnp.stack([k1, k2]), jnp.stack([u1, u2])
+    if m:  # the solves never read J's first m rows: nothing flows back through them
+        weights = weights.at[:, :m].set(0.0)
 
     def curvature(z, *gcs):
         jk = jax.vmap(lambda k: jax.jvp(lambda w: g(w, *gcs), (z,), (k,))[1])(directions)

@@ -344,9 +344,65 @@ def test_vehicle_field_keeps_the_kinematic_promise():
     assert np.max(np.abs(J[m:, :m])) > 0  # the other rows do depend on the pose
 
 
-@pytest.mark.parametrize("kinematic", [-1, 3, 1.0, True])
+def test_kinematic_step_with_half_the_state_kinematic():
+    """``2 m = n`` (no state besides the positions and their rates): ``S`` is ``m x m`` and its
+    first ``m`` columns are all of it; the step is still the full-LU one."""
+    from jglocal.rollout import rosenbrock2_step
+
+    def field(x):
+        p, v = x[:2], x[2:]
+        return jnp.concatenate([v, -3.0 * jnp.sin(p) - 400.0 * v + 0.5 * p[::-1] ** 2])
+
+    x = jnp.array([0.4, -0.3, 0.8, -1.1])
+    plain, kinematic = jax.jit(lambda z: (rosenbrock2_step(field, z, 0.02),
+                                          rosenbrock2_step(field, z, 0.02, kinematic=2)))(x)
+    assert float(jnp.max(jnp.abs(plain - x))) > 1e-3
+    np.testing.assert_allclose(np.asarray(kinematic), np.asarray(plain), rtol=1e-13, atol=1e-14)
+
+
+def test_kinematic_reverse_rule_is_the_gradient_of_its_own_step_when_the_promise_is_broken():
+    """The solves never read ``J``'s first ``m`` rows, so the step is the W-method's with
+    those rows ``[0, I, 0]``; the reverse rule differentiates that step even where
+    ``jacobian_of``'s own first rows are something else (here they also depend on ``theta``
+    and on the state): equal to JAX's autodiff of the same step with ``J`` passed."""
+    from jglocal.rollout import rosenbrock2_step
+
+    def roll(theta, x0, dt, structured):
+        field, _ = _kinematic_fields(theta)
+
+        def for_jacobian(x):  # the promise broken in rows 0, 1
+            return field(x).at[:2].add(theta[0] * x[:2] ** 2 + theta[1] * x[4])
+
+        def step(x, _):
+            if structured:
+                return rosenbrock2_step(field, x, dt, jacobian_of=for_jacobian,
+                                        kinematic=2), None
+            return rosenbrock2_step(field, x, dt, J=jax.jacfwd(for_jacobian)(x),
+                                    kinematic=2), None
+
+        x, _ = jax.lax.scan(step, x0, None, length=10)
+        return jnp.sum(x * jnp.array([1.0, -2.0, 0.5, 3.0, -1.0]))
+
+    args = (jnp.array([3.0, 0.5, 2.0]), jnp.array([0.4, -0.3, 0.8, -1.1, 0.6]),
+            jnp.asarray(0.01))
+    grad = jax.jit(jax.grad(roll, argnums=(0, 1, 2)), static_argnums=3)
+    for a, b in zip(grad(*args, True), grad(*args, False), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-10, atol=1e-14)
+
+
+@pytest.mark.parametrize("kinematic", [-1, 3, 1.0, True, "1"])
 def test_rosenbrock_step_rejects_a_bad_kinematic_count(kinematic):
     from jglocal.rollout import rosenbrock2_step
 
     with pytest.raises(ValueError, match="kinematic"):
         rosenbrock2_step(lambda z: -z, jnp.ones(5), 0.1, kinematic=kinematic)
+
+
+def test_rosenbrock_step_takes_a_numpy_integer_kinematic_count():
+    from jglocal.rollout import rosenbrock2_step
+
+    x = jnp.array([0.3, -0.2, 0.5, 0.1])
+    got = rosenbrock2_step(lambda z: jnp.concatenate([z[2:], -z[:2] - 5 * z[2:]]), x, 0.1,
+                           kinematic=np.int64(2))
+    want = rosenbrock2_step(lambda z: jnp.concatenate([z[2:], -z[:2] - 5 * z[2:]]), x, 0.1)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-14)
