@@ -162,12 +162,13 @@ def test_single_input_path_answers_without_the_sign_function(monkeypatch):
     single-input path answered them. A stabilizable but uncontrollable member, which
     Ackermann's formula cannot place, then fails: it needs the sign function, and with the real
     one it is solved (the fallback)."""
-    real_sign = riccati._care_sign_bm
-
     def failing_sign(A, B, Q, R, *options):
-        sol = real_sign(A, B, Q, R, *options)
-        return sol._replace(P=jnp.full_like(sol.P, jnp.nan),
-                            status=jnp.full_like(sol.status, CareStatus.NOT_CONVERGED))
+        # no sign iteration at all: the program under test compiles without it
+        b = A.shape[-1]
+        return riccati.CareSolution(
+            P=jnp.full(A.shape, jnp.nan, A.dtype),
+            status=jnp.full(b, CareStatus.NOT_CONVERGED, jnp.int32),
+            residual=jnp.full(b, jnp.inf, A.dtype), iterations=jnp.zeros(b, jnp.int32))
 
     A1, B1, Q1, R1 = tuner_wheels(24)
     A2, B2, Q2, R2 = siso_batch(24, 4, seed=6)
