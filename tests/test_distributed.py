@@ -521,9 +521,13 @@ ctrl = cl.make_controller(params.vehicle_weights(), vh.uniform_road("dry_concret
 traj = tr.time_scaled(tr.maneuver("diagonal"), 0.1)
 mesh = distributed.scenario_mesh()
 out = {"devices": len(jax.devices())}
+# The unsharded reference of both kinds runs one program (beliefs batched): "ctrl", no
+# beliefs, is every scenario believing ctrl.belief, given here as a batch of that belief.
+nominal = jax.tree_util.tree_map(lambda a: np.stack([np.asarray(a)] * 3), ctrl.belief)
 for belief in ("road", "ctrl"):  # beliefs batched like the roads, or none (ctrl.belief)
     kw = {"belief_is_road": belief == "road", "chunk_size": 2}  # 3 roads: padded chunks
-    one, s1 = cl.simulate_many(vh.rest_state(), traj, chassis, batch, ctrl, **kw)
+    one, s1 = cl.simulate_many(vh.rest_state(), traj, chassis, batch, ctrl, chunk_size=2,
+                               beliefs=batch if belief == "road" else nominal)
     seconds = cl.compile_many(vh.rest_state(), traj, chassis, batch, ctrl, mesh=mesh, **kw)
     done = []
     split, s2 = cl.simulate_many(vh.rest_state(), traj, chassis, batch, ctrl, mesh=mesh,
@@ -532,6 +536,7 @@ for belief in ("road", "ctrl"):  # beliefs batched like the roads, or none (ctrl
         np.asarray(x).tolist() for x in split], "status": [s1.tolist(), s2.tolist()],
         "compile_s": seconds, "progress": done}
 out["programs"] = len(cl._SHARDED)
+out["reference_programs"] = cl._many._cache_size()
 print(json.dumps(out))
 """
 
@@ -540,8 +545,10 @@ def test_simulate_many_on_a_mesh_equals_one_device():
     """``closed_loop.simulate_many(..., mesh=...)`` (the Monte Carlo's and the vehicle tuner's
     held-out evaluation's sharded path) on 2 forced CPU devices of a fresh process: each
     scenario's metrics are the unsharded run's up to rounding, with batched beliefs and
-    without, for a batch that does not divide into the devices' chunks (3 roads, chunks of 2
-    rounded up to the mesh); one sharded program per belief kind, progress per chunk."""
+    without (against the unsharded run given ctrl.belief as each scenario's belief: one
+    reference program for both), for a batch that does not divide into the devices' chunks
+    (3 roads, chunks of 2 rounded up to the mesh); one sharded program per belief kind,
+    progress per chunk."""
     env = {k: v for k, v in os.environ.items() if k not in ("PJRT_NPROC", "JAX_NUM_CPU_DEVICES")}
     flags = " ".join(f for f in env.get("XLA_FLAGS", "").split()
                      if not f.startswith("--xla_force_host_platform_device_count"))
@@ -551,7 +558,7 @@ def test_simulate_many_on_a_mesh_equals_one_device():
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert out["devices"] == 2 and out["programs"] == 2
+    assert out["devices"] == 2 and out["programs"] == 2 and out["reference_programs"] == 1
     for belief in ("road", "ctrl"):
         run = out[belief]
         assert run["status"][0] == run["status"][1] == [0, 0, 0]
