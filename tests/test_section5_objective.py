@@ -154,6 +154,27 @@ def test_as_arrays_gives_one_compilation_for_float_and_array_weights():
     assert float(a.r_g1) == w.r_g1
 
 
+def test_unchecked_nominal_run_designs_on_strong_floats(problem, monkeypatch):
+    """The unchecked nominal run hands its traced design strong float leaves, as
+    ``jglocal.hlqr.design`` does, so both run one compiled design (a weak leaf, which the
+    problem's nominal plant has, compiles a second one). The weights are the paper's Python
+    floats."""
+    weak = [leaf for leaf in jax.tree_util.tree_leaves(problem.nominal)
+            if getattr(jax.numpy.asarray(leaf), "weak_type", False)]
+    assert weak  # the case is real: the nominal plant has weak leaves
+    seen = []
+    real = ev._design
+
+    def spy(plant, weights):
+        seen.extend(jax.numpy.asarray(x).weak_type
+                    for x in jax.tree_util.tree_leaves((plant, weights)))
+        return real(plant, weights)
+
+    monkeypatch.setattr(ev, "_design", spy)
+    ev.nominal_metrics(jglocal.paper_weights("fig4"), problem.nominal)
+    assert seen and not any(seen)
+
+
 def test_nominal_run_matches_the_regulation_module():
     plant = jglocal.default_plant()
     w = jglocal.paper_weights("fig4")

@@ -41,7 +41,7 @@ from jglocal import metrics
 from jglocal import regulation as reg
 from jglocal.friction import Scenario
 from jglocal.hlqr import HlqrDesign, design, design_traced
-from jglocal.params import WHEEL_CLASSES, Plant, Weights, with_scenario
+from jglocal.params import WHEEL_CLASSES, Plant, Weights, strong_floats, with_scenario
 from tuning import report
 from tuning.config import ObjectiveConfig
 from tuning.objectives.base import (
@@ -471,7 +471,10 @@ def nominal_run(weights: Weights, nominal: Plant, segments=reg.DEFAULT_GRID, *,
     ``check`` the design is :func:`jglocal.hlqr.design` (validated; bad input raises naming the
     quantity), else the traced design (read ``design.diagnostics.status``)."""
     weights = as_arrays(weights)
-    d = design(nominal, weights) if check else _design(nominal, weights)
+    # Strong float leaves, as jglocal.hlqr.design passes them: the traced design is then the
+    # program that design compiled (a weak leaf, as a nominal plant built from Python floats
+    # has, compiled a second one: 7-8 s of a tune-gains run).
+    d = design(nominal, weights) if check else _design(*strong_floats((nominal, weights)))
     x_star = reg.targets(nominal.num_wheels) if x_star is None else jnp.asarray(x_star)
     r = _simulate(d, x_star, segments)
     m = _step_metrics(r)
