@@ -473,7 +473,7 @@ def nominal_run(weights: Weights, nominal: Plant, segments=reg.DEFAULT_GRID, *,
     weights = as_arrays(weights)
     # Strong float leaves, as jglocal.hlqr.design passes them: the traced design is then the
     # program that design compiled (a weak leaf, as a nominal plant built from Python floats
-    # has, compiled a second one: 7-8 s of a tune-gains run).
+    # has, compiled a second one: 5 s of a small tune-gains run).
     d = design(nominal, weights) if check else _design(*strong_floats((nominal, weights)))
     x_star = reg.targets(nominal.num_wheels) if x_star is None else jnp.asarray(x_star)
     r = _simulate(d, x_star, segments)
