@@ -138,10 +138,11 @@ def _has_ynn(compiled) -> bool:
 def test_vehicle_programs_compile_without_ynnpack_fusions(setup):
     """closed_loop's simulations are compiled with ``COMPILER_OPTIONS`` (no YNNPACK fusions on
     CPU, docs/design.md#D14-no-ynn); the same function compiled with XLA's defaults has them,
-    so the check can tell. Two steps of the one-road simulation: the step's program, cheaply."""
+    so the check can tell. The one-road simulation of ``hand_runs`` (a scan's length does not
+    change what it compiles, and this one is then the compilation cache's for that fixture)."""
     chassis, roads, _, ctrl, traj = setup
-    args = (vh.rest_state(), traj, chassis, roads[0], ctrl, jnp.asarray(DT), 1, 2, False,
-            cl.DEFAULT_LIMITS)
+    args = (vh.rest_state(), traj, chassis, roads[0], ctrl, jnp.asarray(DT), 1,
+            cl.num_steps_for(traj, DT), False, cl.DEFAULT_LIMITS)
     assert cl.COMPILER_OPTIONS == {"xla_cpu_experimental_ynn_fusion_type": ""}
     if jax.default_backend() != "cpu":
         pytest.skip("YNNPACK fusions are XLA CPU's")
