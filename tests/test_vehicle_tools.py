@@ -138,8 +138,9 @@ def _has_ynn(compiled) -> bool:
 def test_vehicle_programs_compile_without_ynnpack_fusions(setup):
     """closed_loop's simulations are compiled with ``COMPILER_OPTIONS`` (no YNNPACK fusions on
     CPU, docs/design.md#D14-no-ynn); the same function compiled with XLA's defaults has them,
-    so the check can tell. The one-road simulation of ``hand_runs`` (a scan's length does not
-    change what it compiles, and this one is then the compilation cache's for that fixture)."""
+    so the check can tell. The one-road simulation at ``hand_runs``' length: a scan's length
+    does not change what it compiles, and that fixture then loads this program from the
+    compile cache."""
     chassis, roads, _, ctrl, traj = setup
     args = (vh.rest_state(), traj, chassis, roads[0], ctrl, jnp.asarray(DT), 1,
             cl.num_steps_for(traj, DT), False, cl.DEFAULT_LIMITS)
