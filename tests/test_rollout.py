@@ -401,8 +401,11 @@ def test_rosenbrock_step_rejects_a_bad_kinematic_count(kinematic):
 def test_rosenbrock_step_takes_a_numpy_integer_kinematic_count():
     from jglocal.rollout import rosenbrock2_step
 
+    def field(z):
+        return jnp.concatenate([z[2:], -z[:2] - 5 * z[2:]])
+
     x = jnp.array([0.3, -0.2, 0.5, 0.1])
-    got = rosenbrock2_step(lambda z: jnp.concatenate([z[2:], -z[:2] - 5 * z[2:]]), x, 0.1,
-                           kinematic=np.int64(2))
-    want = rosenbrock2_step(lambda z: jnp.concatenate([z[2:], -z[:2] - 5 * z[2:]]), x, 0.1)
+    # one program for both steps (the count is checked when it traces), not op-by-op dispatch
+    got, want = jax.jit(lambda z: (rosenbrock2_step(field, z, 0.1, kinematic=np.int64(2)),
+                                   rosenbrock2_step(field, z, 0.1)))(x)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-14)
