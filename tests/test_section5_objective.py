@@ -160,7 +160,7 @@ def test_unchecked_nominal_run_designs_on_strong_floats(problem, monkeypatch):
     problem's nominal plant has, compiles a second one). The weights are the paper's Python
     floats."""
     weak = [leaf for leaf in jax.tree_util.tree_leaves(problem.nominal)
-            if getattr(jax.numpy.asarray(leaf), "weak_type", False)]
+            if jax.numpy.asarray(leaf).weak_type]
     assert weak  # the case is real: the nominal plant has weak leaves
     seen = []
     real = ev._design
