@@ -194,10 +194,11 @@ def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Esti
                             ) -> tuple[VehicleRun, EstimatedTrace]:
     """The traced simulation (no validation): ``num_steps`` steps of ``dt`` (scheduled:
     rounded up to whole blocks of ``schedule_every``, as in :mod:`jglocal.closed_loop`).
-    ``dt``, the sensor model ``est.sensors``, ``schedule_every`` (None: the fixed lower layer
-    ``ctrl.gain``; an int: redesign every that many steps, module docstring) and ``limits``
-    (None: :data:`ESTIMATED_LIMITS`) are Python values (they fix the sample periods and the
-    loop's structure); everything else may be traced.
+    ``dt``, the sensors' periods (static data of ``est.sensors``), ``schedule_every`` (None:
+    the fixed lower layer ``ctrl.gain``; an int: redesign every that many steps, module
+    docstring) and ``limits`` (None: :data:`ESTIMATED_LIMITS`) are Python values (they fix the
+    sample steps and the loop's structure); everything else may be traced, the sensors' noise
+    and bias levels included.
     Pure; vmappable over roads, keys and controllers; differentiable (reverse mode, D14) in
     every float leaf."""
     every = dict(zip(sn.Sensors._fields, _sample_steps(est, dt), strict=True))
@@ -212,9 +213,9 @@ def simulate_estimated_core(x0, traj, vehicle, road, ctrl: Controller, est: Esti
     gains = observer_gains(vehicle, jnp.asarray(est.observer.force_rate, dtype),
                            s.encoder.noise, every["encoder"] * dt)
     var_enc_obs = gains.omega_std ** 2
-    var_acc = max(float(s.imu_accel.noise), 1e-9) ** 2
-    var_yaw = max(float(s.imu_yaw_rate.noise), 1e-9) ** 2
-    var_vel = max(float(s.body_velocity.noise), 1e-9) ** 2
+    var_acc = jnp.maximum(jnp.asarray(s.imu_accel.noise, dtype), 1e-9) ** 2
+    var_yaw = jnp.maximum(jnp.asarray(s.imu_yaw_rate.noise, dtype), 1e-9) ** 2
+    var_vel = jnp.maximum(jnp.asarray(s.body_velocity.noise, dtype), 1e-9) ** 2
     M = vh.force_map(vehicle)
     F_N_belief = ctrl.belief.F_N
     F_std = jnp.broadcast_to(gains.F_std, (N,))
@@ -391,29 +392,18 @@ def _sample_steps(est: Estimation, dt: float) -> tuple:
     return tuple(sn.steps_per_sample(spec.period, dt) for spec in est.sensors)
 
 
-@partial(jax.jit, static_argnums=(6, 7, 9, 10, 11))
-def _simulate(x0, traj, vehicle, road, ctrl, est_arrays, num_steps, est_static, key, dt,
-              schedule_every, limits):
-    return simulate_estimated_core(x0, traj, vehicle, road, ctrl, est_static.rebuild(est_arrays),
-                                   key, dt, num_steps, schedule_every, limits)
+@partial(jax.jit, static_argnums=(6, 8, 9, 10))
+def _simulate(x0, traj, vehicle, road, ctrl, est, num_steps, key, dt, schedule_every, limits):
+    return simulate_estimated_core(x0, traj, vehicle, road, ctrl, est, key, dt, num_steps,
+                                   schedule_every, limits)
 
 
-class _Static(NamedTuple):
-    """The sensor model as a hashable static argument (its periods and noise levels are read as
-    Python numbers); the rest of :class:`Estimation` travels as arrays."""
-
-    sensors: sn.Sensors
-
-    def rebuild(self, arrays):
-        observer, bank, surfaces = arrays
-        return Estimation(sensors=self.sensors, observer=observer, bank=bank, surfaces=surfaces)
-
-
-def _split(est: Estimation):
-    sensors = sn.Sensors(*(sn.SensorSpec(*(float(v) for v in spec)) for spec in est.sensors))
-    arrays = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=float),
-                                    (est.observer, est.bank, est.surfaces))
-    return arrays, _Static(sensors)
+def _arrays(est: Estimation) -> Estimation:
+    """``est`` with every leaf a float array: the sensors' noise and bias levels, the observer's
+    rates, the bank and its curves. The sensors' periods are static data of the tree
+    (:class:`jglocal.sensors.SensorSpec`), so each set of periods compiles its own loop and
+    every noise level shares it (docs/design.md#D19 "Traced noise")."""
+    return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=float), est)
 
 
 def simulate_estimated(x0: Array, traj: Trajectory, vehicle: Vehicle, road: vh.Road,
@@ -435,9 +425,8 @@ def simulate_estimated(x0: Array, traj: Trajectory, vehicle: Vehicle, road: vh.R
         num_steps = num_steps_for(traj, dt)
     _check(x0, traj, vehicle, road, ctrl, dt, num_steps, schedule_every)
     check_estimation(est, dt)
-    arrays, static = _split(est)
     limits = _limits(scheduled, limits)
-    run, trace = _simulate(x0, traj, vehicle, road, ctrl, arrays, num_steps, static, key,
+    run, trace = _simulate(x0, traj, vehicle, road, ctrl, _arrays(est), num_steps, key,
                            float(dt), _schedule(scheduled, schedule_every), limits)
     return run._replace(status=_flag_step(run.status, ctrl, dt)), trace
 
@@ -469,14 +458,14 @@ def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys:
         raise ValueError(f"keys must have one key per road ({B}), got {np.shape(keys)[0]}")
     if int(chunk_size) < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size!r}")
-    arrays, static = _split(est)
+    arrays = _arrays(est)
     limits = _limits(scheduled, limits)
     schedule = _schedule(scheduled, schedule_every)
     if mesh is not None:
         from jglocal import distributed
 
         data, impl = _key_data(keys)
-        mapped = _sharded(mesh, num_steps, static, float(dt), schedule, limits, impl)
+        mapped = _sharded(mesh, num_steps, float(dt), schedule, limits, impl)
         metrics, status = distributed.map_sharded(
             mapped, (roads, data), (jnp.asarray(x0, dtype=float), traj, vehicle, ctrl, arrays),
             chunk=int(chunk_size), mesh=mesh, progress=progress)
@@ -489,7 +478,7 @@ def estimated_metrics(x0, traj, vehicle, roads: vh.Road, ctrl: Controller, keys:
         k = keys[start:start + n]
         k = jnp.concatenate([k, jnp.repeat(k[:1], chunk - n, axis=0)]) if n < chunk else k
         m, st = _metrics_chunk(x0, traj, vehicle, _chunk(roads, start, chunk), ctrl, arrays,
-                               num_steps, static, k, float(dt), schedule, limits)
+                               num_steps, k, float(dt), schedule, limits)
         metrics.append(jax.tree_util.tree_map(lambda a, n=n: np.asarray(a)[:n], m))
         status.append(np.asarray(st)[:n])
         if progress is not None:
@@ -509,18 +498,17 @@ def _limits(scheduled, limits) -> ScheduleLimits:
     return ESTIMATED_LIMITS if limits is None or not scheduled else limits
 
 
-def _metrics_batch(x0, traj, vehicle, roads, ctrl, est_arrays, num_steps, est_static, keys, dt,
-                   schedule_every, limits):
+def _metrics_batch(x0, traj, vehicle, roads, ctrl, est, num_steps, keys, dt, schedule_every,
+                   limits):
     def one(road, key):
-        run, _ = simulate_estimated_core(x0, traj, vehicle, road, ctrl,
-                                         est_static.rebuild(est_arrays), key, dt, num_steps,
+        run, _ = simulate_estimated_core(x0, traj, vehicle, road, ctrl, est, key, dt, num_steps,
                                          schedule_every, limits)
         return run_metrics(run), run.status
 
     return jax.vmap(one)(roads, keys)
 
 
-_metrics_chunk = jax.jit(_metrics_batch, static_argnums=(6, 7, 9, 10, 11))
+_metrics_chunk = jax.jit(_metrics_batch, static_argnums=(6, 8, 9, 10))
 
 
 def _key_data(keys):
@@ -535,17 +523,17 @@ def _key_data(keys):
 _SHARDED: dict = {}
 
 
-def _sharded(mesh, num_steps, est_static, dt, schedule_every, limits, impl):
+def _sharded(mesh, num_steps, dt, schedule_every, limits, impl):
     """``jit(shard_map(...))`` of the metrics batch on ``mesh``: roads and key data split over
     its devices, the rest replicated (:func:`jglocal.distributed.shard_batched`)."""
     from jglocal import distributed
 
-    cache_key = (mesh, num_steps, est_static, dt, schedule_every, limits, impl)
+    cache_key = (mesh, num_steps, dt, schedule_every, limits, impl)
     if cache_key not in _SHARDED:
-        def batch(roads, key_data, x0, traj, vehicle, ctrl, est_arrays):
+        def batch(roads, key_data, x0, traj, vehicle, ctrl, est):
             keys = key_data if impl is None else jax.random.wrap_key_data(key_data, impl=impl)
-            return _metrics_batch(x0, traj, vehicle, roads, ctrl, est_arrays, num_steps,
-                                  est_static, keys, dt, schedule_every, limits)
+            return _metrics_batch(x0, traj, vehicle, roads, ctrl, est, num_steps, keys, dt,
+                                  schedule_every, limits)
 
         _SHARDED[cache_key] = distributed.shard_batched(batch, 2, 5, mesh)
     return _SHARDED[cache_key]

@@ -93,9 +93,9 @@ def check_config(config: EstimatorConfig) -> None:
             raise ValueError(f"EstimatorConfig.{name} must be finite and > 0, got {float(v)}")
 
 
-def _floor(std: float) -> float:
+def _floor(std):
     """A noiseless sensor still needs a positive variance in the filter (numerically)."""
-    return max(float(std), 1e-9)
+    return jnp.maximum(std, 1e-9)
 
 
 def velocity_predict(v: Array, Pv: Array, accel: Array, yaw_rate: Array, dt,
@@ -145,8 +145,9 @@ def estimate(meas: sn.Measurements, vehicle: Vehicle, sensors: sn.Sensors, dt: f
              config: EstimatorConfig | None = None) -> Estimate:
     """Run both filters over ``meas`` (from :func:`jglocal.sensors.measure`). ``sensors`` is
     the noise model the filters assume (and whose biases they subtract); it may differ from
-    the sensors that produced ``meas``. Pure and jittable (``sensors``, ``dt`` static; both
-    are validated in Python, and ``config`` where its values are concrete).
+    the sensors that produced ``meas``. Pure and jittable: ``dt`` and the sensors' periods are
+    static, their noise and bias levels may be traced (:class:`jglocal.sensors.SensorSpec`),
+    as may ``config``; validated in Python where the values are concrete.
 
     Each step predicts from the previous one with the torque, acceleration and yaw rate of
     both ends averaged (the plant's lower layer is continuous feedback, so its torque moves

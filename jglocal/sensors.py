@@ -27,7 +27,8 @@ channel, drawn from a ``jax.random`` key: one key gives one realization, reprodu
 
 :func:`check_sensors` validates a configuration in Python (negative or non-finite noise, a
 non-finite bias, a period that is not a positive whole number of steps), naming the quantity;
-:func:`measure` is pure and jittable (and vmappable over keys and runs).
+:func:`measure` is pure and jittable (and vmappable over keys, runs and noise levels: the
+periods are static, the noise and bias levels leaves that may be traced).
 """
 
 from __future__ import annotations
@@ -37,10 +38,11 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 
 from jglocal import vehicle as vh
-from jglocal.params import Vehicle
+from jglocal.params import Vehicle, is_concrete
 
 __all__ = ["SensorSpec", "Sensors", "Measurements", "default_sensors", "noiseless",
            "check_sensors", "steps_per_sample", "measure", "body_acceleration"]
@@ -49,11 +51,29 @@ __all__ = ["SensorSpec", "Sensors", "Measurements", "default_sensors", "noiseles
 class SensorSpec(NamedTuple):
     """One sensor: ``noise`` the standard deviation of its white noise per sample (in the
     measured quantity's units), ``bias`` a constant offset added to every sample, ``period``
-    its sample period [s] (a whole number of simulation steps)."""
+    its sample period [s] (a whole number of simulation steps).
 
-    noise: float
-    bias: float
+    As a pytree, ``noise`` and ``bias`` are its leaves (scalars: Python numbers or arrays, which
+    may be traced, vmapped over or differentiated) and ``period`` is static data, part of the
+    tree's structure: it fixes which steps sample, so each period compiles its own program,
+    while every noise and bias level shares one (docs/design.md#D19 "Traced noise")."""
+
+    noise: float | Array
+    bias: float | Array
     period: float
+
+
+def _flatten_spec(spec: SensorSpec):
+    try:
+        period = float(spec.period)
+    except (TypeError, jax.errors.ConcretizationTypeError):
+        raise TypeError(f"SensorSpec.period must be a Python number (static: it fixes the "
+                        f"sample steps), got {spec.period!r}") from None
+    return (spec.noise, spec.bias), period
+
+
+jax.tree_util.register_pytree_node(SensorSpec, _flatten_spec,
+                                   lambda period, leaves: SensorSpec(*leaves, period))
 
 
 class Sensors(NamedTuple):
@@ -106,18 +126,31 @@ def steps_per_sample(period: float, dt: float) -> int:
 
 def check_sensors(sensors: Sensors, dt: float) -> None:
     """Raise ``ValueError`` naming the bad quantity (e.g. ``encoder.noise``) unless every noise
-    is finite and >= 0, every bias finite, and every period a positive whole multiple of the
+    is finite and >= 0, every bias finite (both scalars; their values are checked where they
+    are concrete, not where they are traced), and every period a positive whole multiple of the
     simulation step ``dt``."""
     if not isinstance(sensors, Sensors):
         raise TypeError(f"sensors must be a jglocal.sensors.Sensors, got {type(sensors).__name__}")
     if not (math.isfinite(float(dt)) and float(dt) > 0):
         raise ValueError(f"the simulation step dt must be finite and > 0, got {dt}")
     for name, spec in zip(Sensors._fields, sensors, strict=True):
-        noise, bias, period = (float(v) for v in spec)
-        if not (math.isfinite(noise) and noise >= 0):
-            raise ValueError(f"{name}.noise must be finite and >= 0, got {noise}")
-        if not math.isfinite(bias):
-            raise ValueError(f"{name}.bias must be finite, got {bias}")
+        for field in ("noise", "bias"):
+            if np.ndim(getattr(spec, field)) != 0:
+                raise ValueError(f"{name}.{field} must be a scalar (one value for the sensor's "
+                                 f"channels), got shape {np.shape(getattr(spec, field))}")
+        if is_concrete(spec.noise):
+            noise = float(spec.noise)
+            if not (math.isfinite(noise) and noise >= 0):
+                raise ValueError(f"{name}.noise must be finite and >= 0, got {noise}")
+        if is_concrete(spec.bias):
+            bias = float(spec.bias)
+            if not math.isfinite(bias):
+                raise ValueError(f"{name}.bias must be finite, got {bias}")
+        try:
+            period = float(spec.period)
+        except (TypeError, ValueError, jax.errors.ConcretizationTypeError):
+            raise TypeError(f"{name}.period must be a Python number of seconds (static), got "
+                            f"{spec.period!r}") from None
         if not (math.isfinite(period) and period > 0):
             raise ValueError(f"{name}.period must be finite and > 0 s, got {period}")
         ratio = period / float(dt)
@@ -145,8 +178,9 @@ def _hold(values: Array, every: int) -> tuple[Array, Array]:
 def measure(key: Array, x: Array, torque: Array, vehicle: Vehicle, sensors: Sensors,
             dt: float) -> Measurements:
     """What ``sensors`` report along a run: plant states ``x [T+1, 6 + 2N]`` and applied torques
-    ``torque [T+1, N]`` on a grid of step ``dt``. Pure and jittable (``sensors`` and ``dt``
-    static, validated here in Python)."""
+    ``torque [T+1, N]`` on a grid of step ``dt``. Pure, jittable and vmappable: ``dt`` and the
+    periods are static; the noise and bias levels may be traced (:class:`SensorSpec`), so a
+    sweep over them compiles once. Validated in Python (:func:`check_sensors`)."""
     check_sensors(sensors, dt)
     states = jax.vmap(vh.unpack)(x)
     phi = states.pose[:, 2]

@@ -20,8 +20,8 @@ from jglocal import sensors as sn
 DT = closed_loop.DEFAULT_DT
 SETTLE = int(0.2 / DT)  # steps the filters get to converge from their initial spread
 
-measure = jax.jit(sn.measure, static_argnums=(4, 5))
-run_filters = jax.jit(est.estimate, static_argnums=(2, 3))
+measure = jax.jit(sn.measure, static_argnums=5)  # sensors traced: one program per period set
+run_filters = jax.jit(est.estimate, static_argnums=3)
 # jitted: run eagerly, every operation would compile on its own
 rotations = jax.jit(jax.vmap(vehicle.rotation))
 body_accelerations = jax.jit(jax.vmap(sn.body_acceleration, in_axes=(0, None)))
@@ -99,6 +99,57 @@ def test_bad_sensor_configurations_are_named(field, spec, message):
     with pytest.raises(ValueError, match=message.replace(".", r"\.")):
         sn.check_sensors(bad, DT)
     sn.check_sensors(sn.default_sensors(), DT)  # the defaults are fine
+
+
+def test_noise_levels_are_traced_one_program_per_period_set(run):
+    """The sensors' noise and bias levels are pytree leaves and their periods static data
+    (D19 "Traced noise"): a new noise level reuses the compiled program, a new period compiles
+    its own, and a vmap over noise levels gives each level's own record."""
+    body, r = run
+    S = sn.default_sensors()
+    key = jax.random.PRNGKey(7)
+    base = measure(key, r.x, r.torque, body, S, DT)
+    compiled = measure._cache_size()
+    louder = S._replace(encoder=S.encoder._replace(noise=3 * S.encoder.noise, bias=0.5))
+    m = measure(key, r.x, r.torque, body, louder, DT)
+    assert measure._cache_size() == compiled  # same periods: same program
+    # the same draw, scaled, and the bias added (one key: one realization)
+    truth = np.asarray(r.x)[:, 6:10]
+    np.testing.assert_allclose(np.asarray(m.omega) - truth - 0.5,
+                               3 * (np.asarray(base.omega) - truth), atol=1e-12)
+    measure(key, r.x, r.torque, body, S._replace(encoder=S.encoder._replace(period=4e-3)), DT)
+    assert measure._cache_size() == compiled + 1  # a period is structure: its own program
+    # vmapped over three encoder noise levels in one call
+    levels = jnp.asarray([0.0, 0.01, 0.05])
+    swept = jax.jit(jax.vmap(lambda level: sn.measure(
+        key, r.x, r.torque, body, S._replace(encoder=S.encoder._replace(noise=level)),
+        DT).omega))(levels)
+    spread = np.asarray(swept - truth).std(axis=(1, 2))
+    assert spread[0] == 0
+    np.testing.assert_allclose(spread[1:] / np.asarray(levels[1:]), 1, rtol=0.05)
+    np.testing.assert_allclose(np.asarray(swept[1]), np.asarray(base.omega), atol=1e-12)
+
+
+def test_traced_sensor_levels_are_checked_where_they_can_be():
+    """Under a trace the levels cannot be read, but their shapes and the periods can."""
+    S = sn.default_sensors()
+
+    def traced_check(noise, spec_field="encoder", period=2e-3):
+        spec = sn.SensorSpec(noise, 0.0, period)
+        sn.check_sensors(S._replace(**{spec_field: spec}), DT)
+        return noise
+
+    jax.jit(traced_check)(-1.0)  # a traced level is not read: nothing to raise
+    with pytest.raises(ValueError, match=r"encoder\.noise must be a scalar"):
+        jax.jit(traced_check)(jnp.ones(4))
+    with pytest.raises(ValueError, match=r"encoder\.period = 0\.003 s is not a whole"):
+        jax.jit(lambda n: traced_check(n, period=3e-3))(0.1)
+    with pytest.raises(TypeError, match=r"encoder\.period must be a Python number"):
+        sn.check_sensors(S._replace(encoder=sn.SensorSpec(0.1, 0.0, "2 ms")), DT)
+    # the period is static data of the tree, the levels its leaves
+    leaves, tree = jax.tree_util.tree_flatten(S)
+    assert len(leaves) == 2 * len(S) and 2e-3 not in leaves
+    assert jax.tree_util.tree_unflatten(tree, leaves) == S
 
 
 def test_bad_estimator_configuration_is_named():

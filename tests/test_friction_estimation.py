@@ -252,6 +252,16 @@ def test_noiseless_loop_estimates_match_the_plant(veh, concrete, loop_setup):
     drift = np.linalg.norm(np.asarray(trace.pose_hat[:, :2] - run.x[:, :2]), axis=-1)
     assert travelled[-1] > 0.3 and drift.max() < 1e-3 * travelled[-1], drift.max()
     np.testing.assert_allclose(trace.pose_hat[:, 2], run.x[:, 2], atol=1e-9)
+    # the default sensors' noise levels run on the same compiled loop (levels are traced, the
+    # periods are the same: D19 "Traced noise"), and their noise shows in the estimates
+    compiled = el._simulate._cache_size()
+    noisy, noisy_trace = el.simulate_estimated(
+        loop_setup["x0"], loop_setup["traj"], veh, concrete, loop_setup["ctrl"],
+        key=jax.random.key(0), num_steps=600)
+    assert el._simulate._cache_size() == compiled
+    assert int(noisy.status) == 0
+    noisy_err = np.abs(np.asarray(noisy_trace.F_hat) - np.asarray(noisy.x[:, 6 + N:]))
+    assert noisy_err.max() > 2 * err.max()
 
 
 def test_noisy_loop_is_reproducible_per_key_and_stays_finite(veh, concrete, loop_setup):
@@ -575,12 +585,11 @@ def test_loop_gradient_in_the_estimators_rates_matches_central_differences(veh, 
                                                                             loop_setup):
     """The estimated belief is differentiable in the observer's force rate and the bank's
     memory (what a tuner of the estimator would follow), through the noisy loop of one key."""
-    arrays, static = el._split(el.Estimation.default())
-    obs, bank, surfaces = arrays
+    est0 = el.Estimation.default()
 
     def loss(log_rate, log_memory):
-        est = static.rebuild((obs._replace(force_rate=jnp.exp(log_rate)),
-                              bank._replace(memory=jnp.exp(log_memory)), surfaces))
+        est = est0._replace(observer=est0.observer._replace(force_rate=jnp.exp(log_rate)),
+                            bank=est0.bank._replace(memory=jnp.exp(log_memory)))
         run, _ = el.simulate_estimated_core(loop_setup["x0"], loop_setup["traj"], veh,
                                             concrete, loop_setup["ctrl"], est,
                                             jax.random.key(0), DT, 250)

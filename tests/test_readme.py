@@ -44,6 +44,9 @@ def test_readme_estimation_example_runs():
     assert est.F.shape == F_true.shape and np.all(np.isfinite(np.asarray(est.F_std)))
     err = np.abs(np.asarray(est.F) - F_true)[100:]  # after 0.2 s
     assert np.mean(err < 3 * np.asarray(est.F_std)[100:]) > 0.99
+    # the sweep over encoder noise: one value per level, the error growing with the noise
+    errors = np.asarray(namespace["errors"])
+    assert errors.shape == (4,) and np.all(np.diff(errors) > 0), errors
 
 
 def test_readme_estimated_loop_example_runs():
