@@ -66,7 +66,7 @@ class SensorSpec(NamedTuple):
 def _flatten_spec(spec: SensorSpec):
     try:
         period = float(spec.period)
-    except (TypeError, jax.errors.ConcretizationTypeError):
+    except (TypeError, ValueError, jax.errors.ConcretizationTypeError):
         raise TypeError(f"SensorSpec.period must be a Python number (static: it fixes the "
                         f"sample steps), got {spec.period!r}") from None
     return (spec.noise, spec.bias), period

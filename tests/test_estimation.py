@@ -146,6 +146,8 @@ def test_traced_sensor_levels_are_checked_where_they_can_be():
         jax.jit(lambda n: traced_check(n, period=3e-3))(0.1)
     with pytest.raises(TypeError, match=r"encoder\.period must be a Python number"):
         sn.check_sensors(S._replace(encoder=sn.SensorSpec(0.1, 0.0, "2 ms")), DT)
+    with pytest.raises(TypeError, match=r"SensorSpec\.period must be a Python number"):
+        jax.jit(lambda s: s.noise)(sn.SensorSpec(0.1, 0.0, "2 ms"))  # flattening names it too
     # the period is static data of the tree, the levels its leaves
     leaves, tree = jax.tree_util.tree_flatten(S)
     assert len(leaves) == 2 * len(S) and 2e-3 not in leaves
