@@ -43,7 +43,7 @@ from jglocal.params import (
     is_concrete,
     strong_floats,
 )
-from jglocal.rollout import rosenbrock2_step
+from jglocal.rollout import rosenbrock2_factored_step, rosenbrock2_factors, rosenbrock2_step
 from jglocal.status import StatusFlags
 from jglocal.trajectory import Trajectory, check_trajectory, reference_at
 from jglocal.upper import TrackingGains, UpperCommand, upper_layer
@@ -255,7 +255,8 @@ def scheduled_steps(num_steps: int, schedule_every: int) -> int:
 
 def simulate(x0: Array, traj: Trajectory, vehicle: Vehicle, road: Road, ctrl: Controller, *,
              dt: float = DEFAULT_DT, num_steps: int | None = None, scheduled: bool = False,
-             schedule_every: int = 20, limits: ScheduleLimits = DEFAULT_LIMITS) -> VehicleRun:
+             schedule_every: int = 20, limits: ScheduleLimits = DEFAULT_LIMITS,
+             jacobian_every: int = 1) -> VehicleRun:
     """Simulate the closed loop from ``x0 [6 + 2N]`` for ``num_steps`` steps of ``dt``.
 
     ``num_steps`` defaults to the trajectory's duration. ``scheduled`` redesigns the lower layer
@@ -263,30 +264,43 @@ def simulate(x0: Array, traj: Trajectory, vehicle: Vehicle, road: Road, ctrl: Co
     (``num_steps`` is rounded up to a multiple of it); otherwise ``ctrl.gain`` is used
     throughout. Inputs are validated in Python (errors name the quantity); vmap over scenarios
     with :func:`simulate_many` (metrics only) or ``jax.vmap`` of :func:`simulate_core`.
+
+    ``jacobian_every = k > 1`` (opt-in) factors each step's ``W`` only every ``k`` steps (and
+    at every redesign) and reuses it in between: a W-method stays second order for any ``W``.
+    At ``k = 10`` about 1.6x faster per step at batch 1,024; on the diagonal maneuver the
+    max path errors of 1,024 Monte Carlo roads moved by at most 0.15 mm (final errors 0.9 mm),
+    and on the step-halving cases the path and heading hold the default's criteria while the
+    peak slip at split-friction corners moves up to 1.4x the default step's own error (D14
+    "Frozen Jacobian"). The default, 1, is the method the step-halving tests hold to its
+    accuracy.
     """
     _check_time(traj, dt)
     if num_steps is None:
         num_steps = num_steps_for(traj, dt)
     _check(x0, traj, vehicle, road, ctrl, dt, num_steps, schedule_every)
+    _check_jacobian_every(jacobian_every)
     if not scheduled:
         schedule_every = num_steps
     num_blocks = -(-num_steps // schedule_every)
     run = _simulate(x0, traj, vehicle, road, ctrl, jnp.asarray(dt), num_blocks,
-                    schedule_every, scheduled, limits)
+                    schedule_every, scheduled, limits, int(jacobian_every))
     return run._replace(status=_flag_step(run.status, ctrl, dt))
 
 
-@partial(jax.jit, static_argnums=(6, 7, 8, 9), compiler_options=COMPILER_OPTIONS)
-def _simulate(x0, traj, vehicle, road, ctrl, dt, num_blocks, block_len, scheduled, limits):
+@partial(jax.jit, static_argnums=(6, 7, 8, 9, 10), compiler_options=COMPILER_OPTIONS)
+def _simulate(x0, traj, vehicle, road, ctrl, dt, num_blocks, block_len, scheduled, limits,
+              jacobian_every=1):
     return simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks, block_len, scheduled,
-                         limits)
+                         limits, jacobian_every)
 
 
 def simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks: int, block_len: int,
-                  scheduled: bool, limits: ScheduleLimits = DEFAULT_LIMITS) -> VehicleRun:
+                  scheduled: bool, limits: ScheduleLimits = DEFAULT_LIMITS,
+                  jacobian_every: int = 1) -> VehicleRun:
     """The traced simulation (no validation): ``num_blocks * block_len`` steps. Pure;
     vmappable; differentiable (reverse mode, D14) in every float leaf of ``ctrl``, ``road``
-    and ``vehicle``."""
+    and ``vehicle``. ``jacobian_every = k > 1`` reuses each Rosenbrock step's factored ``W``
+    for ``k`` steps (and refreshes it at every redesign): opt-in, D14 "Frozen Jacobian"."""
     N = road.F_N.shape[0]
     x0 = jnp.asarray(x0, dtype=dt.dtype)
     num_steps = num_blocks * block_len
@@ -330,13 +344,54 @@ def simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks: int, block_len:
         ok = jnp.all(jnp.isfinite(x_next))
         return jnp.where(ok, x_next, x), (rec, ok)
 
+    def factors_at(x, t_ref, gain, phi_s):
+        """W's factors from the Jacobian the step at ``x`` would use."""
+        cmd, _ = sample(x, *t_ref, gain, phi_s)
+        unlimited = partial(closed_loop_field, cmd=cmd, vehicle=vehicle, road=road,
+                            ctrl=ctrl._replace(torque_limit=jnp.inf), gain=gain, phi_s=phi_s)
+        return rosenbrock2_factors(jax.jacfwd(unlimited)(x), dt, kinematic=KINEMATIC)
+
+    def frozen_step(x, t_ref, factors, gain, phi_s):
+        """A step on the factors of an earlier step's Jacobian (the group's first)."""
+        cmd, rec = sample(x, *t_ref, gain, phi_s)
+        field = partial(closed_loop_field, cmd=cmd, vehicle=vehicle, road=road, ctrl=ctrl,
+                        gain=gain, phi_s=phi_s)
+        x_next = rosenbrock2_factored_step(field, x, dt, factors, kinematic=KINEMATIC)
+        ok = jnp.all(jnp.isfinite(x_next))
+        return jnp.where(ok, x_next, x), (rec, ok)
+
+    def frozen_group(x, t_ref, gain, phi_s):
+        """Steps on one factorization, from the Jacobian at the group's first state."""
+        first = jax.tree_util.tree_map(lambda a: a[0], t_ref)
+        factors = factors_at(x, first, gain, phi_s)
+        return jax.lax.scan(partial(frozen_step, factors=factors, gain=gain, phi_s=phi_s), x,
+                            t_ref)
+
+    def frozen_block(x, t_ref, gain, phi_s):
+        """A block's steps in groups of ``jacobian_every`` (the last one shorter where the
+        block is not a multiple): a redesign starts a group, so its gains' Jacobian is used."""
+        groups, rest = divmod(block_len, jacobian_every)
+        head = jax.tree_util.tree_map(
+            lambda a: a[:groups * jacobian_every].reshape(
+                (groups, jacobian_every) + a.shape[1:]), t_ref)
+        x, out = jax.lax.scan(partial(frozen_group, gain=gain, phi_s=phi_s), x, head)
+        out = jax.tree_util.tree_map(lambda a: a.reshape((-1,) + a.shape[2:]), out)
+        if rest:
+            tail = jax.tree_util.tree_map(lambda a: a[groups * jacobian_every:], t_ref)
+            x, last = frozen_group(x, tail, gain, phi_s)
+            out = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), out, last)
+        return x, out
+
     def block(carry, t_ref):
         x, gain_prev, phi_prev = carry
         gain, phi_s, dstatus = gains_at(x)
         failed = (dstatus != 0) | ~jnp.all(jnp.isfinite(gain))
         gain = jnp.where(failed, gain_prev, gain)
         phi_s = jnp.where(failed, phi_prev, phi_s)
-        x, (recs, ok) = jax.lax.scan(partial(step, gain=gain, phi_s=phi_s), x, t_ref)
+        if jacobian_every == 1:
+            x, (recs, ok) = jax.lax.scan(partial(step, gain=gain, phi_s=phi_s), x, t_ref)
+        else:
+            x, (recs, ok) = frozen_block(x, t_ref, gain, phi_s)
         return (x, gain, phi_s), (recs, ok, failed)
 
     init = (x0, jnp.asarray(ctrl.gain, dt.dtype), jnp.zeros((), dt.dtype))
@@ -496,13 +551,13 @@ def make_controller(weights: Weights, belief: Road, *, design_plant: Plant | Non
 
 
 def _many_batch(x0, traj, vehicle, roads, beliefs, ctrl, dt, num_blocks, block_len, scheduled,
-                limits):
+                limits, jacobian_every=1):
     """``(RunMetrics [B], status [B])`` over roads ``[B, N]``; with ``beliefs`` (also
     ``[B, N]``) scenario b's controller believes in ``beliefs[b]``, else in ``ctrl.belief``."""
     def one(road, belief=None):
         c = ctrl if belief is None else ctrl._replace(belief=belief)
         run = simulate_core(x0, traj, vehicle, road, c, dt, num_blocks, block_len, scheduled,
-                            limits)
+                            limits, jacobian_every)
         return run_metrics(run), run.status
 
     if beliefs is None:
@@ -510,7 +565,8 @@ def _many_batch(x0, traj, vehicle, roads, beliefs, ctrl, dt, num_blocks, block_l
     return jax.vmap(one)(roads, beliefs)
 
 
-_many = jax.jit(_many_batch, static_argnums=(7, 8, 9, 10), compiler_options=COMPILER_OPTIONS)
+_many = jax.jit(_many_batch, static_argnums=(7, 8, 9, 10, 11),
+                compiler_options=COMPILER_OPTIONS)
 
 #: One sharded program per mesh, static configuration and belief kind (built on first use).
 _SHARDED: dict = {}
@@ -558,11 +614,11 @@ class _Batch(NamedTuple):
     size: int
     chunk: int
     beliefs: Road | None
-    static: tuple  # num_blocks, block_len, scheduled, limits
+    static: tuple  # num_blocks, block_len, scheduled, limits, jacobian_every
 
 
 def _prepare(x0, traj, vehicle, roads, ctrl, beliefs, dt, num_steps, scheduled,
-             schedule_every, limits, chunk_size, belief_is_road) -> _Batch:
+             schedule_every, limits, chunk_size, belief_is_road, jacobian_every=1) -> _Batch:
     """Validate a batch call; the chunk size and the static arguments of :func:`_many`."""
     B = _batch_size(roads, "roads")
     if belief_is_road:
@@ -582,11 +638,19 @@ def _prepare(x0, traj, vehicle, roads, ctrl, beliefs, dt, num_steps, scheduled,
     _check(x0, traj, vehicle, first, ctrl, dt, num_steps, schedule_every)
     if int(chunk_size) < 1:
         raise ValueError(f"chunk_size must be >= 1, got {chunk_size!r}")
+    _check_jacobian_every(jacobian_every)
     if not scheduled:
         schedule_every = num_steps
     num_blocks = -(-num_steps // schedule_every)
     return _Batch(B, min(int(chunk_size), B), beliefs,
-                  (num_blocks, schedule_every, bool(scheduled), limits))
+                  (num_blocks, schedule_every, bool(scheduled), limits, int(jacobian_every)))
+
+
+def _check_jacobian_every(jacobian_every) -> None:
+    if isinstance(jacobian_every, bool) or not isinstance(jacobian_every, (int, np.integer)) \
+            or jacobian_every < 1:
+        raise ValueError(f"jacobian_every must be a positive int (steps per Jacobian; 1: every "
+                         f"step), got {jacobian_every!r}")
 
 
 def _chunk(tree, start: int, chunk: int):
@@ -608,7 +672,7 @@ def simulate_many(x0: Array, traj: Trajectory, vehicle: Vehicle, roads: Road, ct
                   schedule_every: int = 20, limits: ScheduleLimits = DEFAULT_LIMITS,
                   chunk_size: int = 1024, belief_is_road: bool = False,
                   mesh: jax.sharding.Mesh | None = None,
-                  progress=None) -> tuple[RunMetrics, np.ndarray]:
+                  progress=None, jacobian_every: int = 1) -> tuple[RunMetrics, np.ndarray]:
     """Metrics of one maneuver on a batch of roads (every leaf of ``roads`` is ``[B, N]``).
 
     What the controller believes about the road (its allocation limits and slip references):
@@ -625,11 +689,12 @@ def simulate_many(x0: Array, traj: Trajectory, vehicle: Vehicle, roads: Road, ct
     devices, is split over them (each device simulates its own scenarios; per scenario the
     same simulation, equal to the unsharded one up to rounding), and every process gets every
     scenario's metrics (every process must call it with the same inputs).
-    ``progress(done, total)`` is called after each chunk. Returns ``(RunMetrics with [B]
-    leaves, status [B])`` as numpy arrays.
+    ``progress(done, total)`` is called after each chunk. ``jacobian_every`` as in
+    :func:`simulate` (opt-in, about 1.6x faster). Returns ``(RunMetrics with [B] leaves,
+    status [B])`` as numpy arrays.
     """
     batch = _prepare(x0, traj, vehicle, roads, ctrl, beliefs, dt, num_steps, scheduled,
-                     schedule_every, limits, chunk_size, belief_is_road)
+                     schedule_every, limits, chunk_size, belief_is_road, jacobian_every)
     B, chunk = batch.size, batch.chunk
     if mesh is not None and mesh.devices.size > 1:
         from jglocal import distributed
@@ -657,7 +722,7 @@ def compile_many(x0: Array, traj: Trajectory, vehicle: Vehicle, roads: Road, ctr
                  num_steps: int | None = None, scheduled: bool = False,
                  schedule_every: int = 20, limits: ScheduleLimits = DEFAULT_LIMITS,
                  chunk_size: int = 1024, belief_is_road: bool = False,
-                 mesh: jax.sharding.Mesh | None = None) -> float:
+                 mesh: jax.sharding.Mesh | None = None, jacobian_every: int = 1) -> float:
     """Compile, ahead of time, what :func:`simulate_many` runs for the same arguments (the
     chunk simulation, sharded over ``mesh`` where it has several devices, and the eager
     step-ratio check) and return the seconds it took; nothing is simulated. A later
@@ -667,7 +732,7 @@ def compile_many(x0: Array, traj: Trajectory, vehicle: Vehicle, roads: Road, ctr
     import time
 
     batch = _prepare(x0, traj, vehicle, roads, ctrl, beliefs, dt, num_steps, scheduled,
-                     schedule_every, limits, chunk_size, belief_is_road)
+                     schedule_every, limits, chunk_size, belief_is_road, jacobian_every)
     start = time.perf_counter()
     if mesh is not None and mesh.devices.size > 1:
         from jglocal import distributed

@@ -39,6 +39,8 @@ __all__ = [
     "rk4_stable_step",
     "simulate_network",
     "rosenbrock2_step",
+    "rosenbrock2_factors",
+    "rosenbrock2_factored_step",
 ]
 
 
@@ -234,6 +236,29 @@ def rosenbrock2_step(field: Callable[[Array], Array], x: Array, dt: Array,
     f_idx = tuple(index[id(c)] for c in f_consts)
     g_idx = tuple(index[id(c)] for c in g_consts)
     return _ros2_structured(f_conv, g_conv, f_idx, g_idx, kinematic, x, dt, *consts)
+
+
+def rosenbrock2_factors(J: Array, dt: Array, *, kinematic: int = 0):
+    """The factors of ``W = I - gamma dt J`` that :func:`rosenbrock2_step` would form from
+    ``J`` (with ``kinematic`` as there), for :func:`rosenbrock2_factored_step` to reuse over
+    several steps: a W-method is second order for any ``W`` (D14 "Frozen Jacobian")."""
+    dt = jnp.asarray(dt, J.dtype)
+    return _factor(J, dt, _kinematic_count(kinematic, J.shape[0]))
+
+
+def rosenbrock2_factored_step(field: Callable[[Array], Array], x: Array, dt: Array, factors,
+                              *, kinematic: int = 0) -> Array:
+    """One step of :func:`rosenbrock2_step` with ``W`` given by its factors
+    (:func:`rosenbrock2_factors`, the same ``dt`` and ``kinematic``), e.g. those of an earlier
+    step's Jacobian: two solves, no Jacobian and no factorization. Still second order and
+    consistent for any ``W``; the step's stability on stiff modes is that of the ``J`` the
+    factors came from, so refresh them before the stiff dynamics move far (D14). Plain JAX:
+    differentiable by autodiff in both modes."""
+    dt = jnp.asarray(dt, x.dtype)
+    m = _kinematic_count(kinematic, x.shape[0])
+    k1 = _solve(factors, field(x), dt, m)
+    k2 = _solve(factors, field(x + dt * k1) - 2.0 * k1, dt, m)
+    return x + dt * (1.5 * k1 + 0.5 * k2)
 
 
 def _kinematic_count(kinematic, n: int) -> int:

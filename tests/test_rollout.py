@@ -1,5 +1,7 @@
 """Rollouts: exact discretization, RK4 on the eq. (4) network, batching."""
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -409,3 +411,39 @@ def test_rosenbrock_step_takes_a_numpy_integer_kinematic_count():
     got, want = jax.jit(lambda z: (rosenbrock2_step(field, z, 0.1, kinematic=np.int64(2)),
                                    rosenbrock2_step(field, z, 0.1)))(x)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-14)
+
+
+def test_factored_step_with_fresh_factors_is_the_step_and_with_stale_ones_second_order():
+    """``rosenbrock2_factored_step`` on the factors of the state's own Jacobian is
+    ``rosenbrock2_step`` (the same arithmetic); on factors frozen at the start of a run (a
+    W-method, D14 "Frozen Jacobian") it still converges at second order: halving the step
+    divides the end-point error by about 4 on a stiff nonlinear field with the pose block."""
+    from jglocal.rollout import rosenbrock2_factored_step, rosenbrock2_factors, rosenbrock2_step
+
+    field, for_jacobian = _kinematic_fields(jnp.array([3.0, 0.5, 2.0]))
+    x0 = jnp.array([0.4, -0.3, 0.8, -1.1, 0.6])
+
+    @partial(jax.jit, static_argnums=2)  # the step count traced: one program per flag
+    def run(dt, steps, frozen):
+        W = rosenbrock2_factors(jax.jacfwd(for_jacobian)(x0), dt, kinematic=2)
+
+        def step(_, x):
+            if frozen:
+                return rosenbrock2_factored_step(field, x, dt, W, kinematic=2)
+            return rosenbrock2_step(field, x, dt, jacobian_of=for_jacobian, kinematic=2)
+
+        return jax.lax.fori_loop(0, steps, step, x0)
+
+    # one step from x0: the frozen factors are the fresh ones
+    np.testing.assert_allclose(np.asarray(run(0.05, 1, True)), np.asarray(run(0.05, 1, False)),
+                               rtol=1e-14, atol=1e-15)
+    # over T = 0.05 (dt * 400 <= 0.4: the asymptotic regime; over 0.5 s the stiff modes reduce
+    # the observed order of the exact-Jacobian step as much: 1.25-1.7 there, and 1.1-1.7 frozen)
+    T = 0.05
+    exact = run(T / 20000, 20000, False)
+    for frozen in (True, False):
+        errors = [float(jnp.max(jnp.abs(run(T / n, n, frozen) - exact))) for n in (100, 200, 400)]
+        orders = np.log2(np.asarray(errors[:-1]) / np.asarray(errors[1:]))
+        assert errors[0] > 1e-6 and np.all((orders > 1.85) & (orders < 2.15)), (errors, orders)
+    # the frozen factors are a different W: after many steps, not the exact-Jacobian path
+    assert float(jnp.max(jnp.abs(run(0.01, 50, True) - run(0.01, 50, False)))) > 1e-8

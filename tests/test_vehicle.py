@@ -545,6 +545,57 @@ def test_halving_the_step_keeps_the_run_metrics(controllers, road_name, maneuver
         assert abs(a - b) <= rel * abs(a) + abs_, (name, a, b)
 
 
+@pytest.mark.heavy
+@pytest.mark.parametrize("road_name,maneuver", HALVING_CASES)
+def test_a_frozen_jacobian_is_as_close_to_the_halved_step_as_the_exact_one(
+        controllers, road_name, maneuver):
+    """``jacobian_every=10`` (D14 "Frozen Jacobian": W factored every 10 steps, reused in
+    between) holds the step-halving criteria of the exact-Jacobian step against the same
+    half-step run: the path within 10 % of the RMS tracking error at every common sample, and
+    RMS and final path error and max heading error within the tolerances of the test above.
+    The peak slip, a single-sample maximum set by the corner transients on split friction, is
+    the one metric it moves more: it is held to the tolerance above (15 % + 1e-4) or, where
+    the exact step nearly uses that up itself, to 1.5 times the exact step's own change + 2e-4
+    (the split square: 0.0147 against the exact step's 0.0107, where 15 % allows 0.0122).
+    One compiled program serves all six cases (the padded trajectory and step count of
+    ``halving_runs``)."""
+    coarse, fine = halving_runs(controllers, road_name, maneuver)
+    n = int(np.shape(coarse.t)[0]) - 1
+    traj = trajectory.padded(trajectory.maneuver(maneuver), _HALVING_WAYPOINTS)
+    frozen = _first_steps(cl.simulate(vehicle.rest_state(), traj, CHASSIS,
+                                      scenario_road(ROADS[road_name]), controllers[road_name],
+                                      num_steps=_HALVING_STEPS, jacobian_every=10), n)
+    assert int(frozen.status) == 0
+    x, x_fine = _common_times(frozen, fine)
+    path_change = np.linalg.norm(x[:, :2] - x_fine[:, :2], axis=1).max()
+    assert path_change < 0.1 * float(_metrics(coarse).rms_path_error), path_change
+    # and it is another W: not the exact step's path to rounding
+    assert np.abs(np.asarray(frozen.x) - np.asarray(coarse.x)).max() > 1e-12
+    a_m, b_m, exact_m = _metrics(frozen), _metrics(fine), _metrics(coarse)
+    for name, rel, abs_ in (("rms_path_error", 0.05, 1e-4), ("final_error", 0.05, 1e-4),
+                            ("max_heading_error", 0.05, 1e-3)):
+        a, b = float(getattr(a_m, name)), float(getattr(b_m, name))
+        assert abs(a - b) <= rel * abs(a) + abs_, (name, a, b)
+    exact_change = abs(float(exact_m.peak_slip) - float(b_m.peak_slip))
+    frozen_change = abs(float(a_m.peak_slip) - float(b_m.peak_slip))
+    allowed = max(0.15 * float(a_m.peak_slip) + 1e-4, 1.5 * exact_change + 2e-4)
+    assert frozen_change <= allowed, (frozen_change, exact_change, float(a_m.peak_slip))
+
+
+@pytest.mark.heavy
+def test_a_frozen_jacobian_refreshes_at_every_redesign(controllers):
+    """With the scheduled lower layer the factors are refreshed at each redesign (the gains
+    change the Jacobian) and every ``jacobian_every`` steps within a block: on the square on
+    split friction the run stays within 10 % of the exact-Jacobian run's RMS tracking error."""
+    traj = trajectory.maneuver("square")
+    road, ctrl = scenario_road(ROADS["split"]), controllers["split"]
+    exact, frozen = (cl.simulate(vehicle.rest_state(), traj, CHASSIS, road, ctrl,
+                                 scheduled=True, jacobian_every=k) for k in (1, 8))
+    assert int(exact.status) == 0 and int(frozen.status) == 0
+    change = np.linalg.norm(np.asarray(frozen.x[:, :2] - exact.x[:, :2]), axis=1).max()
+    assert 0 < change < 0.1 * float(_metrics(exact).rms_path_error), change
+
+
 # ----------------------------------------------------------------------------------------------
 # Singular and bad inputs
 
@@ -731,6 +782,9 @@ BAD_SIMULATE = {
     "zero_dt_default_steps": (_bad(dt=0.0), r"dt must be finite and > 0"),
     "nan_dt_default_steps": (_bad(dt=float("nan")), r"dt must be finite and > 0"),
     "zero_steps": (_bad(num_steps=0), r"num_steps must be a positive int"),
+    "zero_jacobian_every": (_bad(jacobian_every=0), r"jacobian_every must be a positive int"),
+    "float_jacobian_every": (_bad(jacobian_every=2.5), r"jacobian_every must be a positive int"),
+    "bool_jacobian_every": (_bad(jacobian_every=True), r"jacobian_every must be a positive int"),
 }
 
 
@@ -740,6 +794,15 @@ def test_bad_simulate_input_raises_naming_it(controllers, case):
     args, kwargs = build(controllers["dry"])
     with pytest.raises(ValueError, match=message):
         cl.simulate(**args, **kwargs)
+
+
+def test_bad_jacobian_every_is_named_by_the_batch_calls_too(controllers):
+    road = vehicle.uniform_road("dry_concrete")
+    roads = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), road)
+    for call in (cl.simulate_many, cl.compile_many):
+        with pytest.raises(ValueError, match=r"jacobian_every must be a positive int"):
+            call(vehicle.rest_state(), trajectory.maneuver("straight"), CHASSIS, roads,
+                 controllers["dry"], jacobian_every=-3)
 
 
 @pytest.mark.parametrize("gain", [1e200, 1e300])
