@@ -58,6 +58,11 @@ machine is shared and noisy):
    forward pass); their ratio, XLA's temporaries for each, and the largest relative
    difference of their gradients (over the largest gradient entry). All three are compiled
    with the options the tuner's step uses (``closed_loop.COMPILER_OPTIONS``).
+5. **Frozen Jacobian** (``--jacobian-every K``, default 10; 0: off): at every batch,
+   ``simulate_many(..., jacobian_every=K)`` (opt-in: each step's ``W`` factored every K steps
+   and reused in between, docs/design.md#D14 "Frozen Jacobian") timed in alternation with the
+   default call on the same roads (``common.median_times``), its ratio against the baseline
+   and the default, and the largest change of any scenario's max and final path error.
 
 Writes the figures (every one printed, and the settings) to ``--out`` as
 ``bench_vehicle.json`` too.
@@ -65,7 +70,7 @@ Writes the figures (every one printed, and the settings) to ``--out`` as
 Usage::
 
     python -u experiments/bench_vehicle.py --out results/bench [--quick] [--sizes 1 1024 10000]
-        [--baseline-scenarios N] [--compare-methods] [--gradient S]
+        [--baseline-scenarios N] [--compare-methods] [--gradient S] [--jacobian-every K]
 
 The plant and chassis are the library's defaults (assumptions: the paper gives no values). No
 test asserts these timings.
@@ -271,7 +276,7 @@ def chunk_flops(x0, traj, chassis, roads, ctrl, dt: float, num_steps: int, b: in
 
 def bench_jax(x0, traj, chassis, roads, ctrl, sizes, chunk: int, repeats: int,
               baseline_rate: float, dt: float, num_steps: int,
-              peak: dict) -> tuple[list[dict], dict]:
+              peak: dict, jacobian_every: int = 0) -> tuple[list[dict], dict]:
     """Timing rows per batch size, and each batch's metrics (numpy, for the agreement)."""
     duration = num_steps * dt
     compiled, batch_metrics, counted = {}, {}, {}
@@ -280,9 +285,9 @@ def bench_jax(x0, traj, chassis, roads, ctrl, sizes, chunk: int, repeats: int,
         part = jax.tree_util.tree_map(lambda a, B=B: np.asarray(a)[:B], roads)
         b = min(B, chunk)
 
-        def call(r=part):
+        def call(r=part, **options):
             return closed_loop.simulate_many(x0, traj, chassis, r, ctrl, dt=dt,
-                                             num_steps=num_steps, chunk_size=chunk)
+                                             num_steps=num_steps, chunk_size=chunk, **options)
 
         first_s = t = None
         if b not in compiled:  # compile time: first call minus steady state, one chunk
@@ -323,7 +328,43 @@ def bench_jax(x0, traj, chassis, roads, ctrl, sizes, chunk: int, repeats: int,
               f"{c['lapack'] / c['total']:.0%}, elementwise {c['elementwise'] / c['total']:.0%}"
               f"): {dist['gflops']:.3f} GFLOP/s = {dist['fraction_of_peak']:.4f} of the "
               f"{peak['gflops']:.1f} GFLOP/s matmul peak", flush=True)
+        if jacobian_every:
+            rows[-1]["frozen"] = bench_frozen(call, part, metrics, B, b, jacobian_every,
+                                              repeats if B <= chunk else 1, baseline_rate,
+                                              duration)
     return rows, batch_metrics
+
+
+def bench_frozen(call, part, metrics, B: int, b: int, k: int, repeats: int,
+                 baseline_rate: float, duration: float) -> dict:
+    """``simulate_many(..., jacobian_every=k)`` on the batch ``part``, timed in alternation
+    with the default ``call`` (item 5), and how far its metrics moved from ``metrics``."""
+    def frozen(r=part):
+        return call(r, jacobian_every=k)
+
+    head = jax.tree_util.tree_map(lambda a: a[:b], part)
+    start = time.perf_counter()
+    jax.block_until_ready(frozen(head))  # compiles the frozen program at the chunk shape
+    first_s = time.perf_counter() - start
+    out = frozen()
+    times = common.median_times({"exact": call, "frozen": frozen}, repeats)
+    got, status = out
+    moved = {name: float(np.max(np.abs(np.asarray(getattr(got, name))
+                                       - np.asarray(getattr(metrics, name)))))
+             for name in ("max_path_error", "final_error")}
+    rate = B * duration / times["frozen"]
+    row = {"jacobian_every": k, "seconds": times["frozen"],
+           "exact_seconds_interleaved": times["exact"], "vehicle_seconds_per_s": rate,
+           "ratio_vs_baseline": rate / baseline_rate,
+           "speedup_vs_exact": times["exact"] / times["frozen"], "first_call_s": first_s,
+           "fraction_status_ok": float(np.mean(np.asarray(status) == 0)),
+           **{f"max_change_{name}_m": v for name, v in moved.items()}}
+    print(f"    jacobian_every = {k}: {rate:10.1f} vehicle-s/s = {row['ratio_vs_baseline']:8.0f} "
+          f"x baseline, {row['speedup_vs_exact']:.2f} x the default in alternation "
+          f"({times['frozen']:.2f} s against {times['exact']:.2f} s); max path error moved by "
+          f"<= {moved['max_path_error']:.1e} m, final error by <= {moved['final_error']:.1e} m"
+          f"; status ok {row['fraction_status_ok']:.0%}", flush=True)
+    return row
 
 
 class _AutodiffRosenbrock:
@@ -430,6 +471,9 @@ def build_parser():
     parser.add_argument("--compare-methods", action="store_true",
                         help="also time Radau/BDF/LSODA at two tolerances (minutes)")
     parser.add_argument("--seed", type=int, default=0, help="scenario seed")
+    parser.add_argument("--jacobian-every", type=int, default=10, metavar="K",
+                        help="also time simulate_many(..., jacobian_every=K) in alternation "
+                             "with the default (item 5; 0: off)")
     parser.add_argument("--gradient", type=int, default=0, metavar="S",
                         help="also time the vehicle objective's gradient over S scenarios, "
                              "hand-written reverse rule vs autodiff (item 4; about a minute)")
@@ -485,6 +529,13 @@ def print_table(result: dict) -> None:
     print(f"dt = {result['dt_s'] * 1e3:g} ms, {result['num_steps']} steps per scenario "
           f"({result['duration_s']:g} vehicle-s); load average "
           f"{result['load_average_start'][0]:.1f} -> {result['load_average_end'][0]:.1f}")
+    for row in result["jglocal"]:
+        if "frozen" in row:
+            f = row["frozen"]
+            print(f"{row['batch']:6d} {f['seconds']:9.2f} {f['vehicle_seconds_per_s']:12.1f} "
+                  f"{f['ratio_vs_baseline']:11.1f} {'':>10} {'':>8} "
+                  f"  jacobian_every = {f['jacobian_every']} (opt-in): "
+                  f"{f['speedup_vs_exact']:.2f} x the default")
     at = {row["batch"]: row["ratio_vs_baseline"] for row in result["jglocal"]}
     targets = {1: 100, 1024: 1000}  # issue 11's
     for batch, target in targets.items():
@@ -492,6 +543,12 @@ def print_table(result: dict) -> None:
             verdict = "met" if at[batch] >= target else "not met"
             print(f"ratio at B = {batch}: {at[batch]:.0f} x baseline (target >= {target} x: "
                   f"{verdict})")
+    frozen = {row["batch"]: row["frozen"] for row in result["jglocal"] if "frozen" in row}
+    for batch, target in targets.items():
+        if batch in frozen:
+            r = frozen[batch]["ratio_vs_baseline"]
+            print(f"  with jacobian_every = {frozen[batch]['jacobian_every']} (opt-in): "
+                  f"{r:.0f} x ({'met' if r >= target else 'not met'})")
 
 
 def main(argv=None) -> int:
@@ -502,6 +559,8 @@ def main(argv=None) -> int:
         parser.error("--sizes must be positive")
     if args.gradient < 0:
         parser.error("--gradient must be a positive scenario count (or 0: off)")
+    if args.jacobian_every < 0:
+        parser.error("--jacobian-every must be a positive step count (or 0: off)")
     time_scale = args.time_scale or (QUICK_TIME_SCALE if args.quick else 1.0)
     n_base = args.baseline_scenarios or (1 if args.quick else 3)
     repeats = args.repeats or 3
@@ -542,7 +601,7 @@ def main(argv=None) -> int:
     result["baseline"] = base["row"]
     result["jglocal"], batch_metrics = bench_jax(
         x0, traj, chassis, roads, ctrl, sizes, args.chunk, repeats,
-        base["row"]["vehicle_seconds_per_s"], dt, num_steps, peak)
+        base["row"]["vehicle_seconds_per_s"], dt, num_steps, peak, args.jacobian_every)
     result["agreement"] = agreement(base, batch_metrics, sizes, n_base, x0, traj, chassis,
                                     roads, ctrl, dt, num_steps)
     if args.gradient:

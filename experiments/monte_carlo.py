@@ -83,7 +83,7 @@ Usage::
         [--seed 0] [--maneuver diagonal] [--belief true|nominal|estimated|both|all]
         [--patch-fraction 0] [--lower-layer fixed|scheduled] [--tol 0.05]
         [--tol-heading 0.1]
-        [--gains results/tune-gains/gains.json] [--chunk 1024]
+        [--gains results/tune-gains/gains.json] [--chunk 1024] [--jacobian-every 1]
         [--coordinator HOST:PORT --num-processes N --process-id K]
 """
 
@@ -167,6 +167,11 @@ def build_parser():
     parser.add_argument("--gains", type=Path, default=None,
                         help="a tune-gains gains.json: also run its tuned weights")
     parser.add_argument("--chunk", type=int, default=1024, help="scenarios per vmapped call")
+    parser.add_argument("--jacobian-every", type=int, default=1, metavar="K",
+                        help="the true and nominal beliefs' Rosenbrock steps factor W every K "
+                             "steps and reuse it in between (opt-in, about 1.6x faster at 10; "
+                             "docs/design.md#D14 'Frozen Jacobian'); the estimated belief "
+                             "always refreshes it every step")
     distributed.add_arguments(parser)
     return parser
 
@@ -179,7 +184,7 @@ def parse_args(argv):
         args.count = QUICK_COUNT if args.quick else 10_000
     if args.time_scale is None:
         args.time_scale = QUICK_TIME_SCALE if args.quick else 1.0
-    for name in ("count", "chunk", "tol", "tol_heading", "time_scale"):
+    for name in ("count", "chunk", "tol", "tol_heading", "time_scale", "jacobian_every"):
         if not getattr(args, name) > 0:
             parser.error(f"--{name.replace('_', '-')} must be positive, got "
                          f"{getattr(args, name)}")
@@ -341,7 +346,7 @@ def run_config(args, cfg, named_names, beliefs, ctrls, duration, num_steps, dt) 
                                 "estimated": estimated_loop.ESTIMATED_LIMITS._asdict()}
             if args.lower_layer == "scheduled" else None,
             "gains": None if args.gains is None else str(args.gains),
-            "chunk": args.chunk, "quick": args.quick,
+            "chunk": args.chunk, "quick": args.quick, "jacobian_every": args.jacobian_every,
             "scenario_config": dataclasses.asdict(cfg),
             "named_scenarios": named_names,
             "chassis": "default_vehicle() (h_cg = 0: static loads)",
@@ -514,7 +519,8 @@ def main(argv=None) -> int:
     belief_roads = {"true": roads, "nominal": jax.tree_util.tree_map(
         lambda a: np.broadcast_to(np.asarray(a), (B, *np.shape(a))), nominal_road)}
     bound = {"dt": dt, "num_steps": num_steps, "chunk_size": args.chunk,
-             "scheduled": args.lower_layer == "scheduled", "schedule_every": SCHEDULE_EVERY}
+             "scheduled": args.lower_layer == "scheduled", "schedule_every": SCHEDULE_EVERY,
+             "jacobian_every": args.jacobian_every}
     devices = jax.device_count()
     # with several devices, every chunk over every device of every process (D18)
     mesh = distributed.scenario_mesh() if devices > 1 else None
@@ -534,8 +540,9 @@ def main(argv=None) -> int:
     for (cname, ctrl), belief in ((c, b) for c in ctrls.items() for b in beliefs):
         label = f"{cname}, belief {belief}"
         if belief == "estimated":  # on sensors and estimates, D20
+            exact = {k: v for k, v in bound.items() if k != "jacobian_every"}
             r = run_batch(partial(estimated_batch, vehicle.rest_state(), traj, chassis, keys,
-                                  **bound), roads, None, ctrl, label)
+                                  **exact), roads, None, ctrl, label)
         else:
             r = run_batch(simulate, roads, belief_roads[belief], ctrl, label)
         s = summarize(r["per_scenario"], count, mu_peak, named_names, args.tol, args.tol_heading,

@@ -302,7 +302,18 @@ def test_bench_vehicle_reports_throughputs(bench):
         assert r["total_steps"] == r["batch"] * result["num_steps"]
         assert r["finite_metrics"] and r["fraction_status_ok"] == 1.0
         assert_distance_to_peak(r, result["matmul_peak"])
+        # item 5, on by default: the frozen Jacobian timed beside the default, its metrics
+        # moved by well under the agreement tolerance, its ratios consistent
+        f = r["frozen"]
+        assert f["jacobian_every"] == 10 and f["fraction_status_ok"] == 1.0
+        assert f["speedup_vs_exact"] == pytest.approx(
+            f["exact_seconds_interleaved"] / f["seconds"], rel=1e-9)
+        assert f["ratio_vs_baseline"] == pytest.approx(
+            f["vehicle_seconds_per_s"] / base["vehicle_seconds_per_s"], rel=1e-9)
+        assert 0 < f["max_change_max_path_error_m"] < 1e-3
+        assert 0 <= f["max_change_final_error_m"] < 1e-3
     assert "x baseline" in proc.stdout and "dt = 2 ms" in proc.stdout
+    assert "jacobian_every = 10 (opt-in)" in proc.stdout
     assert "matmul peak" in proc.stdout and "GFLOP/s" in proc.stdout
 
 
