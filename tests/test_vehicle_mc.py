@@ -327,3 +327,19 @@ def test_bench_vehicle_baseline_agrees_with_jax(bench):
     for key in ("max_final_position_diff_m", "max_abs_diff_max_path_error_m",
                 "max_abs_diff_final_error_m"):
         assert 0.0 <= agree[key] <= agree["tol_m"], key
+
+
+@pytest.mark.parametrize("value, ok", [("10", True), ("0", False), ("-2", False)])
+def test_monte_carlo_takes_a_positive_jacobian_every(value, ok, tmp_path, capsys):
+    """``--jacobian-every K`` reaches the run's config (the opt-in frozen Jacobian, D14);
+    zero or negative is a usage error that names the flag."""
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import monte_carlo
+
+    argv = ["--out", str(tmp_path), "--quick", "--jacobian-every", value]
+    if ok:
+        assert monte_carlo.parse_args(argv).jacobian_every == int(value)
+        return
+    with pytest.raises(SystemExit) as exc:
+        monte_carlo.parse_args(argv)
+    assert exc.value.code == 2 and "--jacobian-every must be positive" in capsys.readouterr().err
