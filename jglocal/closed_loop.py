@@ -326,46 +326,43 @@ def simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks: int, block_len:
         slip = outputs(x, vehicle, road).slip
         return cmd, (x, t, ref.pose, T, slip, cmd.F_ref, cmd.slip_ref)
 
+    def fields(cmd, gain, phi_s):
+        """The loop's field under ``cmd``, and the one W's Jacobian is taken of: the loop
+        without the torque limit. Where the limit is active the exact Jacobian has no feedback
+        and the step turns explicit on the stiff slip mode (chatter between +/-T_max). The
+        Rosenbrock method is second order for any W (a W-method)."""
+        field = partial(closed_loop_field, cmd=cmd, vehicle=vehicle, road=road, ctrl=ctrl,
+                        gain=gain, phi_s=phi_s)
+        unlimited = partial(closed_loop_field, cmd=cmd, vehicle=vehicle, road=road,
+                            ctrl=ctrl._replace(torque_limit=jnp.inf), gain=gain, phi_s=phi_s)
+        return field, unlimited
+
     # Status flags are recorded per step and reduced after the scans, not carried: an integer
     # bit set in the scan carry made XLA's CPU compiler crash (segfault) under reverse-mode
     # differentiation (jax 0.10.2).
-    def step(x, t_ref, gain, phi_s):
+    def step(x, t_ref, gain, phi_s, factors=None):
+        """One step: on the Jacobian at ``x``, or on the given ``factors`` of an earlier
+        one (the frozen Jacobian)."""
         cmd, rec = sample(x, *t_ref, gain, phi_s)
-        field = partial(closed_loop_field, cmd=cmd, vehicle=vehicle, road=road, ctrl=ctrl,
-                        gain=gain, phi_s=phi_s)
-        # W uses the Jacobian of the loop without the torque limit: where the limit is active
-        # the exact Jacobian has no feedback and the step turns explicit on the stiff slip
-        # mode (chatter between +/-T_max). The Rosenbrock method is second order for any W (a
-        # W-method).
-        unlimited = partial(closed_loop_field, cmd=cmd, vehicle=vehicle, road=road,
-                            ctrl=ctrl._replace(torque_limit=jnp.inf), gain=gain, phi_s=phi_s)
-        x_next = rosenbrock2_step(field, x, dt, jacobian_of=unlimited,
-                                  kinematic=KINEMATIC)
+        field, unlimited = fields(cmd, gain, phi_s)
+        if factors is None:
+            x_next = rosenbrock2_step(field, x, dt, jacobian_of=unlimited, kinematic=KINEMATIC)
+        else:
+            x_next = rosenbrock2_factored_step(field, x, dt, factors, kinematic=KINEMATIC)
         ok = jnp.all(jnp.isfinite(x_next))
         return jnp.where(ok, x_next, x), (rec, ok)
 
     def factors_at(x, t_ref, gain, phi_s):
         """W's factors from the Jacobian the step at ``x`` would use."""
         cmd, _ = sample(x, *t_ref, gain, phi_s)
-        unlimited = partial(closed_loop_field, cmd=cmd, vehicle=vehicle, road=road,
-                            ctrl=ctrl._replace(torque_limit=jnp.inf), gain=gain, phi_s=phi_s)
+        _, unlimited = fields(cmd, gain, phi_s)
         return rosenbrock2_factors(jax.jacfwd(unlimited)(x), dt, kinematic=KINEMATIC)
-
-    def frozen_step(x, t_ref, factors, gain, phi_s):
-        """A step on the factors of an earlier step's Jacobian (the group's first)."""
-        cmd, rec = sample(x, *t_ref, gain, phi_s)
-        field = partial(closed_loop_field, cmd=cmd, vehicle=vehicle, road=road, ctrl=ctrl,
-                        gain=gain, phi_s=phi_s)
-        x_next = rosenbrock2_factored_step(field, x, dt, factors, kinematic=KINEMATIC)
-        ok = jnp.all(jnp.isfinite(x_next))
-        return jnp.where(ok, x_next, x), (rec, ok)
 
     def frozen_group(x, t_ref, gain, phi_s):
         """Steps on one factorization, from the Jacobian at the group's first state."""
         first = jax.tree_util.tree_map(lambda a: a[0], t_ref)
         factors = factors_at(x, first, gain, phi_s)
-        return jax.lax.scan(partial(frozen_step, factors=factors, gain=gain, phi_s=phi_s), x,
-                            t_ref)
+        return jax.lax.scan(partial(step, gain=gain, phi_s=phi_s, factors=factors), x, t_ref)
 
     def frozen_block(x, t_ref, gain, phi_s):
         """A block's steps in groups of ``jacobian_every`` (the last one shorter where the

@@ -255,10 +255,7 @@ def rosenbrock2_factored_step(field: Callable[[Array], Array], x: Array, dt: Arr
     factors came from, so refresh them before the stiff dynamics move far (D14). Plain JAX:
     differentiable by autodiff in both modes."""
     dt = jnp.asarray(dt, x.dtype)
-    m = _kinematic_count(kinematic, x.shape[0])
-    k1 = _solve(factors, field(x), dt, m)
-    k2 = _solve(factors, field(x + dt * k1) - 2.0 * k1, dt, m)
-    return x + dt * (1.5 * k1 + 0.5 * k2)
+    return _stages(field, x, dt, factors, _kinematic_count(kinematic, x.shape[0]))[0]
 
 
 def _kinematic_count(kinematic, n: int) -> int:
@@ -318,12 +315,18 @@ def _solve(factors, b: Array, dt: Array, m: int, trans: int = 0) -> Array:
     return jnp.concatenate([b_p + h * (J_rp.T @ u_r), u_r])
 
 
+def _stages(field, x, dt, factors, m):
+    """The two stages on ``W``'s factors: ``(x+, k1, k2)``."""
+    k1 = _solve(factors, field(x), dt, m)
+    k2 = _solve(factors, field(x + dt * k1) - 2.0 * k1, dt, m)
+    return x + dt * (1.5 * k1 + 0.5 * k2), k1, k2
+
+
 def _ros2(field, x, dt, J, m=0):
     """The step with a given ``J``; also returns what the structured backward reuses."""
     factors = _factor(J, dt, m)
-    k1 = _solve(factors, field(x), dt, m)
-    k2 = _solve(factors, field(x + dt * k1) - 2.0 * k1, dt, m)
-    return x + dt * (1.5 * k1 + 0.5 * k2), (factors, k1, k2)
+    out, k1, k2 = _stages(field, x, dt, factors, m)
+    return out, (factors, k1, k2)
 
 
 def _pick(consts, idx):

@@ -532,6 +532,11 @@ def test_halving_the_step_changes_the_heading_by_less_than_a_tenth_of_its_error(
     assert heading_change < limit, heading_change
 
 
+#: ``metric: (rel, abs)``: how far halving the step may move each summary metric.
+HALVING_TOLERANCES = {"rms_path_error": (0.05, 1e-4), "final_error": (0.05, 1e-4),
+                      "max_heading_error": (0.05, 1e-3), "peak_slip": (0.15, 1e-4)}
+
+
 @pytest.mark.parametrize("road_name,maneuver", HALVING_CASES)
 def test_halving_the_step_keeps_the_run_metrics(controllers, road_name, maneuver):
     """The summary metrics experiments report move by a few percent at most, the split square
@@ -539,8 +544,7 @@ def test_halving_the_step_keeps_the_run_metrics(controllers, road_name, maneuver
     (+ 1 mrad), peak slip within 15 % (+ 1e-4): a single-sample maximum, set by the corner
     transients on split friction (measured 0.085 vs 0.095 there)."""
     coarse, fine = (_metrics(r) for r in halving_runs(controllers, road_name, maneuver))
-    for name, rel, abs_ in (("rms_path_error", 0.05, 1e-4), ("final_error", 0.05, 1e-4),
-                            ("max_heading_error", 0.05, 1e-3), ("peak_slip", 0.15, 1e-4)):
+    for name, (rel, abs_) in HALVING_TOLERANCES.items():
         a, b = float(getattr(coarse, name)), float(getattr(fine, name))
         assert abs(a - b) <= rel * abs(a) + abs_, (name, a, b)
 
@@ -572,13 +576,14 @@ def test_a_frozen_jacobian_is_as_close_to_the_halved_step_as_the_exact_one(
     # and it is another W: not the exact step's path to rounding
     assert np.abs(np.asarray(frozen.x) - np.asarray(coarse.x)).max() > 1e-12
     a_m, b_m, exact_m = _metrics(frozen), _metrics(fine), _metrics(coarse)
-    for name, rel, abs_ in (("rms_path_error", 0.05, 1e-4), ("final_error", 0.05, 1e-4),
-                            ("max_heading_error", 0.05, 1e-3)):
-        a, b = float(getattr(a_m, name)), float(getattr(b_m, name))
-        assert abs(a - b) <= rel * abs(a) + abs_, (name, a, b)
+    for name, (rel, abs_) in HALVING_TOLERANCES.items():
+        if name != "peak_slip":
+            a, b = float(getattr(a_m, name)), float(getattr(b_m, name))
+            assert abs(a - b) <= rel * abs(a) + abs_, (name, a, b)
     exact_change = abs(float(exact_m.peak_slip) - float(b_m.peak_slip))
     frozen_change = abs(float(a_m.peak_slip) - float(b_m.peak_slip))
-    allowed = max(0.15 * float(a_m.peak_slip) + 1e-4, 1.5 * exact_change + 2e-4)
+    rel, abs_ = HALVING_TOLERANCES["peak_slip"]
+    allowed = max(rel * float(a_m.peak_slip) + abs_, 1.5 * exact_change + 2e-4)
     assert frozen_change <= allowed, (frozen_change, exact_change, float(a_m.peak_slip))
 
 
