@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
+from jglocal import runtime
 from jglocal.lower import (
     ScheduleLimits,
     design_gain,
@@ -87,10 +88,13 @@ DEFAULT_DT = 2e-3  # s; see the module docstring and tests/test_vehicle.py (step
 #: on CPU, no YNNPACK fusions. XLA CPU hands each tiny product of the step (the 14-state
 #: Jacobian's solves, the controller's gains) to YNNPACK as a kernel of its own; its own
 #: emitters fuse them with their neighbours (docs/design.md#D14 "Compiled without YNNPACK").
-#: Other backends ignore the option. JAX takes compiler options on a top-level jit only: the
-#: jitted simulations here are entry points (their inputs are validated on the host); inside
-#: another trace use :func:`simulate_core`.
-COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+#: Other backends ignore the option. jaxlib releases before 0.9 have neither the YNNPACK
+#: fusions nor the option, and their XLA rejects an option it does not know, so there the
+#: dictionary is empty (docs/design.md#D14-no-ynn). JAX takes compiler options on a top-level
+#: jit only: the jitted simulations here are entry points (their inputs are validated on the
+#: host); inside another trace use :func:`simulate_core`.
+COMPILER_OPTIONS = ({"xla_cpu_experimental_ynn_fusion_type": ""}
+                    if runtime.jaxlib_release() >= (0, 9) else {})
 
 
 class RunStatus(StatusFlags):

@@ -44,12 +44,35 @@ import jax
 
 __all__ = ["configure", "plain_warnings", "CPU_SCHEDULER_FLAG", "CPU_POOL_ENV",
            "cpu_devices_requested", "auto_cpu_devices", "parse_cpu_devices", "COMPILE_CACHE_ENV",
-           "default_compile_cache"]
+           "default_compile_cache", "jaxlib_release"]
 
 CPU_SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
 #: The XLA CPU client's intra-op thread pool size, read when the CPU backend starts.
 CPU_POOL_ENV = "PJRT_NPROC"
 _FORCE_DEVICES = "--xla_force_host_platform_device_count="
+
+
+def jaxlib_release(version: str | None = None) -> tuple[int, ...]:
+    """The installed jaxlib's release as integers, ``(0, 10, 2)`` for ``"0.10.2"`` (a suffix
+    such as ``.dev20260101`` or ``rc1`` ends the tuple). What the library gates on the version
+    of XLA it runs with reads this: nothing starts a backend."""
+    if version is None:
+        import jaxlib
+
+        version = jaxlib.__version__
+    parts = []
+    for piece in version.split("."):
+        digits = ""
+        for ch in piece:
+            if not ch.isdigit():
+                break
+            digits += ch
+        if not digits:
+            break
+        parts.append(int(digits))
+        if len(digits) < len(piece):
+            break
+    return tuple(parts)
 
 
 def _usable_cores() -> int:

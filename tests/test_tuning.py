@@ -121,7 +121,10 @@ def test_make_step_compiles_with_the_objectives_options(problem, section5_object
         return step.lower(state, scenarios).compile().as_text().count("__ynn_fusion")
 
     if jax.default_backend() == "cpu":
-        assert fusions(None) > 0
+        if closed_loop.COMPILER_OPTIONS:
+            assert fusions(None) > 0
+        else:  # jaxlib < 0.9: no YNNPACK fusions, so no option to turn them off
+            assert fusions(None) == 0
         assert fusions(closed_loop.COMPILER_OPTIONS) == 0
     assert section5_objective.compiler_options is None  # Section V keeps XLA's defaults
 

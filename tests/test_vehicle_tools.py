@@ -8,11 +8,12 @@ vmapped batch), shared by the tests through module fixtures."""
 
 import jax
 import jax.numpy as jnp
+import jaxlib
 import numpy as np
 import pytest
 
 from jglocal import closed_loop as cl
-from jglocal import params
+from jglocal import params, runtime
 from jglocal import trajectory as tr
 from jglocal import vehicle as vh
 
@@ -144,12 +145,26 @@ def test_vehicle_programs_compile_without_ynnpack_fusions(setup):
     chassis, roads, _, ctrl, traj = setup
     args = (vh.rest_state(), traj, chassis, roads[0], ctrl, jnp.asarray(DT), 1,
             cl.num_steps_for(traj, DT), False, cl.DEFAULT_LIMITS)
+    plain = jax.jit(cl.simulate_core, static_argnums=(6, 7, 8, 9))
+    if runtime.jaxlib_release() < (0, 9):
+        # Older XLA has no YNNPACK fusions to turn off, and would reject the option.
+        assert cl.COMPILER_OPTIONS == {}
+        assert not _has_ynn(plain.lower(*args).compile())
+        return
     assert cl.COMPILER_OPTIONS == {"xla_cpu_experimental_ynn_fusion_type": ""}
     if jax.default_backend() != "cpu":
         pytest.skip("YNNPACK fusions are XLA CPU's")
     assert not _has_ynn(cl._simulate.lower(*args).compile())
-    plain = jax.jit(cl.simulate_core, static_argnums=(6, 7, 8, 9))
     assert _has_ynn(plain.lower(*args).compile())
+
+
+def test_jaxlib_release_reads_the_numeric_part_of_a_version():
+    """What ``COMPILER_OPTIONS`` is gated on (docs/design.md#D14-no-ynn)."""
+    assert runtime.jaxlib_release("0.10.2") == (0, 10, 2)
+    assert runtime.jaxlib_release("0.10.2.dev20260101") == (0, 10, 2)
+    assert runtime.jaxlib_release("0.9.0rc1") == (0, 9, 0)
+    assert runtime.jaxlib_release("0.8.3") < (0, 9) <= runtime.jaxlib_release("0.9.0")
+    assert runtime.jaxlib_release() == runtime.jaxlib_release(jaxlib.__version__)
 
 
 def test_strong_floats_keeps_the_trees_precision():
@@ -174,6 +189,10 @@ def test_simulate_many_gives_each_scenario_its_belief(setup, hand_runs):
             compiled.append(seconds)
 
     jax.monitoring.register_event_duration_secs_listener(listener)
+    # jax 0.7 (the oldest supported, docs/design.md#D22) has the unregistering function under
+    # a private name only.
+    unregister = getattr(jax.monitoring, "unregister_event_duration_listener", None) or \
+        jax._src.monitoring._unregister_event_duration_listener_by_callback
     try:
         batch, belief_batch = _stack(roads), _stack(beliefs)
         kwargs = {"dt": DT, "chunk_size": 2}  # 3 scenarios: the last chunk is padded
@@ -187,7 +206,7 @@ def test_simulate_many_gives_each_scenario_its_belief(setup, hand_runs):
                                    belief_is_road=True, **kwargs)
         assert len(compiled) == 1
     finally:
-        jax.monitoring.unregister_event_duration_listener(listener)
+        unregister(listener)
     for b, run in enumerate(hand_runs):
         expect = cl.run_metrics(run)
         for name in cl.RunMetrics._fields:
