@@ -120,8 +120,14 @@ def test_ackermann_places_the_poles():
     k = jax.jit(siso.ackermann)(minor(A), minor(B[:, :, 0]), alpha)
     k = np.asarray(k).T
     for j in range(16):
-        placed = np.sort(np.linalg.eigvals(A[j] - B[j] @ k[j][None]).real)
-        np.testing.assert_allclose(placed, np.sort(poles[j]), rtol=1e-7)
+        # Ackermann's formula gives A - B k the characteristic polynomial alpha. Compared as
+        # coefficients: the eigenvalues of a cluster (poles within a few % of each other, as
+        # in member 3) move by ~1e-7 relative for a rounding-level change in k, e.g. from one
+        # XLA release to the next.
+        placed = np.poly(A[j] - B[j] @ k[j][None])[::-1]
+        wanted = np.poly(poles[j])[::-1]
+        scale = np.abs(wanted) + np.abs(wanted).max() * 1e-3
+        assert np.all(np.abs(placed - wanted) <= 1e-9 * scale), (j, placed, wanted)
 
 
 def test_initial_gain_is_the_optimal_gain():
