@@ -54,8 +54,8 @@ _FORCE_DEVICES = "--xla_force_host_platform_device_count="
 
 def jaxlib_release(version: str | None = None) -> tuple[int, ...]:
     """The installed jaxlib's release as integers, ``(0, 10, 2)`` for ``"0.10.2"`` (a suffix
-    such as ``.dev20260101`` or ``rc1`` ends the tuple). What the library gates on the version
-    of XLA it runs with reads this: nothing starts a backend."""
+    such as ``.dev20260101`` or ``rc1`` ends the tuple). The library reads it where it depends
+    on the XLA it runs with (``closed_loop.COMPILER_OPTIONS``); reading it starts no backend."""
     if version is None:
         import jaxlib
 
