@@ -65,24 +65,6 @@ def build_parser():
     return p
 
 
-def matmul_rates(sizes) -> dict:
-    """float64 and float32 matmul rates of the default device, measured now (``sizes``: the
-    square matrices' sizes for each)."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    out = {}
-    for dtype, size in zip((jnp.float64, jnp.float32), sizes, strict=True):
-        rng = np.random.default_rng(0)
-        a = jnp.asarray(rng.standard_normal((size, size)), dtype=dtype)
-        product = jax.jit(jnp.matmul)
-        jax.block_until_ready(product(a, a))
-        t = common.median_time(lambda a=a, product=product: product(a, a), 5)
-        out[jnp.dtype(dtype).name] = {"size": size, "seconds": t, "gflops": 2 * size**3 / t / 1e9}
-    return out
-
-
 def _timed(fn, repeats: int) -> tuple[float, float, object]:
     """``(first call s, median steady-state s, last result)``."""
     import jax
@@ -128,9 +110,8 @@ def bench_care(sizes, repeats: int) -> list[dict]:
                 diff = np.max(np.abs(P - ref[0]), axis=(1, 2)) / scale
                 row["max_rel_diff_vs_float64"] = float(np.max(diff[both])) if both.any() else None
             rows.append(row)
-            extra = (f", max rel. diff vs float64 {row['max_rel_diff_vs_float64']:.1e}"
-                     if "max_rel_diff_vs_float64" in row and row["max_rel_diff_vs_float64"]
-                     is not None else "")
+            diff = row.get("max_rel_diff_vs_float64")
+            extra = f", max rel. diff vs float64 {diff:.1e}" if diff is not None else ""
             print(f"  care {row['dtype']:7s} batch {b:6d}: {row['us_per_solve']:8.3f} us per "
                   f"solve, value and gradient {row['value_and_grad_us']:8.3f} us "
                   f"({row['value_and_grad_over_forward']:.2f}x), compile {row['compile_s']:.1f} s,"
@@ -232,7 +213,8 @@ def main(argv=None) -> int:
               "quick": args.quick, "budget_s": args.budget, "skipped": []}
     print(f"jax {jax.__version__} on {device.platform} ({getattr(device, 'device_kind', '')}), "
           f"{len(jax.devices())} device(s)", flush=True)
-    result["matmul"] = matmul_rates(preset["matmul_sizes"])
+    result["matmul"] = {dtype: common.matmul_peak(size, dtype=dtype) for dtype, size in
+                        zip(("float64", "float32"), preset["matmul_sizes"], strict=True)}
     print("  matmul: " + ", ".join(f"{k} {v['gflops']:.1f} GFLOP/s"
                                    for k, v in result["matmul"].items()), flush=True)
     out = Path(args.out) / "bench_gpu.json"

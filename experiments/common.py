@@ -100,18 +100,19 @@ def median_times(fns: dict, repeats: int) -> dict:
     return {name: float(sorted(ts)[len(ts) // 2]) for name, ts in times.items()}
 
 
-def matmul_peak(size: int = 1024, repeats: int = 5) -> dict:
-    """This machine's float64 matrix-multiply rate, measured now: the median time of a jitted
-    ``size x size`` product on JAX's default device, as ``2 size^3 / t`` GFLOP/s. It is the
-    practical peak the benchmarks' hot paths are compared with (a dense GEMM is the best case
-    for every BLAS); measured in the same run, since these machines are noisy."""
+def matmul_peak(size: int = 1024, repeats: int = 5, dtype: str = "float64") -> dict:
+    """This machine's matrix-multiply rate in ``dtype`` (default float64), measured now: the
+    median time of a jitted ``size x size`` product on JAX's default device, as
+    ``2 size^3 / t`` GFLOP/s. It is the practical peak the benchmarks' hot paths are compared
+    with (a dense GEMM is the best case for every BLAS); measured in the same run, since these
+    machines are noisy."""
     import jax
     import jax.numpy as jnp
     import numpy as np
 
     rng = np.random.default_rng(0)
-    a = jnp.asarray(rng.standard_normal((size, size)), dtype=jnp.float64)
-    b = jnp.asarray(rng.standard_normal((size, size)), dtype=jnp.float64)
+    a = jnp.asarray(rng.standard_normal((size, size)), dtype=dtype)
+    b = jnp.asarray(rng.standard_normal((size, size)), dtype=dtype)
     product = jax.jit(jnp.matmul)
     jax.block_until_ready(product(a, b))
     t = median_time(lambda: product(a, b), repeats)

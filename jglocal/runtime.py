@@ -37,6 +37,7 @@ is used as it is.
 from __future__ import annotations
 
 import os
+import re
 import warnings
 from pathlib import Path
 
@@ -60,19 +61,8 @@ def jaxlib_release(version: str | None = None) -> tuple[int, ...]:
         import jaxlib
 
         version = jaxlib.__version__
-    parts = []
-    for piece in version.split("."):
-        digits = ""
-        for ch in piece:
-            if not ch.isdigit():
-                break
-            digits += ch
-        if not digits:
-            break
-        parts.append(int(digits))
-        if len(digits) < len(piece):
-            break
-    return tuple(parts)
+    head = re.match(r"\d+(\.\d+)*", version)
+    return tuple(int(p) for p in head.group().split(".")) if head else ()
 
 
 def _usable_cores() -> int:

@@ -225,12 +225,10 @@ def test_bench_gpu_starts_no_part_past_its_budget_and_keeps_the_json(tmp_path):
                                          (["--budget", "-1"], "--budget")])
 def test_bench_gpu_rejects_bad_sizes_naming_the_option(tmp_path, capsys, args, named):
     """Checked before JAX is touched (in this process: the script's main, no subprocess)."""
-    import importlib.util
+    import sys
 
-    spec = importlib.util.spec_from_file_location(
-        "bench_gpu", Path(__file__).resolve().parents[1] / "experiments" / "bench_gpu.py")
-    bench_gpu = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench_gpu)
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import bench_gpu
     with pytest.raises(SystemExit) as exit_info:
         bench_gpu.main(["--quick", "--out", str(tmp_path), *args])
     assert exit_info.value.code == 2 and named in capsys.readouterr().err
