@@ -37,6 +37,7 @@ import numpy as np
 from jax import Array
 
 from jglocal import _batchminor as bm
+from jglocal import _xla
 
 #: The Aberth iteration stops for a member once its largest relative step is below this: the
 #: iteration converges cubically, so the roots after that step are at rounding level.
@@ -48,14 +49,10 @@ ROOT_MAX_ITER = 40
 
 
 def materialize(x: Array) -> Array:
-    """``x``, computed once into a buffer of its own.
-
-    XLA on CPU fuses an elementwise producer into each of its consumers and recomputes it
-    there; for a long chain with many consumers that multiplies the work. An optimization
-    barrier does not stop it (it is removed before fusion); a conditional's result is a buffer
-    (the predicate, ``x[0, 0]`` is NaN, is unknown to the compiler, and both branches return
-    ``x``; the first only so that the branches differ)."""
-    return jax.lax.cond(jnp.isnan(x.ravel()[0]), lambda y: y * 1.0, lambda y: y, x)
+    """``x``, computed once into a buffer of its own (:func:`jglocal._xla.materialize`; the
+    predicate, ``x[0, 0]`` is NaN, is unknown to the compiler). For batch-minor arrays, which
+    no ``vmap`` batches."""
+    return _xla.materialize(x, x.ravel()[0])
 
 
 def _solve(M: Array, rhs: Array) -> Array:
