@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 
-from jglocal import runtime
+from jglocal import _xla, runtime
 from jglocal.lower import (
     ScheduleLimits,
     design_gain,
@@ -326,6 +326,10 @@ def simulate_core(x0, traj, vehicle, road, ctrl, dt, num_blocks: int, block_len:
 
     def sample(x, t, ref, gain, phi_s):
         cmd = upper_layer(x, ref, ctrl.tracking, vehicle, local_road(ctrl.belief, x, vehicle))
+        # computed once per step: XLA would fuse the allocation into the field's consumers and
+        # recompute it there, a third of the step's kernel time (D14 "The upper layer's
+        # command, computed once"); the step time is unknown to the compiler and unbatched
+        cmd = _xla.materialize(cmd, t)
         T = lower_layer_torque(x, cmd, vehicle, road, ctrl, gain, phi_s)
         slip = outputs(x, vehicle, road).slip
         return cmd, (x, t, ref.pose, T, slip, cmd.F_ref, cmd.slip_ref)

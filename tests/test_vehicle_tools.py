@@ -158,6 +158,30 @@ def test_vehicle_programs_compile_without_ynnpack_fusions(setup):
     assert _has_ynn(plain.lower(*args).compile())
 
 
+def test_the_batched_step_computes_the_command_once(setup, monkeypatch):
+    """The upper layer's command is materialized once per step (docs/design.md#D14
+    "The upper layer's command, computed once"): a conditional on the step time, which the
+    scenarios' ``vmap`` does not batch, so it stays a conditional (batched, it would turn
+    into a select and be fused again). Traced, not compiled: ``_many_batch`` as
+    ``simulate_many`` runs it on 2 roads, once as it is and once with the helper made the
+    identity (then no conditional is left: the count is the helper's)."""
+    import functools
+
+    from jglocal import _xla
+
+    chassis, roads, _, ctrl, traj = setup
+    args = (jnp.asarray(vh.rest_state()), traj, chassis, _stack(roads[:2]), None, ctrl,
+            jnp.asarray(DT), 1, cl.num_steps_for(traj, DT), False, cl.DEFAULT_LIMITS, 1)
+
+    def conds():
+        fresh = functools.partial(cl._many_batch)  # its own trace, not the cached one
+        return str(jax.make_jaxpr(fresh, static_argnums=range(7, 12))(*args)).count("cond[")
+
+    assert conds() == 2  # each time step's sample and the final one
+    monkeypatch.setattr(_xla, "materialize", lambda tree, unknown: tree)
+    assert conds() == 0
+
+
 def test_jaxlib_release_reads_the_numeric_part_of_a_version():
     """What ``COMPILER_OPTIONS`` is gated on (docs/design.md#D14-no-ynn)."""
     assert runtime.jaxlib_release("0.10.2") == (0, 10, 2)
