@@ -339,10 +339,84 @@ def objective_value_and_grad(section5_objective):
         return {how: jax.value_and_grad(lambda q, pr=pr: section5_loss(q, s, pr),
                                         has_aux=True)(p) for how, pr in problems.items()}
 
+    # Scored in chunks of 2 (3 chunks, one padded: map_scenarios, docs/design.md#D15 "Scenarios
+    # in chunks"), so the checks of the objective against a Python loop and finite differences
+    # hold the chunked path, which large batches take on CPU.
+    from tuning.objectives import base as objective_base
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(objective_base, "SCENARIO_CHUNK", 2)
+        results = all_aggregates(params0, scenarios)  # traced here
     out = {}
-    for how, ((loss, (aux, _)), grad) in all_aggregates(params0, scenarios).items():
+    for how, ((loss, (aux, _)), grad) in results.items():
         out[how] = (float(loss), aux, grad)
     return out
+
+
+def test_map_scenarios_is_vmap_in_chunks(monkeypatch):
+    """``map_scenarios`` (docs/design.md#D15 "Scenarios in chunks"): on CPU a batch larger
+    than the chunk runs as a ``lax.map`` over equal, padded chunks; values and gradients are
+    ``vmap``'s, whatever the chunking (7 members in chunks of at most 3: 3 chunks of 3, 2
+    padded; of 1; one batch), pytrees in and out."""
+    from tuning.objectives.base import map_scenarios
+
+    rng = np.random.default_rng(3)
+    batch = {"a": jnp.asarray(rng.standard_normal((7, 3))), "b": jnp.asarray(rng.random(7))}
+    w = jnp.asarray(rng.standard_normal(3))
+
+    def fn(p, sc):
+        y = jnp.tanh(sc["a"] * p) * jnp.exp(sc["b"])
+        return {"y": y, "s": jnp.sum(y ** 2)}
+
+    def loss(p, chunk):
+        out = map_scenarios(lambda sc: fn(p, sc), batch, chunk)
+        return jnp.sum(out["y"] * jnp.arange(1.0, 8.0)[:, None]) + jnp.sum(out["s"] ** 2)
+
+    expect = jax.vmap(lambda sc: fn(w, sc))(batch)
+    g_expect = jax.grad(lambda p: loss(p, 100))(w)
+    mapped = jax.make_jaxpr(lambda p: loss(p, 3))(w)
+    assert ("scan[" in str(mapped)) == (jax.default_backend() == "cpu")
+    assert "scan[" not in str(jax.make_jaxpr(lambda p: loss(p, 7))(w))
+    for chunk in (3, 1, 7):
+        got = map_scenarios(lambda sc: fn(w, sc), batch, chunk)
+        for k in ("y", "s"):
+            np.testing.assert_allclose(got[k], expect[k], rtol=1e-14, atol=0)
+        np.testing.assert_allclose(jax.grad(lambda p, c=chunk: loss(p, c))(w), g_expect,
+                                   rtol=1e-13)
+    # the default chunk is the module's, read at call time
+    from tuning.objectives import base
+
+    monkeypatch.setattr(base, "SCENARIO_CHUNK", 2)
+    assert "scan[" in str(jax.make_jaxpr(lambda p: loss(p, None))(w)) or \
+        jax.default_backend() != "cpu"
+
+
+@pytest.mark.heavy
+def test_section5_loss_in_chunks_equals_one_batch(problem, section5_objective, monkeypatch):
+    """The Section V loss scores its scenarios with ``map_scenarios``: in chunks of 2 (the 4
+    training scenarios and the nominal plant: 3 chunks, one padded) its value, summaries and
+    gradient are those of one vmapped batch. Heavy: two compilations of the value and
+    gradient, 27 s (the default tier's batches are below the chunk, so they run ``vmap``;
+    ``test_map_scenarios_is_vmap_in_chunks`` checks the chunking itself)."""
+    from tuning.objectives import base
+
+    params0, scenarios = problem[2], problem[3]
+
+    def value_and_grad():
+        fresh = jax.jit(jax.value_and_grad(
+            lambda p, s: section5_objective.loss(p, s), has_aux=True))
+        return jax.device_get(fresh(params0, scenarios))
+
+    (loss1, (aux1, values1)), grad1 = value_and_grad()
+    monkeypatch.setattr(base, "SCENARIO_CHUNK", 2)
+    (loss2, (aux2, values2)), grad2 = value_and_grad()
+    np.testing.assert_allclose(loss2, loss1, rtol=1e-12)
+    for a, b in zip(jax.tree_util.tree_leaves((aux2, values2)),
+                    jax.tree_util.tree_leaves((aux1, values1)), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-300)
+    g1, g2 = ravel_pytree(grad1)[0], ravel_pytree(grad2)[0]
+    assert np.max(np.abs(g1)) > 0
+    np.testing.assert_allclose(g2, g1, rtol=0, atol=1e-10 * float(np.max(np.abs(g1))))
 
 
 #: scenario_terms ignores the aggregation settings: one config, hence one compilation.

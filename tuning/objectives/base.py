@@ -142,6 +142,41 @@ def with_nominal_first(problem: Problem, scenarios, xp=jnp):
                                   problem.nominal_scenario, scenarios)
 
 
+#: On CPU, :func:`map_scenarios` scores a batch in chunks of at most this many scenarios.
+#: The Section V objective's value-and-gradient at S = 1,024 keeps ``[S, 431, 4, 2]`` arrays
+#: of every surrogate's time series (28 MB each, 1.3 GiB of XLA temporaries): far beyond the
+#: caches, so its elementwise kernels ran at 5-20 ns per element. In chunks of 64: 1.24-1.38x
+#: faster, 0.74 GiB (chunks of 32 and 128 a little slower; docs/design.md#D15 "Scenarios in
+#: chunks").
+SCENARIO_CHUNK = 64
+
+
+def map_scenarios(fn: Callable, batch, chunk: int | None = None):
+    """``jax.vmap(fn)(batch)`` (leading axis), on CPU computed in the fewest chunks of at most
+    ``chunk`` (default :data:`SCENARIO_CHUNK`) scenarios, all of one size: a ``lax.map`` over
+    chunks, each vmapped, the batch padded with copies of its first scenario, whose results
+    are dropped. Each scenario's result is what ``vmap`` gives, up to rounding. Chunk ``j``
+    holds the scenarios ``j, j + n, j + 2n, ...`` (``n`` chunks): a batch sharded in
+    contiguous blocks over devices then puts a part of every chunk on each device. Elsewhere
+    (GPU, which wants wide batches), and for batches of at most ``chunk``, it is ``vmap``."""
+    chunk = SCENARIO_CHUNK if chunk is None else int(chunk)
+    b = int(jax.tree_util.tree_leaves(batch)[0].shape[0])
+    if b <= chunk or jax.default_backend() != "cpu":
+        return jax.vmap(fn)(batch)
+    n = -(-b // chunk)
+    size = -(-b // n)
+    pad = n * size - b
+
+    def split(x):  # [b, ...] -> [n, size, ...], chunk j = members j, j + n, ...
+        if pad:
+            x = jnp.concatenate([x, jnp.repeat(x[:1], pad, axis=0)])
+        return jnp.swapaxes(x.reshape((size, n) + x.shape[1:]), 0, 1)
+
+    out = jax.lax.map(jax.vmap(fn), jax.tree_util.tree_map(split, batch))
+    return jax.tree_util.tree_map(
+        lambda y: jnp.swapaxes(y, 0, 1).reshape((n * size,) + y.shape[2:])[:b], out)
+
+
 #: A scenario whose gradient has a norm above this, or is not finite, contributes no gradient
 #: (D15). The norm is over log-sensitivities, ``x * dL/dx`` for every entry ``x`` it is given
 #: (weights, gains; the estimator's rates are logs already), so it does not depend on the

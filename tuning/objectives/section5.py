@@ -50,6 +50,7 @@ from tuning.objectives.base import (
     Problem,
     aggregate_of,
     evaluate_sets,
+    map_scenarios,
     requirement_pair,
     requirement_penalty,
     split_nominal,
@@ -186,10 +187,10 @@ def section5_loss(params: TunableParams, scenarios: Scenario, problem: Problem,
     penalty (:func:`tuning.requirements.penalty` with ``bounds [R]``; none: no penalty), its
     summaries and the requirements' values ``[R]`` (surrogates)."""
     cfg = problem.config
-    terms, nominal = split_nominal(jax.vmap(
-        scenario_terms, in_axes=(None, 0, None, None, None, None))(
-        params, with_nominal_first(problem, scenarios), problem.nominal, problem.spec,
-        cfg.objective, problem.targets))
+    terms, nominal = split_nominal(map_scenarios(  # vmap, on CPU in chunks (D15)
+        lambda sc: scenario_terms(params, sc, problem.nominal, problem.spec, cfg.objective,
+                                  problem.targets),
+        with_nominal_first(problem, scenarios)))
     hard, soft, values = requirement_penalty(problem, requirement_values(terms),
                                              requirement_values(nominal), bounds)
     aux = Section5Aux(
