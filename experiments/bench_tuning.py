@@ -23,8 +23,9 @@ the same run (machines are noisy):
    (``--quick``: 16, 64, 256). Compile time is reported separately; steady-state times are
    medians of repeated calls. Batches above ``--chunk`` (default 1024) run as equal chunks
    through the same compiled function and their means are averaged, which is the full-batch
-   value and gradient for the default ``aggregate = "mean"``: one batch of 1024 already needs
-   about 2.2 GB of XLA temporaries, so 8192 at once (about 18 GB) does not fit this machine.
+   value and gradient for the default ``aggregate = "mean"`` (one batch of 1024 needs about
+   0.74 GiB of XLA temporaries, scored on CPU in chunks of 64 scenarios, D15 "Scenarios in
+   chunks"; it needed 1.3 GiB before them and 2.2 GB before earlier changes).
 3. With ``--with-cli``: the wall time of the default ``tune-gains`` run
    (``tuning.cli.run(TunerConfig(), ...)``, about a minute) and where it goes (compile, steps,
    held-out evaluation, report), from its ``gains.json``.
@@ -297,7 +298,7 @@ def stage_losses(objective, spec: WeightSpec, cfg: ObjectiveConfig) -> dict:
     import jax.numpy as jnp
 
     from jglocal.rollout import segment_maps
-    from tuning.objectives.base import with_nominal_first
+    from tuning.objectives.base import map_scenarios, with_nominal_first
 
     problem = objective.problem
     segments = grid_of(cfg)
@@ -324,7 +325,9 @@ def stage_losses(objective, spec: WeightSpec, cfg: ObjectiveConfig) -> dict:
     def batched(stage):
         def loss(params, scenarios):
             batch = with_nominal_first(problem, scenarios)
-            return jnp.mean(jax.vmap(stage, in_axes=(None, 0))(params, batch))
+            # scored as the objective scores them (on CPU in chunks, D15), so that the
+            # differences between stages are of like with like
+            return jnp.mean(map_scenarios(lambda sc: stage(params, sc), batch))
         return loss
 
     return {"design": batched(design_only), "discretization": batched(discretized),
