@@ -32,9 +32,10 @@ X = jnp.asarray(np.random.default_rng(0).standard_normal((3, 6)))
 def test_values_and_gradients_are_the_inputs():
     f, g = jax.jit(jax.vmap(producer, (0, None))), jax.jit(jax.vmap(plain, (0, None)))
     t = jnp.asarray(0.25)
-    np.testing.assert_array_equal(f(X, t), g(X, t))
-    # a NaN predicate takes the other branch, which multiplies by one: the same values
-    np.testing.assert_array_equal(f(X, jnp.asarray(np.nan)), g(X, t))
+    # two programs fused differently may round differently (1 ulp on jax 0.7's XLA)
+    np.testing.assert_allclose(f(X, t), g(X, t), rtol=1e-15, atol=0)
+    # a NaN predicate takes the other branch, which multiplies by one: the same bits
+    np.testing.assert_array_equal(f(X, jnp.asarray(np.nan)), f(X, t))
     tree = {"a": jnp.arange(3.0), "b": (jnp.ones((2, 2)),)}
     same = _xla.materialize(tree, t)
     assert jax.tree.structure(same) == jax.tree.structure(tree)
@@ -59,5 +60,5 @@ def test_the_compiled_program_keeps_a_conditional_unless_the_predicate_is_batche
     assert conditionals((0, None), jnp.asarray(0.0)) == 1
     # batched, the conditional becomes a select and fuses: the same values, no saving
     assert conditionals((0, 0), jnp.zeros(3)) == 0
-    np.testing.assert_array_equal(jax.vmap(producer, (0, 0))(X, jnp.zeros(3)),
-                                  jax.vmap(plain, (0, None))(X, 0.0))
+    np.testing.assert_allclose(jax.vmap(producer, (0, 0))(X, jnp.zeros(3)),
+                               jax.vmap(plain, (0, None))(X, 0.0), rtol=1e-15, atol=0)
