@@ -25,7 +25,9 @@ the same run (machines are noisy):
    through the same compiled function and their means are averaged, which is the full-batch
    value and gradient for the default ``aggregate = "mean"`` (one batch of 1024 needs about
    0.74 GiB of XLA temporaries, scored on CPU in chunks of 64 scenarios, D15 "Scenarios in
-   chunks"; it needed 1.3 GiB before them and 2.2 GB before earlier changes).
+   chunks"; it needed 1.3 GiB before them and 2.2 GB before earlier changes). On the
+   breakdown's batch, the same value-and-gradient is also compiled in one vmapped batch and
+   timed alternately with the chunked one (``--scenario-chunk N`` sets the chunk).
 3. With ``--with-cli``: the wall time of the default ``tune-gains`` run
    (``tuning.cli.run(TunerConfig(), ...)``, about a minute) and where it goes (compile, steps,
    held-out evaluation, report), from its ``gains.json``.
@@ -413,6 +415,48 @@ def bench_training_bounds(nominal, scenarios, params0, cfg: ObjectiveConfig,
     return out
 
 
+def bench_chunks(nominal, scenarios, params0, cfg: ObjectiveConfig, repeats: int) -> dict:
+    """The objective's value-and-gradient as it runs (on CPU, batches above
+    ``SCENARIO_CHUNK`` scored in chunks: :func:`tuning.objectives.base.map_scenarios`, D15
+    "Scenarios in chunks") against the same in one vmapped batch, compiled side by side and
+    timed alternately on the same ``S`` scenarios; their losses and gradients agree to
+    rounding. Where the batch fits in one chunk (or off CPU) both are one batch."""
+    from tuning.objectives import base as objective_base
+
+    S = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
+    chunk = objective_base.SCENARIO_CHUNK
+    objective = objectives.build(TunerConfig(objective=cfg), nominal)
+    # two function objects: JAX keys its traces by the function
+    as_run = jax.jit(jax.value_and_grad(lambda p, s: objective.loss(p, s)[0]))
+    whole = jax.jit(jax.value_and_grad(lambda p, s: objective.loss(p, s)[0]))
+    out_run = jax.device_get(as_run(params0, scenarios))
+    previous = objective_base.SCENARIO_CHUNK
+    objective_base.SCENARIO_CHUNK = S + 1  # while `whole` traces: one batch
+    try:
+        out_whole = jax.device_get(whole(params0, scenarios))
+    finally:
+        objective_base.SCENARIO_CHUNK = previous
+    g_run, g_whole = (np.asarray(ravel_pytree(o[1])[0]) for o in (out_run, out_whole))
+    times = common.median_times({"chunks": lambda: as_run(params0, scenarios),
+                                 "one batch": lambda: whole(params0, scenarios)}, repeats)
+    chunks = -(-(S + 1) // chunk) if jax.default_backend() == "cpu" else 1  # nominal first
+    res = {"scenarios": S, "scenario_chunk": chunk, "chunks": chunks,
+           "chunked_us": times["chunks"] / S * 1e6, "one_batch_us": times["one batch"] / S * 1e6,
+           "speedup": times["one batch"] / times["chunks"],
+           "loss_relative_difference": abs(float(out_run[0]) - float(out_whole[0]))
+           / abs(float(out_whole[0])),
+           "gradient_difference_of_max": float(np.max(np.abs(g_run - g_whole))
+                                               / np.max(np.abs(g_whole)))}
+    how = (f"in {chunks} chunks of at most {chunk}" if chunks > 1
+           else f"in one batch too (S + 1 <= {chunk} or not on CPU)")
+    print(f"\nscored {how} (D15 \"Scenarios in chunks\"), S = {S}: {res['chunked_us']:.0f} "
+          f"us per scenario-gradient against {res['one_batch_us']:.0f} in one vmapped batch "
+          f"({res['speedup']:.2f}x, interleaved calls; loss "
+          f"{res['loss_relative_difference']:.1e} relative, gradient "
+          f"{res['gradient_difference_of_max']:.1e} of its largest entry)")
+    return res
+
+
 # ------------------------------------------------------------------------------------- the CLI
 def bench_cli():
     from tuning import cli
@@ -459,6 +503,10 @@ def build_parser():
                              "--quick: coarse); the first is the headline")
     parser.add_argument("--grid-sizes", type=int, nargs="+",
                         help="batch sizes on the grids after the first (default: those <= 1024)")
+    parser.add_argument("--scenario-chunk", type=int, default=None,
+                        help="on CPU, score the objective's scenarios in chunks of at most this "
+                             "many (default: the library's, 64; D15); the breakdown's batch is "
+                             "also timed in one vmapped batch against it")
     parser.add_argument("--breakdown-size", type=int, default=None,
                         help="S of the time breakdown (default: the largest size <= 1024, "
                              "--quick: <= 64; 0: none)")
@@ -466,7 +514,14 @@ def build_parser():
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.scenario_chunk is not None:
+        if args.scenario_chunk < 1:
+            parser.error(f"--scenario-chunk must be >= 1, got {args.scenario_chunk}")
+        from tuning.objectives import base as objective_base
+
+        objective_base.SCENARIO_CHUNK = args.scenario_chunk
     sizes = tuple(args.sizes) if args.sizes else ((16, 64, 256) if args.quick
                                                   else (64, 1024, 8192))
     repeats = 3 if args.quick else 5
@@ -510,6 +565,7 @@ def main(argv=None) -> int:
         batch = training_batch(nominal, s_break)
         result["breakdown"] = breakdown(nominal, batch, params0, spec, cfg, repeats)
         result["training_bounds"] = bench_training_bounds(nominal, batch, params0, cfg, repeats)
+        result["chunks"] = bench_chunks(nominal, batch, params0, cfg, repeats)
     result["other_grids"] = {}
     for grid in grids[1:]:
         other = ObjectiveConfig(grid=grid)

@@ -65,8 +65,9 @@ def test_bench_core_quick(tmp_path):
 @pytest.mark.heavy
 def test_bench_tuning_quick(tmp_path):
     """One batch size and a two-scenario baseline: the script's whole path, smallest sizes."""
+    # chunks of 8: the 16 scenarios and the nominal plant are scored in 3 chunks (D15)
     proc = run_script("bench_tuning.py", "--quick", "--sizes", "16", "--baseline-scenarios", "2",
-                      "--out", str(tmp_path))
+                      "--scenario-chunk", "8", "--out", str(tmp_path))
     assert proc.returncode == 0, proc.stderr[-2000:]
     result = json.loads((tmp_path / "bench_tuning.json").read_text())
     base = result["baseline"]
@@ -93,6 +94,14 @@ def test_bench_tuning_quick(tmp_path):
     assert bounds["scenarios"] == 16 and 0 < bounds["bounded"] <= bounds["requirements"]
     assert all(math.isfinite(bounds[k]) and bounds[k] > 0 for k in ("off_us", "on_us"))
     assert "as tune-gains trains" in proc.stdout
+    chunks = result["chunks"]  # the same gradient in chunks and in one batch, interleaved
+    assert chunks["scenarios"] == 16 and chunks["scenario_chunk"] == 8
+    assert chunks["chunks"] == (3 if "cpu" in result["device"].lower() else 1)
+    assert chunks["loss_relative_difference"] < 1e-12
+    assert chunks["gradient_difference_of_max"] < 1e-9
+    assert all(math.isfinite(chunks[k]) and chunks[k] > 0
+               for k in ("chunked_us", "one_batch_us", "speedup"))
+    assert "in one vmapped batch" in proc.stdout
 
 
 @pytest.mark.heavy
